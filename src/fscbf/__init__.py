@@ -1,0 +1,31 @@
+"""fscbf: feasible-space control barrier functions.
+
+Many CBF/HOCBF conditions of a control-affine robot plus its input bounds form the
+feasible control polytope `U_c(x) = {u | A(x) u <= b(x)}`; the CBF-QP fails exactly when
+it is empty. fscbf builds that polytope by automatic differentiation and solves the QP
+exactly, with a status that says when and why it failed.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from . import barriers as barriers
+from . import dynamics as dynamics
+from . import nominal as nominal
+from .barriers import HOCBF as HOCBF
+from .barriers import Env as Env
+from .constraints import feasible_polytope as feasible_polytope
+from .controllers import CBFQP as CBFQP
+from .controllers import FilterResult as FilterResult
+from .polytope import Box as Box
+from .polytope import Polytope as Polytope
+from .qp import QPResult as QPResult
+from .qp import QPStatus as QPStatus
+from .qp import cbf_qp as cbf_qp
+from .qp import solve_qp as solve_qp
+from .sim import Trajectory as Trajectory
+from .sim import rollout as rollout
+
+try:
+    __version__ = version("fscbf")
+except PackageNotFoundError:  # running from a source tree without installation
+    __version__ = "0.0.0+unknown"

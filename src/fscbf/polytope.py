@@ -1,0 +1,163 @@
+"""Sets in control space: the polytope ``{u | A u <= b}`` and the box ``lo <= u <= hi``.
+
+The feasible control space of many CBFs plus input bounds (paper eq. (10)) is a
+:class:`Polytope`; input bounds are a :class:`Box` or a :class:`Polytope`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+__all__ = ["Box", "Polytope", "concatenate", "input_polytope"]
+
+
+def _is_concrete(*xs: object) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+class Polytope(eqx.Module):
+    r"""The polytope $\{u \in \mathbb{R}^m \mid a_i u \le b_i \text{ for every row } i
+    \text{ with } \mathrm{mask}_i\}$ (paper eq. (10)).
+
+    **Arguments:**
+
+    - `A`: `(N, m)` row normals $a_i$.
+    - `b`: `(N,)` offsets $b_i$.
+    - `mask`: `(N,)` bool; rows with `False` take no part anywhere (a fixed `N`
+      with a varying number of live constraints, so nothing recompiles). Default
+      all `True`.
+
+    Unbatched; use `jax.vmap` for batches.
+    """
+
+    A: Array
+    b: Array
+    mask: Array
+
+    def __init__(self, A: Array, b: Array, mask: Array | None = None):
+        A = jnp.asarray(A)
+        b = jnp.asarray(b)
+        if A.ndim != 2:
+            raise ValueError(f"`A` must be a 2-D array of shape (N, m); got shape {A.shape}.")
+        if b.shape != (A.shape[0],):
+            raise ValueError(
+                f"`b` must have shape (N,) = ({A.shape[0]},) to match `A` {A.shape}; "
+                f"got shape {b.shape}."
+            )
+        if not jnp.issubdtype(A.dtype, jnp.floating):
+            A = A.astype(jnp.result_type(float))
+        self.A = A
+        self.b = b.astype(A.dtype)
+        if mask is None:
+            mask = jnp.ones(A.shape[0], dtype=bool)
+        mask = jnp.asarray(mask)
+        if mask.shape != (A.shape[0],) or mask.dtype != jnp.bool_:
+            raise ValueError(
+                f"`mask` must be a bool array of shape ({A.shape[0]},); "
+                f"got {mask.dtype} of shape {mask.shape}."
+            )
+        self.mask = mask
+
+    @property
+    def num_rows(self) -> int:
+        """`N`, the number of rows (live or masked)."""
+        return self.A.shape[0]
+
+    @property
+    def dim(self) -> int:
+        """`m`, the dimension of the control space."""
+        return self.A.shape[1]
+
+    def residual(self, u: Array) -> Array:
+        """`A u - b` per row, `(N,)`; masked rows give `-inf` (never violated)."""
+        return jnp.where(self.mask, self.A @ u - self.b, -jnp.inf)
+
+    def contains(self, u: Array, tol: float = 0.0) -> Array:
+        """Whether `u: (m,)` satisfies every live row to within `tol`; a bool scalar."""
+        return jnp.all(self.residual(u) <= tol)
+
+    def normalized(self) -> Polytope:
+        """The same set with each row scaled to unit norm (zero rows kept as they are)."""
+        nrm = jnp.linalg.norm(self.A, axis=1)
+        s = jnp.where(nrm > 0, nrm, 1.0)
+        return Polytope(self.A / s[:, None], self.b / s, self.mask)
+
+
+class Box(eqx.Module):
+    """The box `lo <= u <= hi` (asymmetric bounds allowed).
+
+    **Arguments:**
+
+    - `lo`: `(m,)` lower bounds.
+    - `hi`: `(m,)` upper bounds, `hi > lo` elementwise.
+    """
+
+    lo: Array
+    hi: Array
+
+    def __init__(self, lo: Array, hi: Array):
+        lo = jnp.asarray(lo, dtype=jnp.result_type(float))
+        hi = jnp.asarray(hi, dtype=jnp.result_type(float))
+        if lo.ndim != 1 or lo.shape != hi.shape:
+            raise ValueError(
+                f"`lo` and `hi` must be 1-D arrays of the same shape (m,); "
+                f"got {lo.shape} and {hi.shape}."
+            )
+        if _is_concrete(lo, hi):
+            lo_np, hi_np = np.asarray(lo), np.asarray(hi)
+            if not (np.all(np.isfinite(lo_np)) and np.all(np.isfinite(hi_np))):
+                raise ValueError(f"`lo` and `hi` must be finite; got lo={lo_np}, hi={hi_np}.")
+            if np.any(lo_np >= hi_np):
+                raise ValueError(
+                    f"Box bounds are inverted or empty: need `lo < hi` elementwise; "
+                    f"got lo={lo_np}, hi={hi_np}."
+                )
+        self.lo = lo
+        self.hi = hi
+
+    @property
+    def dim(self) -> int:
+        return self.lo.shape[0]
+
+    def as_polytope(self) -> Polytope:
+        """Rows `[I; -I] u <= [hi; -lo]`: `2m` rows, upper bounds first."""
+        eye = jnp.eye(self.dim, dtype=self.lo.dtype)
+        return Polytope(jnp.concatenate([eye, -eye]), jnp.concatenate([self.hi, -self.lo]))
+
+    def contains(self, u: Array, tol: float = 0.0) -> Array:
+        return jnp.all((u >= self.lo - tol) & (u <= self.hi + tol))
+
+    def volume(self) -> Array:
+        return jnp.prod(self.hi - self.lo)
+
+    def center(self) -> Array:
+        return 0.5 * (self.lo + self.hi)
+
+
+def input_polytope(input_set: Box | Polytope) -> Polytope:
+    """The input set `U` as a :class:`Polytope` (`A_u u <= b_u`)."""
+    if isinstance(input_set, Box):
+        return input_set.as_polytope()
+    if isinstance(input_set, Polytope):
+        return input_set
+    raise TypeError(
+        f"`input_set` must be a fscbf.Box or fscbf.Polytope; got {type(input_set).__name__}."
+    )
+
+
+def concatenate(*polytopes: Polytope) -> Polytope:
+    """Stack the rows of several polytopes in one dimension `m` (their intersection)."""
+    if not polytopes:
+        raise ValueError("`concatenate` needs at least one Polytope.")
+    dims = {p.dim for p in polytopes}
+    if len(dims) != 1:
+        raise ValueError(f"All polytopes must share the control dimension m; got {sorted(dims)}.")
+    return Polytope(
+        jnp.concatenate([p.A for p in polytopes]),
+        jnp.concatenate([p.b for p in polytopes]),
+        jnp.concatenate([p.mask for p in polytopes]),
+    )

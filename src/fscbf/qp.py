@@ -1,0 +1,264 @@
+r"""A small dense QP solver for safety filters: exact, jit/vmap-compatible, infeasibility-aware.
+
+Solves
+
+$$\min_u \tfrac12 u^\top H u + c^\top u \quad \text{s.t.}\quad a_i u \le b_i \ \ (\text{live rows } i)$$
+
+with `H` symmetric positive definite, `m` small (1 to ~6) and `N` up to ~100 rows, by the
+dual active-set method of Goldfarb & Idnani (1983). It starts from the unconstrained
+minimum and adds violated rows one at a time, keeping every iterate dual feasible, so
+
+- the answer is exact up to round-off (no iteration tolerance on the solution);
+- infeasibility is *detected*, not guessed: the method stops with a Farkas certificate
+  (a violated row that is a non-negative combination of active rows), and the rows of
+  that certificate are reported as `conflict`;
+- the work per iteration is an `m x m` solve, and the loop count is at most a few
+  times `N` (a `lax.while_loop`, which under `vmap` runs to the slowest instance).
+
+Precision: float64 gives solutions to ~1e-12; float32 works with tolerances to ~1e-5.
+
+Reference: D. Goldfarb and A. Idnani, "A numerically stable dual method for solving
+strictly convex quadratic programs", Math. Programming 27 (1983) 1-33.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .polytope import Polytope
+
+__all__ = ["QPResult", "QPStatus", "cbf_qp", "solve_qp"]
+
+
+class QPStatus(enum.IntEnum):
+    """Outcome of a QP solve (stored in results as an `int32`)."""
+
+    #: optimal solution found; `u` satisfies every live row
+    SOLVED = 0
+    #: the live rows admit no common `u`; `conflict` marks rows that prove it
+    INFEASIBLE = 1
+    #: the iteration cap was hit (degenerate cycling); `u` is the last iterate
+    NOT_CONVERGED = 2
+    #: NaN/inf in `H`, `c`, `A`, `b` (live rows) or `u_ref`; `u` is zero
+    BAD_INPUT = 3
+
+
+class QPResult(eqx.Module):
+    """Result of :func:`solve_qp` / :func:`cbf_qp`. Unbatched shapes:
+
+    - `u: (m,)` the minimiser (meaningful when `status == SOLVED`);
+    - `status: ()` int32, a :class:`QPStatus`;
+    - `active: (N,)` bool, the rows of the final active set;
+    - `multipliers: (N,)` Lagrange multipliers `lambda >= 0` (`H u + c + A^T lambda = 0`);
+    - `conflict: (N,)` bool, for `INFEASIBLE` the rows of the infeasibility certificate
+      (they alone admit no solution); all `False` otherwise;
+    - `iterations: ()` int32.
+    """
+
+    u: Array
+    status: Array
+    active: Array
+    multipliers: Array
+    conflict: Array
+    iterations: Array
+
+    @property
+    def feasible(self) -> Array:
+        """`status == SOLVED`, bool."""
+        return self.status == QPStatus.SOLVED
+
+
+class _State(eqx.Module):
+    z: Array  # (m,) primal iterate in whitened coordinates
+    lam: Array  # (N,) multipliers
+    W: Array  # (m,) int32 active rows, -1 = empty slot
+    p: Array  # () int32 row being added, -1 = none
+    it: Array  # () int32
+    status: Array  # () int32, -1 while running
+    conflict: Array  # (N,) bool
+
+
+def _tolerances(dtype: jnp.dtype) -> tuple[float, float]:
+    eps = float(jnp.finfo(dtype).eps)
+    # (primal feasibility on unit-norm rows, linear-dependence threshold on ||d||^2/||g||^2)
+    return (1e-9, 100 * eps) if eps < 1e-10 else (1e-5, 100 * eps)
+
+
+def _projection_dual(
+    G: Array, h: Array, live: Array, z0: Array, max_iter: int, feas_tol: float, dep_tol: float
+) -> _State:
+    """Goldfarb-Idnani for `min 0.5 ||z - z0||^2  s.t.  G z <= h` on the `live` rows.
+
+    Rows of `G` are unit norm (or zero); dead rows must be `G_i = 0, h_i = 1`.
+    """
+    N, m = G.shape
+    slots = jnp.arange(m)
+
+    def cond(s: _State) -> Array:
+        return s.status < 0
+
+    def body(s: _State) -> _State:
+        # choose the most violated row, unless a previous partial step left one pending
+        viol = G @ s.z - h
+        in_w = jnp.zeros(N, dtype=bool).at[jnp.where(s.W >= 0, s.W, N)].set(True, mode="drop")
+        cand = jnp.where(live & ~in_w, viol, -jnp.inf)
+        p_new = jnp.argmax(cand).astype(jnp.int32)
+        optimal = (s.p < 0) & (cand[p_new] <= feas_tol * (1.0 + jnp.abs(h[p_new])))
+        p = jnp.where(s.p >= 0, s.p, p_new)
+
+        valid = s.W >= 0
+        Wi = jnp.where(valid, s.W, 0)
+        GW = jnp.where(valid[:, None], G[Wi], 0.0)  # (m, m)
+        gp = G[p]
+        K = GW @ GW.T + jnp.diag(jnp.where(valid, 0.0, 1.0))
+        r = jnp.linalg.solve(K, GW @ gp)  # dual step direction on the active rows
+        r = jnp.where(valid, r, 0.0)
+        d = gp - GW.T @ r  # gp projected onto the null space of the active rows
+        dd = d @ d
+        gg = gp @ gp
+        s_p = gp @ s.z - h[p]
+
+        has_free = jnp.any(~valid)
+        full_ok = (dd > dep_tol * jnp.maximum(gg, 1e-300)) & has_free
+        t1 = jnp.where(full_ok, s_p / jnp.where(full_ok, dd, 1.0), jnp.inf)
+        pos = valid & (r > dep_tol)
+        ratios = jnp.where(pos, s.lam[Wi] / jnp.where(pos, r, 1.0), jnp.inf)
+        j = jnp.argmin(ratios)
+        t2 = ratios[j]
+        infeasible = ~optimal & ~jnp.isfinite(t1) & ~jnp.isfinite(t2)
+        full = t1 <= t2
+        t = jnp.minimum(t1, t2)
+        t = jnp.where(jnp.isfinite(t), t, 0.0)
+
+        step = ~optimal & ~infeasible
+        z = jnp.where(step, s.z - t * d, s.z)
+        lam = s.lam.at[Wi].add(jnp.where(step & valid, -t * r, 0.0))
+        lam = lam.at[p].add(jnp.where(step, t, 0.0))
+        # full step: p joins the first free slot; partial step: active row W[j] leaves
+        free = jnp.argmax(~valid)
+        W_full = s.W.at[free].set(p)
+        lam_part = lam.at[Wi[j]].set(0.0)
+        W_part = jnp.where(slots == j, -1, s.W)
+        W = jnp.where(step & full, W_full, jnp.where(step, W_part, s.W))
+        lam = jnp.where(step & ~full, lam_part, lam)
+        lam = jnp.maximum(lam, 0.0)
+        p_next = jnp.where(step & ~full, p, -1).astype(jnp.int32)
+
+        it = s.it + 1
+        status = jnp.where(
+            optimal,
+            QPStatus.SOLVED,
+            jnp.where(infeasible, QPStatus.INFEASIBLE, jnp.where(it >= max_iter, 2, -1)),
+        ).astype(jnp.int32)
+        # certificate: e_p - sum_j r_j e_{W_j} >= 0 with G^T y = 0 and h^T y < 0
+        conflict = jnp.zeros(N, dtype=bool).at[p].set(True)
+        conflict = conflict.at[jnp.where(valid & (r < -dep_tol), Wi, N)].set(True, mode="drop")
+        conflict = jnp.where(infeasible, conflict, s.conflict)
+        return _State(z, lam, W, p_next, it, status, conflict)
+
+    init = _State(
+        z=z0,
+        lam=jnp.zeros(N, dtype=G.dtype),
+        W=jnp.full(m, -1, dtype=jnp.int32),
+        p=jnp.asarray(-1, dtype=jnp.int32),
+        it=jnp.asarray(0, dtype=jnp.int32),
+        status=jnp.asarray(-1, dtype=jnp.int32),
+        conflict=jnp.zeros(N, dtype=bool),
+    )
+    return jax.lax.while_loop(cond, body, init)
+
+
+def solve_qp(
+    H: Array,
+    c: Array,
+    P: Polytope,
+    *,
+    max_iter: int | None = None,
+    tol: float | None = None,
+) -> QPResult:
+    r"""Solve $\min_u \tfrac12 u^\top H u + c^\top u$ s.t. `P.A u <= P.b` (live rows).
+
+    **Arguments:**
+
+    - `H`: `(m, m)` symmetric positive definite.
+    - `c`: `(m,)`.
+    - `P`: the constraint :class:`~fscbf.Polytope` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`.
+    - `max_iter`: iteration cap (static), default `5 (N + m)`.
+    - `tol`: primal feasibility tolerance on unit-normalised rows, default `1e-9` in
+      float64 and `1e-5` in float32.
+
+    **Returns:** a :class:`QPResult`. Unbatched; use `jax.vmap` for batches.
+    """
+    A, b, mask = P.A, P.b, P.mask
+    N, m = A.shape
+    if H.shape != (m, m):
+        raise ValueError(f"`H` must have shape ({m}, {m}) to match `A` {A.shape}; got {H.shape}.")
+    if c.shape != (m,):
+        raise ValueError(f"`c` must have shape ({m},) to match `A` {A.shape}; got {c.shape}.")
+    dtype = jnp.result_type(A.dtype, b.dtype, H.dtype, c.dtype)
+    A, b, H, c = (v.astype(dtype) for v in (A, b, H, c))
+    feas_tol, dep_tol = _tolerances(dtype)
+    feas_tol = feas_tol if tol is None else tol
+    max_iter = 5 * (N + m) if max_iter is None else int(max_iter)
+
+    live_vals = jnp.where(mask[:, None], A, 0.0)
+    bad = ~(
+        jnp.all(jnp.isfinite(live_vals))
+        & jnp.all(jnp.isfinite(jnp.where(mask, b, 0.0)))
+        & jnp.all(jnp.isfinite(H))
+        & jnp.all(jnp.isfinite(c))
+    )
+    A = jnp.where(mask[:, None] & ~bad, A, 0.0)
+    b = jnp.where(mask & ~bad, b, 1.0)
+    H = jnp.where(bad, jnp.eye(m, dtype=dtype), H)
+    c = jnp.where(bad, 0.0, c)
+
+    # whiten: z = L^T u turns the objective into 0.5 ||z - z0||^2
+    L = jnp.linalg.cholesky(H)
+    Linv_At = jax.scipy.linalg.solve_triangular(L, A.T, lower=True)  # (m, N)
+    z0 = -jax.scipy.linalg.solve_triangular(L, c, lower=True)
+    G = Linv_At.T
+    nrm = jnp.linalg.norm(G, axis=1)
+    scale = jnp.where(nrm > 0, nrm, 1.0)
+    G = G / scale[:, None]
+    # zero rows: vacuous when b >= 0; when b < 0 they alone are infeasible, so give them
+    # a huge violation that the solver picks first and cannot fix
+    h = jnp.where(nrm > 0, b / scale, jnp.where(b < 0, -jnp.finfo(dtype).max / 4, 1.0))
+    live = mask & ((nrm > 0) | (b < 0)) & ~bad
+
+    s = _projection_dual(G, h, live, z0, max_iter, feas_tol, dep_tol)
+    u = jax.scipy.linalg.solve_triangular(L.T, s.z, lower=False)
+    status = jnp.where(bad, QPStatus.BAD_INPUT, s.status).astype(jnp.int32)
+    u = jnp.where(bad, 0.0, u)
+    in_w = jnp.zeros(N, dtype=bool).at[jnp.where(s.W >= 0, s.W, N)].set(True, mode="drop")
+    return QPResult(
+        u=u,
+        status=status,
+        active=in_w & ~bad,
+        multipliers=jnp.where(bad, 0.0, s.lam / scale),
+        conflict=s.conflict & ~bad,
+        iterations=s.it,
+    )
+
+
+def cbf_qp(P: Polytope, u_ref: Array, **kwargs: object) -> QPResult:
+    r"""The CBF-QP (paper eq. (5)): $\arg\min_u \|u - u_{ref}\|^2$ s.t. `P.A u <= P.b`.
+
+    **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`; `u_ref: (m,)`; keyword
+    options as :func:`solve_qp`.
+
+    **Returns:** a :class:`QPResult` (`u`, `status`, `feasible`, `active`, `conflict`, ...).
+    """
+    u_ref = jnp.asarray(u_ref)
+    m = P.A.shape[1]
+    if u_ref.shape != (m,):
+        raise ValueError(
+            f"`u_ref` must have shape ({m},) to match `P.A` {P.A.shape}; got {u_ref.shape}."
+        )
+    dtype = jnp.result_type(P.A.dtype, u_ref.dtype)
+    return solve_qp(jnp.eye(m, dtype=dtype), -u_ref.astype(dtype), P, **kwargs)
