@@ -102,7 +102,8 @@ class DoubleIntegrator2D(AbstractDynamics):
 
 
 class Unicycle(AbstractDynamics):
-    r"""Kinematic unicycle (turtlebot): $\dot p = v (\cos\theta, \sin\theta)$, $\dot\theta = \omega$.
+    r"""Kinematic unicycle (turtlebot):
+    $\dot p = v (\cos\theta, \sin\theta)$, $\dot\theta = \omega$.
 
     State `(p_x, p_y, theta)`, input `(v, omega)`. Default bounds are the TurtleBot3
     Burger's: $|v| \le 0.22$ m/s, $|\omega| \le 2.84$ rad/s.

@@ -2,7 +2,8 @@ r"""A small dense QP solver for safety filters: exact, jit/vmap-compatible, infe
 
 Solves
 
-$$\min_u \tfrac12 u^\top H u + c^\top u \quad \text{s.t.}\quad a_i u \le b_i \ \ (\text{live rows } i)$$
+$$\min_u \tfrac12 u^\top H u + c^\top u \quad \text{s.t.}\quad a_i u \le b_i
+\ \ (\text{live rows } i)$$
 
 with `H` symmetric positive definite, `m` small (1 to ~6) and `N` up to ~100 rows, by the
 dual active-set method of Goldfarb & Idnani (1983). It starts from the unconstrained
