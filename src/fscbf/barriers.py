@@ -140,12 +140,13 @@ def _as_class_k(alpha: Any, k: int) -> AbstractClassK:
     if callable(alpha):
         return ClassK(alpha)
     try:
-        return Linear(float(alpha))
+        gain = float(alpha)
     except (TypeError, ValueError) as e:
         raise TypeError(
             f"`alphas[{k}]` must be a positive number (linear gain), a callable or an "
             f"AbstractClassK; got {alpha!r}."
         ) from e
+    return Linear(gain)
 
 
 # --------------------------------------------------------------------------- barriers
@@ -369,11 +370,20 @@ class HOCBF(eqx.Module):
     ) -> None:
         """Raise `ValueError` unless this barrier has relative degree `self.degree` for
         `dynamics` near `x` (see :func:`relative_degree` for the probe)."""
-        r = relative_degree(self.barrier, dynamics, t, x, env, max_degree=self.degree, **kwargs)
+        name, dyn = type(self.barrier).__name__, type(dynamics).__name__
+        try:
+            r = relative_degree(
+                self.barrier, dynamics, t, x, env, max_degree=self.degree + 2, **kwargs
+            )
+        except ValueError as err:
+            raise ValueError(
+                f"L_g psi_{self.degree - 1} of {name} is identically zero for {dyn}: the "
+                f"HOCBF of degree {self.degree} (len(`alphas`)) gives a row with no input "
+                f"in it, and so does every degree up to {self.degree + 2}."
+            ) from err
         if r != self.degree:
             raise ValueError(
-                f"{type(self.barrier).__name__} has relative degree {r} for "
-                f"{type(dynamics).__name__}, but the HOCBF was built with "
+                f"{name} has relative degree {r} for {dyn}, but the HOCBF was built with "
                 f"{self.degree} class-K functions (`alphas`); pass {r} of them, "
                 f"or use HOCBF.detect(...)."
             )

@@ -25,6 +25,7 @@ strictly convex quadratic programs", Math. Programming 27 (1983) 1-33.
 from __future__ import annotations
 
 import enum
+import functools
 
 import equinox as eqx
 import jax
@@ -174,6 +175,7 @@ def _projection_dual(
     return jax.lax.while_loop(cond, body, init)
 
 
+@functools.partial(jax.jit, static_argnames=("max_iter", "tol"))
 def solve_qp(
     H: Array,
     c: Array,
@@ -193,7 +195,8 @@ def solve_qp(
     - `tol`: primal feasibility tolerance on unit-normalised rows, default `1e-9` in
       float64 and `1e-5` in float32.
 
-    **Returns:** a :class:`QPResult`. Unbatched; use `jax.vmap` for batches.
+    **Returns:** a :class:`QPResult`. Unbatched; use `jax.vmap` for batches. Jit-compiled
+    (once per shape and dtype).
     """
     A, b, mask = P.A, P.b, P.mask
     N, m = A.shape
@@ -232,7 +235,11 @@ def solve_qp(
     h = jnp.where(nrm > 0, b / scale, jnp.where(b < 0, -jnp.finfo(dtype).max / 4, 1.0))
     live = mask & ((nrm > 0) | (b < 0)) & ~bad
 
+    if N == 0:  # no rows: the unconstrained minimiser (static shape, decided at trace time)
+        G, h, live = jnp.zeros((1, m), dtype), jnp.ones(1, dtype), jnp.zeros(1, dtype=bool)
     s = _projection_dual(G, h, live, z0, max_iter, feas_tol, dep_tol)
+    s = eqx.tree_at(lambda s: (s.lam, s.conflict), s, (s.lam[:N], s.conflict[:N]))
+    scale = scale[:N]
     u = jax.scipy.linalg.solve_triangular(L.T, s.z, lower=False)
     status = jnp.where(bad, QPStatus.BAD_INPUT, s.status).astype(jnp.int32)
     u = jnp.where(bad, 0.0, u)
@@ -247,7 +254,10 @@ def solve_qp(
     )
 
 
-def cbf_qp(P: Polytope, u_ref: Array, **kwargs: object) -> QPResult:
+@functools.partial(jax.jit, static_argnames=("max_iter", "tol"))
+def cbf_qp(
+    P: Polytope, u_ref: Array, *, max_iter: int | None = None, tol: float | None = None
+) -> QPResult:
     r"""The CBF-QP (paper eq. (5)): $\arg\min_u \|u - u_{ref}\|^2$ s.t. `P.A u <= P.b`.
 
     **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`; `u_ref: (m,)`; keyword
@@ -262,4 +272,4 @@ def cbf_qp(P: Polytope, u_ref: Array, **kwargs: object) -> QPResult:
             f"`u_ref` must have shape ({m},) to match `P.A` {P.A.shape}; got {u_ref.shape}."
         )
     dtype = jnp.result_type(P.A.dtype, u_ref.dtype)
-    return solve_qp(jnp.eye(m, dtype=dtype), -u_ref.astype(dtype), P, **kwargs)
+    return solve_qp(jnp.eye(m, dtype=dtype), -u_ref.astype(dtype), P, max_iter=max_iter, tol=tol)

@@ -1,0 +1,170 @@
+"""HOCBF rows against hand-derived Lie derivatives (paper section V-B)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fscbf
+from fscbf import dynamics
+from fscbf.barriers import (
+    HOCBF,
+    Barrier,
+    Circle,
+    ClassK,
+    Env,
+    EnvCircle,
+    Halfspace,
+    hocbf_row,
+    relative_degree,
+)
+
+C = jnp.array([0.4, -0.3])
+W = jnp.array([0.7, -0.2])  # obstacle velocity
+R = 0.5
+
+
+def e(th):
+    return np.array([np.cos(th), np.sin(th)])
+
+
+def eperp(th):
+    return np.array([-np.sin(th), np.cos(th)])
+
+
+def test_single_integrator_moving_circle():
+    dyn = dynamics.SingleIntegrator2D()
+    t, x, alpha = 0.8, jnp.array([1.3, 0.9]), 1.7
+    cbf = HOCBF(Circle(C, R, velocity=W), (alpha,))
+    a, b = hocbf_row(cbf, dyn, t, x, None)
+    c = np.asarray(C + W * t)
+    d = np.asarray(x) - c
+    h = d @ d - R**2
+    # hdot = 2 d.(u - w) >= -alpha h  <=>  -2 d u <= -2 d.w + alpha h
+    np.testing.assert_allclose(a, -2 * d, rtol=1e-12)
+    np.testing.assert_allclose(b, -2 * d @ np.asarray(W) + alpha * h, rtol=1e-12)
+
+
+def test_unicycle_degree_one():
+    dyn = dynamics.Unicycle()
+    x, alpha = jnp.array([1.3, 0.9, 2.1]), 0.8
+    a, b = HOCBF(Circle(C, R), alpha).row(dyn, 0.0, x, None)
+    d = np.asarray(x[:2] - C)
+    np.testing.assert_allclose(a, [-2 * d @ e(2.1), 0.0], atol=1e-14)
+    np.testing.assert_allclose(b, alpha * (d @ d - R**2), rtol=1e-12)
+
+
+def test_dubins_hocbf():
+    v, th = 1.3, 0.6
+    dyn = dynamics.DubinsCar(speed=v)
+    x, (a1, a2) = jnp.array([1.3, 0.9, th]), (2.0, 6.0)
+    a, b = HOCBF(Circle(C, R), (a1, a2)).row(dyn, 0.0, x, None)
+    d = np.asarray(x[:2] - C)
+    h = d @ d - R**2
+    hd = 2 * v * d @ e(th)
+    # hddot = 2 v^2 + 2 v d.e_perp omega
+    np.testing.assert_allclose(a, [-2 * v * d @ eperp(th)], rtol=1e-12)
+    np.testing.assert_allclose(b, 2 * v**2 + (a1 + a2) * hd + a1 * a2 * h, rtol=1e-12)
+
+
+@pytest.mark.parametrize("moving", [False, True])
+def test_dynamic_unicycle_hocbf(moving):
+    dyn = dynamics.DynamicUnicycle()
+    th, v, t = 2.4, 1.3, 0.35
+    x, (a1, a2) = jnp.array([1.0, 1.0, th, v]), (2.0, 6.0)
+    w = np.asarray(W) if moving else np.zeros(2)
+    a, b = HOCBF(Circle(C, R, velocity=jnp.asarray(w)), (a1, a2)).row(dyn, t, x, None)
+    d = np.asarray(x[:2]) - (np.asarray(C) + w * t)
+    rel = v * e(th) - w
+    h = d @ d - R**2
+    hd = 2 * d @ rel
+    # hddot = 2 |pdot - w|^2 + 2 d.(a e + v omega e_perp)
+    np.testing.assert_allclose(a, [-2 * d @ e(th), -2 * v * d @ eperp(th)], rtol=1e-12)
+    np.testing.assert_allclose(b, 2 * rel @ rel + (a1 + a2) * hd + a1 * a2 * h, rtol=1e-12)
+
+
+def test_env_circle_matches_circle_and_masks():
+    dyn = dynamics.DynamicUnicycle()
+    x, t = jnp.array([1.0, 1.0, 2.4, 1.3]), 0.35
+    env = Env(0.1, positions=jnp.stack([C, -C]), velocities=jnp.stack([W, W]),
+              active=jnp.array([True, False]))
+    ref = HOCBF(Circle(C, R, velocity=W, t0=0.1), (2.0, 6.0)).row(dyn, t, x, None)
+    got = HOCBF(EnvCircle(0, R), (2.0, 6.0)).row(dyn, t, x, env)
+    np.testing.assert_allclose(got[0], ref[0], rtol=1e-12)
+    np.testing.assert_allclose(got[1], ref[1], rtol=1e-12)
+    ctrl = fscbf.CBFQP(dyn, [HOCBF(EnvCircle(k, R), (2.0, 6.0)) for k in range(2)])
+    P = ctrl.constraints(t, x, env)
+    np.testing.assert_array_equal(P.mask, [True, False, True, True, True, True])
+
+
+def test_double_integrator_nonlinear_class_k():
+    dyn = dynamics.DoubleIntegrator2D()
+    x = jnp.array([1.0, 0.5, -0.4, 0.3])
+    a2 = 3.0
+    cbf = HOCBF(Circle(C, R), (ClassK(lambda h: h**3), a2))
+    a, b = cbf.row(dyn, 0.0, x, None)
+    d, q = np.asarray(x[:2] - C), np.asarray(x[2:])
+    h, hd = d @ d - R**2, 2 * d @ q
+    np.testing.assert_allclose(a, -2 * d, rtol=1e-12)
+    np.testing.assert_allclose(b, 2 * q @ q + 3 * h**2 * hd + a2 * (hd + h**3), rtol=1e-12)
+
+
+def test_halfspace_wall():
+    dyn = dynamics.SingleIntegrator2D()
+    n = jnp.array([0.0, 2.0])
+    a, b = HOCBF(Halfspace(n, 0.5), 1.5).row(dyn, 0.0, jnp.array([0.2, 1.0]), None)
+    np.testing.assert_allclose(a, -np.asarray(n))
+    np.testing.assert_allclose(b, 1.5 * (2.0 - 0.5))
+
+
+def test_rows_jit_vmap_grad():
+    dyn = dynamics.DynamicUnicycle()
+    cbf = HOCBF(Circle(C, R), (2.0, 6.0))
+    xs = jnp.array([[1.0, 1.0, 2.4, 1.3], [0.0, 1.5, -1.0, 0.5]])
+    rows = jax.jit(jax.vmap(lambda x: cbf.row(dyn, 0.0, x, None)))(xs)
+    np.testing.assert_allclose(rows[1][1], cbf.row(dyn, 0.0, xs[1], None)[1], rtol=1e-12)
+    g = jax.grad(lambda x: cbf.row(dyn, 0.0, x, None)[1])(xs[0])
+    eps = 1e-6
+    fd = [
+        (cbf.row(dyn, 0.0, xs[0].at[i].add(eps), None)[1]
+         - cbf.row(dyn, 0.0, xs[0].at[i].add(-eps), None)[1]) / (2 * eps)
+        for i in range(4)
+    ]
+    np.testing.assert_allclose(g, fd, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("dyn", "x", "r"),
+    [
+        (dynamics.SingleIntegrator2D(), [1.0, 1.0], 1),
+        (dynamics.DoubleIntegrator2D(), [1.0, 1.0, 0.0, 0.0], 2),
+        (dynamics.Unicycle(), [1.0, 1.0, 0.3], 1),
+        (dynamics.DubinsCar(), [1.0, 1.0, 0.3], 2),
+        # at v = 0 the omega column vanishes, but not identically: still degree 2
+        (dynamics.DynamicUnicycle(), [1.0, 1.0, 0.3, 0.0], 2),
+    ],
+)
+def test_relative_degree_detection(dyn, x, r):
+    circle = Circle(C, R)
+    assert relative_degree(circle, dyn, 0.0, jnp.array(x)) == r
+    cbf = HOCBF.detect(circle, dyn, 0.0, jnp.array(x), alpha=2.0)
+    assert cbf.degree == r
+    cbf.check(dyn, 0.0, jnp.array(x))
+
+
+def test_nice_errors():
+    dyn = dynamics.DynamicUnicycle()
+    x = jnp.array([1.0, 1.0, 0.3, 1.0])
+    with pytest.raises(ValueError, match="relative degree 2"):
+        HOCBF(Circle(C, R), 1.0).check(dyn, 0.0, x)
+    # the input never reaches a barrier of time alone
+    with pytest.raises(ValueError, match="identically zero"):
+        relative_degree(Barrier(lambda t, x, env: 1.0 - t), dyn, 0.0, x)
+    with pytest.raises(TypeError, match="scalar"):
+        HOCBF(Barrier(lambda t, x, env: x[:2]), 1.0).row(dyn, 0.0, x, None)
+    with pytest.raises(ValueError, match="gain"):
+        HOCBF(Circle(C, R), (-1.0,))
+    with pytest.raises(ValueError, match="`center`"):
+        Circle(jnp.zeros(3), R)
+    with pytest.raises(ValueError, match="`positions`"):
+        Env(0.0, jnp.zeros((3, 3)))

@@ -1,0 +1,170 @@
+"""The dense dual active-set QP against daqp and cvxpy + Clarabel."""
+
+import cvxpy as cp
+import daqp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import random_qp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import fscbf
+from fscbf import Polytope, QPStatus, cbf_qp, solve_qp
+
+batched_cbf_qp = jax.jit(jax.vmap(lambda A, b, u: cbf_qp(Polytope(A, b), u)))
+
+
+def _daqp(H, c, A, b):
+    x, _, flag, _ = daqp.solve(np.asarray(H, float), np.asarray(c, float),
+                               np.asarray(A, float), np.asarray(b, float))
+    assert flag in (1, -1), f"daqp exit flag {flag}"
+    return x, flag == 1
+
+
+def _batch(seed, m, N, count):
+    rng = np.random.default_rng(seed)
+    data = [random_qp(rng, m, N, infeasible=bool(i % 2)) for i in range(count)]
+    return tuple(np.stack([d[k] for d in data]) for k in range(3))
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+@pytest.mark.parametrize("N", [4, 13, 32, 64])
+def test_against_daqp(m, N):
+    """4 x 4 x 250 = 4000 random instances, half infeasible by construction."""
+    A, b, u = _batch(1000 * m + N, m, N, 250)
+    res = batched_cbf_qp(A, b, u)
+    status = np.asarray(res.status)
+    assert set(np.unique(status)) <= {QPStatus.SOLVED, QPStatus.INFEASIBLE}
+    for i in range(len(A)):
+        x, feasible = _daqp(np.eye(m), -u[i], A[i], b[i])
+        assert feasible == (i % 2 == 0)
+        assert (status[i] == QPStatus.SOLVED) == feasible, f"instance {i}"
+        if feasible:
+            np.testing.assert_allclose(res.u[i], x, atol=1e-6)
+            # KKT: stationarity, complementary slackness, dual feasibility
+            lam = np.asarray(res.multipliers[i])
+            assert np.all(lam >= 0)
+            np.testing.assert_allclose(res.u[i] - u[i] + A[i].T @ lam, 0, atol=1e-8)
+            slack = b[i] - A[i] @ np.asarray(res.u[i])
+            assert np.all(slack >= -1e-8)
+            np.testing.assert_allclose(lam * slack, 0, atol=1e-8)
+        else:
+            # the conflict rows alone are infeasible: a certificate, not a guess
+            rows = np.asarray(res.conflict[i])
+            assert 1 <= rows.sum() <= m + 1
+            _, sub_feasible = _daqp(np.eye(m), -u[i], A[i][rows], b[i][rows])
+            assert not sub_feasible
+
+
+def test_against_clarabel():
+    """cvxpy + Clarabel as a second, interior-point reference."""
+    for m in (2, 3):
+        A, b, u = _batch(7 + m, m, 20, 100)
+        res = batched_cbf_qp(A, b, u)
+        x = cp.Variable(m)
+        Ap, bp, up = cp.Parameter((20, m)), cp.Parameter(20), cp.Parameter(m)
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(x - up)), [Ap @ x <= bp])
+        for i in range(len(A)):
+            Ap.value, bp.value, up.value = A[i], b[i], u[i]
+            prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+            feasible = prob.status == cp.OPTIMAL
+            assert prob.status in (cp.OPTIMAL, cp.INFEASIBLE)
+            assert (int(res.status[i]) == QPStatus.SOLVED) == feasible
+            if feasible:
+                np.testing.assert_allclose(res.u[i], x.value, atol=1e-6)
+
+
+def test_general_hessian_against_daqp():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        m, N = 3, 15
+        A, b, _ = random_qp(rng, m, N, infeasible=False)
+        M = rng.normal(size=(m, m))
+        H = M @ M.T + 0.1 * np.eye(m)
+        c = rng.normal(size=m) * 3
+        res = solve_qp(jnp.asarray(H), jnp.asarray(c), Polytope(A, b))
+        x, feasible = _daqp(H, c, A, b)
+        assert feasible and int(res.status) == QPStatus.SOLVED
+        np.testing.assert_allclose(res.u, x, atol=1e-6)
+        np.testing.assert_allclose(H @ res.u + c + A.T @ res.multipliers, 0, atol=1e-8)
+
+
+def test_degenerate_rows():
+    box = fscbf.Box(-jnp.ones(2), jnp.ones(2)).as_polytope()
+    # the same row three times, a nearly parallel one, and the box: a vertex at (1, 1)
+    A = jnp.concatenate([jnp.array([[1.0, 1.0]] * 3 + [[1.0, 1.0 + 1e-9]]), box.A])
+    b = jnp.concatenate([jnp.array([1.0, 1.0, 1.0, 1.0]), box.b])
+    res = cbf_qp(Polytope(A, b), jnp.array([3.0, 3.0]))
+    assert int(res.status) == QPStatus.SOLVED
+    np.testing.assert_allclose(res.u, [0.5, 0.5], atol=1e-8)
+    # a zero row: vacuous with b >= 0, infeasible alone with b < 0
+    Z = jnp.concatenate([jnp.zeros((1, 2)), box.A])
+    ok = cbf_qp(Polytope(Z, jnp.concatenate([jnp.array([0.0]), box.b])), jnp.array([2.0, 0.0]))
+    assert int(ok.status) == QPStatus.SOLVED
+    np.testing.assert_allclose(ok.u, [1.0, 0.0])
+    bad = cbf_qp(Polytope(Z, jnp.concatenate([jnp.array([-1.0]), box.b])), jnp.zeros(2))
+    assert int(bad.status) == QPStatus.INFEASIBLE
+    np.testing.assert_array_equal(bad.conflict, [True, False, False, False, False])
+
+
+def test_mask_and_bad_input():
+    A = jnp.array([[1.0, 0.0], [-1.0, 0.0], [jnp.nan, 1.0]])
+    b = jnp.array([-1.0, -1.0, 0.0])
+    # rows 0 and 1 conflict (u0 <= -1 and u0 >= 1); masked out, garbage included, they vanish
+    free = cbf_qp(Polytope(A, b, jnp.array([True, False, False])), jnp.zeros(2))
+    assert int(free.status) == QPStatus.SOLVED
+    np.testing.assert_allclose(free.u, [-1.0, 0.0])
+    both = cbf_qp(Polytope(A[:2], b[:2]), jnp.zeros(2))
+    assert int(both.status) == QPStatus.INFEASIBLE
+    np.testing.assert_array_equal(both.conflict, [True, True])
+    nan_row = cbf_qp(Polytope(A, b), jnp.zeros(2))
+    assert int(nan_row.status) == QPStatus.BAD_INPUT
+    assert np.all(np.isfinite(nan_row.u))
+    nan_ref = cbf_qp(Polytope(A[:1], b[:1]), jnp.array([jnp.inf, 0.0]))
+    assert int(nan_ref.status) == QPStatus.BAD_INPUT
+    # no rows at all: the answer is u_ref
+    empty = cbf_qp(Polytope(jnp.zeros((0, 2)), jnp.zeros(0)), jnp.array([0.3, 0.4]))
+    np.testing.assert_allclose(empty.u, [0.3, 0.4])
+
+
+def test_jit_matches_eager_and_float32():
+    A, b, u = _batch(11, 2, 13, 20)
+    eager = [cbf_qp(Polytope(A[i], b[i]), u[i]) for i in range(20)]
+    batched = batched_cbf_qp(A, b, u)
+    f32 = batched_cbf_qp(A.astype(np.float32), b.astype(np.float32), u.astype(np.float32))
+    assert batched.u.dtype == jnp.float64 and f32.u.dtype == jnp.float32
+    for i, e in enumerate(eager):
+        assert int(e.status) == int(batched.status[i]) == int(f32.status[i])
+        np.testing.assert_allclose(e.u, batched.u[i], atol=1e-12)
+        if int(e.status) == QPStatus.SOLVED:
+            np.testing.assert_allclose(f32.u[i], e.u, atol=1e-4)
+
+
+def test_nice_errors():
+    P = Polytope(jnp.ones((3, 2)), jnp.ones(3))
+    with pytest.raises(ValueError, match="`u_ref`"):
+        cbf_qp(P, jnp.ones(3))
+    with pytest.raises(ValueError, match="`H`"):
+        solve_qp(jnp.eye(3), jnp.ones(2), P)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    m=st.integers(1, 3),
+    N=st.integers(1, 12),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.sampled_from([1e-3, 1.0, 1e3]),
+)
+def test_property_verdict_and_solution(m, N, seed, scale):
+    """Arbitrary (unstructured) rows over many scales: same verdict and solution as daqp."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(N, m)) * scale
+    b = rng.normal(size=N) * scale
+    u = rng.normal(size=m)
+    res = cbf_qp(Polytope(A, b), jnp.asarray(u))
+    x, feasible = _daqp(np.eye(m), -u, A, b)
+    assert (int(res.status) == QPStatus.SOLVED) == feasible
+    if feasible:
+        np.testing.assert_allclose(res.u, x, atol=1e-6 * max(1.0, np.abs(x).max()))
