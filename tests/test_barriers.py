@@ -86,8 +86,12 @@ def test_dynamic_unicycle_hocbf(moving):
 def test_env_circle_matches_circle_and_masks():
     dyn = dynamics.DynamicUnicycle()
     x, t = jnp.array([1.0, 1.0, 2.4, 1.3]), 0.35
-    env = Env(0.1, positions=jnp.stack([C, -C]), velocities=jnp.stack([W, W]),
-              active=jnp.array([True, False]))
+    env = Env(
+        0.1,
+        positions=jnp.stack([C, -C]),
+        velocities=jnp.stack([W, W]),
+        active=jnp.array([True, False]),
+    )
     ref = HOCBF(Circle(C, R, velocity=W, t0=0.1), (2.0, 6.0)).row(dyn, t, x, None)
     got = HOCBF(EnvCircle(0, R), (2.0, 6.0)).row(dyn, t, x, env)
     np.testing.assert_allclose(got[0], ref[0], rtol=1e-12)
@@ -126,8 +130,11 @@ def test_rows_jit_vmap_grad():
     g = jax.grad(lambda x: cbf.row(dyn, 0.0, x, None)[1])(xs[0])
     eps = 1e-6
     fd = [
-        (cbf.row(dyn, 0.0, xs[0].at[i].add(eps), None)[1]
-         - cbf.row(dyn, 0.0, xs[0].at[i].add(-eps), None)[1]) / (2 * eps)
+        (
+            cbf.row(dyn, 0.0, xs[0].at[i].add(eps), None)[1]
+            - cbf.row(dyn, 0.0, xs[0].at[i].add(-eps), None)[1]
+        )
+        / (2 * eps)
         for i in range(4)
     ]
     np.testing.assert_allclose(g, fd, rtol=1e-6)

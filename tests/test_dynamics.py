@@ -58,12 +58,18 @@ def test_custom_model_and_polytope_bounds():
 def test_nice_errors():
     with pytest.raises(ValueError, match="`g`"):
         dynamics.ControlAffine(
-            f=lambda x: x, g=lambda x: jnp.eye(3), state_dim=2, control_dim=2,
+            f=lambda x: x,
+            g=lambda x: jnp.eye(3),
+            state_dim=2,
+            control_dim=2,
             input_set=fscbf.Box(-jnp.ones(2), jnp.ones(2)),
         )
     with pytest.raises(ValueError, match="`f`"):
         dynamics.ControlAffine(
-            f=lambda x: x[:1], g=lambda x: jnp.eye(2), state_dim=2, control_dim=2,
+            f=lambda x: x[:1],
+            g=lambda x: jnp.eye(2),
+            state_dim=2,
+            control_dim=2,
             input_set=fscbf.Box(-jnp.ones(2), jnp.ones(2)),
         )
     with pytest.raises(ValueError, match="`input_set`"):

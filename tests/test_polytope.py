@@ -18,8 +18,9 @@ def test_box_rows_and_contains():
 
 
 def test_mask_excludes_rows():
-    P = fscbf.Polytope(jnp.array([[1.0, 0.0], [-1.0, 0.0]]), jnp.array([-1.0, -1.0]),
-                       mask=jnp.array([True, False]))
+    P = fscbf.Polytope(
+        jnp.array([[1.0, 0.0], [-1.0, 0.0]]), jnp.array([-1.0, -1.0]), mask=jnp.array([True, False])
+    )
     assert bool(P.contains(jnp.array([-2.0, 0.0])))  # the second row would forbid it
     assert np.isneginf(np.asarray(P.residual(jnp.zeros(2)))[1])
 
@@ -45,5 +46,7 @@ def test_nice_errors():
     with pytest.raises(ValueError, match="finite"):
         fscbf.Box(jnp.array([-jnp.inf]), jnp.array([1.0]))
     with pytest.raises(ValueError, match="dimension"):
-        concatenate(fscbf.Polytope(jnp.ones((1, 2)), jnp.ones(1)),
-                    fscbf.Polytope(jnp.ones((1, 3)), jnp.ones(1)))
+        concatenate(
+            fscbf.Polytope(jnp.ones((1, 2)), jnp.ones(1)),
+            fscbf.Polytope(jnp.ones((1, 3)), jnp.ones(1)),
+        )

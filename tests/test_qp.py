@@ -17,8 +17,9 @@ batched_cbf_qp = jax.jit(jax.vmap(lambda A, b, u: cbf_qp(Polytope(A, b), u)))
 
 
 def _daqp(H, c, A, b):
-    x, _, flag, _ = daqp.solve(np.asarray(H, float), np.asarray(c, float),
-                               np.asarray(A, float), np.asarray(b, float))
+    x, _, flag, _ = daqp.solve(
+        np.asarray(H, float), np.asarray(c, float), np.asarray(A, float), np.asarray(b, float)
+    )
     assert flag in (1, -1), f"daqp exit flag {flag}"
     return x, flag == 1
 

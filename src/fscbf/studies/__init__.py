@@ -1,0 +1,2 @@
+"""The paper's case studies and the demo: scenario data (``scenarios/*.toml``) plus thin
+runners over the library."""

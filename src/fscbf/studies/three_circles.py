@@ -1,0 +1,107 @@
+"""The demo: a single integrator crossing three circles under the CBF-QP (paper Fig. 3)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import CBFQP, HOCBF, Box, QPStatus, rollout
+from ..barriers import Circle
+from ..dynamics import SingleIntegrator2D
+from ..nominal import GoToGoal
+from ..sim import Trajectory
+
+SCENARIO = Path(__file__).parent / "scenarios" / "three_circles.toml"
+
+__all__ = ["SCENARIO", "build", "load_scenario", "run"]
+
+
+def load_scenario(path: str | os.PathLike = SCENARIO) -> dict[str, Any]:
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def build(sc: dict[str, Any]) -> tuple[CBFQP, GoToGoal]:
+    """The CBF-QP filter and nominal controller of a scenario."""
+    box = Box(jnp.asarray(sc["input_lo"]), jnp.asarray(sc["input_hi"]))
+    dyn = SingleIntegrator2D(input_set=box)
+    cbfs = [
+        HOCBF(Circle(jnp.asarray(o["center"]), o["radius"]), (sc["alpha"],))
+        for o in sc["obstacles"]
+    ]
+    nominal = GoToGoal(jnp.asarray(sc["goal"]), sc["nominal_gain"], sc["nominal_max_speed"])
+    return CBFQP(dyn, cbfs), nominal
+
+
+def simulate(sc: dict[str, Any]) -> Trajectory:
+    ctrl, nominal = build(sc)
+    x0 = jnp.asarray(sc["start"], dtype=float)
+    return rollout(ctrl, nominal, x0, dt=sc["dt"], steps=sc["steps"], record_polytope=True)
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)  # whole or not at all
+
+
+def run(out: str | os.PathLike, scenario: str | os.PathLike = SCENARIO) -> dict[str, Any]:
+    """Run the scenario, write `trajectory.png` and `summary.json` under `out`, return the
+    summary."""
+    from ..viz import plot_trajectory_figure
+
+    sc = load_scenario(scenario)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    traj = simulate(sc)
+    traj.x.block_until_ready()
+    wall = time.perf_counter() - t_start
+    x, status = np.asarray(traj.x), np.asarray(traj.status)
+    h = np.asarray(traj.h)
+    snaps = []
+    for ts in sc["snapshot_times"]:
+        k = min(round(ts / sc["dt"]), sc["steps"] - 1)
+        snaps.append(
+            {
+                "t": k * sc["dt"],
+                "xy": x[k, :2],
+                "A": np.asarray(traj.A[k]),
+                "b": np.asarray(traj.b[k]),
+                "mask": np.asarray(traj.mask[k]),
+                "u_ref": np.asarray(traj.u_ref[k]),
+                "u": np.asarray(traj.u[k]),
+            }
+        )
+    png = out / "trajectory.png"
+    plot_trajectory_figure(
+        str(png),
+        x,
+        [(o["center"], o["radius"]) for o in sc["obstacles"]],
+        sc["goal"],
+        snaps,
+        title="CBF-QP: single integrator, three circles",
+    )
+    solved = status == QPStatus.SOLVED
+    summary = {
+        "scenario": sc["name"],
+        "steps": sc["steps"],
+        "dt": sc["dt"],
+        "steps_solved": int(solved.sum()),
+        "run_time_s": float(traj.run_time),
+        "first_failure_status": None if solved.all() else QPStatus(int(status[~solved][0])).name,
+        "final_distance_to_goal": float(np.linalg.norm(x[-1, :2] - np.asarray(sc["goal"]))),
+        "min_barrier_value": float(h.min()),
+        "max_active_rows": int(np.asarray(traj.num_active).max()),
+        "rollout_wall_s_incl_compile": wall,
+        "figure": str(png),
+    }
+    _write_json(out / "summary.json", summary)
+    return summary
