@@ -79,6 +79,7 @@ class _State(eqx.Module):
     z: Array  # (m,) primal iterate in whitened coordinates
     lam: Array  # (N,) multipliers
     W: Array  # (m,) int32 active rows, -1 = empty slot
+    in_w: Array  # (N,) bool, the same set as a row mask
     p: Array  # () int32 row being added, -1 = none
     it: Array  # () int32
     status: Array  # () int32, -1 while running
@@ -89,6 +90,35 @@ def _tolerances(dtype: jnp.dtype) -> tuple[float, float]:
     eps = float(jnp.finfo(dtype).eps)
     # (primal feasibility on unit-norm rows, linear-dependence threshold on ||d||^2/||g||^2)
     return (1e-9, 100 * eps) if eps < 1e-10 else (1e-5, 100 * eps)
+
+
+def _spd_solve(K: Array, rhs: Array) -> Array:
+    """Solve `K y = rhs` for a small SPD `K: (m, m)` by an unrolled Cholesky.
+
+    For the `m <= 6` of control spaces this traces to a handful of fused elementwise
+    kernels, several times faster on CPU than a LAPACK call per loop iteration.
+    """
+    m = K.shape[0]
+    if m > 6:
+        return jnp.linalg.solve(K, rhs)
+    tiny = jnp.finfo(K.dtype).tiny
+    L: list[list[Array]] = [[jnp.zeros((), K.dtype)] * m for _ in range(m)]
+    for j in range(m):
+        d = K[j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros((), K.dtype))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, tiny))
+        for i in range(j + 1, m):
+            off = K[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), K.dtype))
+            L[i][j] = off / L[j][j]
+    y: list[Array] = []
+    for i in range(m):  # L y = rhs
+        y.append(
+            (rhs[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros((), K.dtype))) / L[i][i]
+        )
+    x: list[Array] = [jnp.zeros((), K.dtype)] * m
+    for i in reversed(range(m)):  # L^T x = y
+        acc = sum((L[k][i] * x[k] for k in range(i + 1, m)), jnp.zeros((), K.dtype))
+        x[i] = (y[i] - acc) / L[i][i]
+    return jnp.stack(x)
 
 
 def _projection_dual(
@@ -107,8 +137,7 @@ def _projection_dual(
     def body(s: _State) -> _State:
         # choose the most violated row, unless a previous partial step left one pending
         viol = G @ s.z - h
-        in_w = jnp.zeros(N, dtype=bool).at[jnp.where(s.W >= 0, s.W, N)].set(True, mode="drop")
-        cand = jnp.where(live & ~in_w, viol, -jnp.inf)
+        cand = jnp.where(live & ~s.in_w, viol, -jnp.inf)
         p_new = jnp.argmax(cand).astype(jnp.int32)
         optimal = (s.p < 0) & (cand[p_new] <= feas_tol * (1.0 + jnp.abs(h[p_new])))
         p = jnp.where(s.p >= 0, s.p, p_new)
@@ -118,7 +147,7 @@ def _projection_dual(
         GW = jnp.where(valid[:, None], G[Wi], 0.0)  # (m, m)
         gp = G[p]
         K = GW @ GW.T + jnp.diag(jnp.where(valid, 0.0, 1.0))
-        r = jnp.linalg.solve(K, GW @ gp)  # dual step direction on the active rows
+        r = _spd_solve(K, GW @ gp)  # dual step direction on the active rows
         r = jnp.where(valid, r, 0.0)
         d = gp - GW.T @ r  # gp projected onto the null space of the active rows
         dd = d @ d
@@ -147,6 +176,11 @@ def _projection_dual(
         lam_part = lam.at[Wi[j]].set(0.0)
         W_part = jnp.where(slots == j, -1, s.W)
         W = jnp.where(step & full, W_full, jnp.where(step, W_part, s.W))
+        in_w = jnp.where(
+            step & full,
+            s.in_w.at[p].set(True),
+            jnp.where(step, s.in_w.at[Wi[j]].set(False), s.in_w),
+        )
         lam = jnp.where(step & ~full, lam_part, lam)
         lam = jnp.maximum(lam, 0.0)
         p_next = jnp.where(step & ~full, p, -1).astype(jnp.int32)
@@ -161,12 +195,13 @@ def _projection_dual(
         conflict = jnp.zeros(N, dtype=bool).at[p].set(True)
         conflict = conflict.at[jnp.where(valid & (r < -dep_tol), Wi, N)].set(True, mode="drop")
         conflict = jnp.where(infeasible, conflict, s.conflict)
-        return _State(z, lam, W, p_next, it, status, conflict)
+        return _State(z, lam, W, in_w, p_next, it, status, conflict)
 
     init = _State(
         z=z0,
         lam=jnp.zeros(N, dtype=G.dtype),
         W=jnp.full(m, -1, dtype=jnp.int32),
+        in_w=jnp.zeros(N, dtype=bool),
         p=jnp.asarray(-1, dtype=jnp.int32),
         it=jnp.asarray(0, dtype=jnp.int32),
         status=jnp.asarray(-1, dtype=jnp.int32),
@@ -175,7 +210,7 @@ def _projection_dual(
     return jax.lax.while_loop(cond, body, init)
 
 
-@functools.partial(jax.jit, static_argnames=("max_iter", "tol"))
+@functools.partial(jax.jit, static_argnames=("max_iter", "tol", "identity"))
 def solve_qp(
     H: Array,
     c: Array,
@@ -183,6 +218,7 @@ def solve_qp(
     *,
     max_iter: int | None = None,
     tol: float | None = None,
+    identity: bool = False,
 ) -> QPResult:
     r"""Solve $\min_u \tfrac12 u^\top H u + c^\top u$ s.t. `P.A u <= P.b` (live rows).
 
@@ -194,6 +230,7 @@ def solve_qp(
     - `max_iter`: iteration cap (static), default `5 (N + m)`.
     - `tol`: primal feasibility tolerance on unit-normalised rows, default `1e-9` in
       float64 and `1e-5` in float32.
+    - `identity`: promise that `H` is the identity (static), skipping the whitening.
 
     **Returns:** a :class:`QPResult`. Unbatched; use `jax.vmap` for batches. Jit-compiled
     (once per shape and dtype).
@@ -223,10 +260,12 @@ def solve_qp(
     c = jnp.where(bad, 0.0, c)
 
     # whiten: z = L^T u turns the objective into 0.5 ||z - z0||^2
-    L = jnp.linalg.cholesky(H)
-    Linv_At = jax.scipy.linalg.solve_triangular(L, A.T, lower=True)  # (m, N)
-    z0 = -jax.scipy.linalg.solve_triangular(L, c, lower=True)
-    G = Linv_At.T
+    if identity:
+        G, z0 = A, -c
+    else:
+        L = jnp.linalg.cholesky(H)
+        G = jax.scipy.linalg.solve_triangular(L, A.T, lower=True).T  # (N, m)
+        z0 = -jax.scipy.linalg.solve_triangular(L, c, lower=True)
     nrm = jnp.linalg.norm(G, axis=1)
     scale = jnp.where(nrm > 0, nrm, 1.0)
     G = G / scale[:, None]
@@ -240,14 +279,13 @@ def solve_qp(
     s = _projection_dual(G, h, live, z0, max_iter, feas_tol, dep_tol)
     s = eqx.tree_at(lambda s: (s.lam, s.conflict), s, (s.lam[:N], s.conflict[:N]))
     scale = scale[:N]
-    u = jax.scipy.linalg.solve_triangular(L.T, s.z, lower=False)
+    u = s.z if identity else jax.scipy.linalg.solve_triangular(L.T, s.z, lower=False)
     status = jnp.where(bad, QPStatus.BAD_INPUT, s.status).astype(jnp.int32)
     u = jnp.where(bad, 0.0, u)
-    in_w = jnp.zeros(N, dtype=bool).at[jnp.where(s.W >= 0, s.W, N)].set(True, mode="drop")
     return QPResult(
         u=u,
         status=status,
-        active=in_w & ~bad,
+        active=s.in_w[:N] & ~bad,
         multipliers=jnp.where(bad, 0.0, s.lam / scale),
         conflict=s.conflict & ~bad,
         iterations=s.it,
@@ -272,4 +310,5 @@ def cbf_qp(
             f"`u_ref` must have shape ({m},) to match `P.A` {P.A.shape}; got {u_ref.shape}."
         )
     dtype = jnp.result_type(P.A.dtype, u_ref.dtype)
-    return solve_qp(jnp.eye(m, dtype=dtype), -u_ref.astype(dtype), P, max_iter=max_iter, tol=tol)
+    eye = jnp.eye(m, dtype=dtype)
+    return solve_qp(eye, -u_ref.astype(dtype), P, max_iter=max_iter, tol=tol, identity=True)
