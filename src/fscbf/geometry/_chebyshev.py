@@ -1,0 +1,136 @@
+r"""The Chebyshev ball of a polytope (paper eq. (15)) and its signed margin.
+
+$$\max_{c,\,r}\ r \quad \text{s.t.}\quad a_i c + \|a_i\|\, r \le b_i,$$
+
+with `r` free in sign: for an empty polytope the optimum is negative and says by how
+much the rows conflict. Solved exactly by the simplex method of `_lp`; at the optimal
+vertex the solution solves the square system of its `m + 1` basis rows,
+$G_B (c, r) = b_B$, and differentiating that system (the LP's optimality conditions on
+the optimal active set) gives the exact gradient with respect to `A` and `b`. The
+active set is chosen without gradient; the solve on it is differentiated.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..polytope import Polytope
+from ._lp import LPStatus, solve_lp
+from ._status import GeometryStatus, clean_rows
+
+
+class ChebyshevBall(eqx.Module):
+    """`center: (m,)`, `radius: ()` (signed: < 0 when empty), `status: ()` int32
+    :class:`GeometryStatus`, `active: (N,)` bool the rows of the optimal basis with
+    positive multiplier (for an empty polytope: a conflicting subset of rows)."""
+
+    center: Array
+    radius: Array
+    status: Array
+    active: Array
+
+
+def unit_ball_volume(m: int) -> float:
+    """Volume of the unit ball in `R^m`: `pi^(m/2) / Gamma(m/2 + 1)`."""
+    return math.pi ** (m / 2) / math.gamma(m / 2 + 1)
+
+
+def chebyshev_ball(P: Polytope) -> ChebyshevBall:
+    """The largest ball `{c + r v : ||v|| <= 1}` inside `P` (paper eq. (15)).
+
+    **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`.
+
+    **Returns:** a :class:`ChebyshevBall`; `radius` is `+inf` with status `UNBOUNDED` when
+    balls of any size fit, and negative with status `EMPTY` when `P` is empty (the relaxed
+    LP's optimum: the largest `r` with `a_i c + ||a_i|| r <= b_i`). Differentiable in
+    `P.A` and `P.b`.
+    """
+    rows = clean_rows(P)
+    N, m = P.A.shape
+    G = jnp.concatenate([rows.a, jnp.ones((N, 1), rows.a.dtype)], axis=1)
+    c = jnp.zeros(m + 1, rows.a.dtype).at[m].set(1.0)
+    lp = jax.lax.stop_gradient(solve_lp(G, rows.b, rows.live, c))
+    basis = lp.basis
+    real = basis < N
+    # differentiable re-solve on the optimal basis rows (artificial slots: y_j = 0)
+    Bi = jnp.where(real, basis, 0)
+    GB = jnp.where(real[:, None], G[Bi], jnp.eye(m + 1, dtype=G.dtype)[jnp.clip(basis - N, 0, m)])
+    hB = jnp.where(real, rows.b[Bi], 0.0)
+    y = jnp.linalg.solve(GB, hB)
+    ok = lp.status == LPStatus.OPTIMAL
+    y = jnp.where(ok, y, jax.lax.stop_gradient(lp.y))
+    radius = y[m]
+    status = jnp.where(
+        rows.bad,
+        GeometryStatus.BAD_INPUT,
+        jnp.where(
+            rows.empty_zero_row,
+            GeometryStatus.EMPTY,
+            jnp.where(
+                lp.status == LPStatus.UNBOUNDED,
+                GeometryStatus.UNBOUNDED,
+                jnp.where(
+                    lp.status == LPStatus.NOT_CONVERGED,
+                    GeometryStatus.NOT_CONVERGED,
+                    jnp.where(radius <= 0, GeometryStatus.EMPTY, GeometryStatus.OK),
+                ),
+            ),
+        ),
+    ).astype(jnp.int32)
+    radius = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, radius)
+    radius = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, radius)
+    active = jnp.zeros(N, dtype=bool).at[jnp.where(real, basis, N)].set(True, mode="drop")
+    active = active & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)
+    return ChebyshevBall(center=y[:m], radius=radius, status=status, active=active)
+
+
+def chebyshev_volume(P: Polytope) -> tuple[Array, Array]:
+    """`(kappa_m r^m, status)`: the Chebyshev ball's volume; 0 when empty."""
+    ball = chebyshev_ball(P)
+    m = P.A.shape[1]
+    r = jnp.where(ball.status == GeometryStatus.OK, ball.radius, 1.0)
+    v = unit_ball_volume(m) * r**m
+    v = jnp.where(ball.status == GeometryStatus.OK, v, 0.0)
+    v = jnp.where(ball.status == GeometryStatus.UNBOUNDED, jnp.inf, v)
+    v = jnp.where(ball.status == GeometryStatus.BAD_INPUT, jnp.nan, v)
+    return v, ball.status
+
+
+def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
+    """The axis-aligned bounding box of `P` by `2m` LPs: `(lo: (m,), hi: (m,), status)`.
+
+    `status` is `EMPTY` (bounds NaN-free but meaningless: `lo > hi` is not guaranteed),
+    `UNBOUNDED` (some bound infinite), `OK`, or `BAD_INPUT`. Not differentiated.
+    """
+    rows = clean_rows(jax.lax.stop_gradient(P))
+    N, m = P.A.shape
+    dirs = jnp.concatenate([jnp.eye(m, dtype=rows.a.dtype), -jnp.eye(m, dtype=rows.a.dtype)])
+    lps = jax.vmap(lambda c: solve_lp(rows.a, rows.b, rows.live, c))(dirs)
+    vals = jnp.einsum("kj,kj->k", lps.y, dirs)
+    unb = lps.status == LPStatus.UNBOUNDED
+    inf = jnp.any(lps.status == LPStatus.INFEASIBLE)
+    hi = jnp.where(unb[:m], jnp.inf, vals[:m])
+    lo = jnp.where(unb[m:], -jnp.inf, -vals[m:])
+    status = jnp.where(
+        rows.bad,
+        GeometryStatus.BAD_INPUT,
+        jnp.where(
+            inf | rows.empty_zero_row,
+            GeometryStatus.EMPTY,
+            jnp.where(
+                jnp.any(unb),
+                GeometryStatus.UNBOUNDED,
+                jnp.where(
+                    jnp.any(lps.status == LPStatus.NOT_CONVERGED),
+                    GeometryStatus.NOT_CONVERGED,
+                    GeometryStatus.OK,
+                ),
+            ),
+        ),
+    ).astype(jnp.int32)
+    return lo, hi, status

@@ -1,0 +1,158 @@
+r"""Exact volume of a polytope for `m = 1, 2, 3`, with its analytic gradient.
+
+By the divergence theorem, with unit normals $a_i$ and facets $F_i = P \cap \{a_i u = b_i\}$,
+
+$$\mathrm{vol}_m(P) = \frac1m \sum_i b_i\, \mathrm{vol}_{m-1}(F_i), \qquad
+\int_P u\, du = \frac1{m+1} \sum_i b_i \int_{F_i} u\, dS,$$
+
+and each facet is itself a polytope of dimension `m - 1` in its hyperplane, cut by the
+other rows: the recursion ends at intervals. Facets of coincident rows go to the lowest
+row index, so duplicated rows are counted once. The cost is `O(N^m)`, vectorised.
+
+The gradient, which the paper names as future work, is analytic (differentiating
+the volume integral of $\prod_i H(b_i - a_i u)$):
+
+$$\frac{\partial V}{\partial b_i} = \frac{\mathrm{vol}_{m-1}(F_i)}{\|a_i\|}, \qquad
+\frac{\partial V}{\partial a_i} = -\frac{1}{\|a_i\|}\int_{F_i} u\, dS .$$
+
+At degenerate configurations (a row through a vertex, duplicated rows) it is one
+valid element of the generalised gradient and always finite.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..polytope import Polytope
+from ._status import GeometryStatus, clean_rows
+
+MAX_DIM = 3
+
+
+class _Measure(eqx.Module):
+    vol: Array  # () d-volume
+    moment: Array  # (d,) first moment  int_P u du
+    unbounded: Array  # () bool
+    nonempty: Array  # () bool
+    F: Array  # (N,) (d-1)-volume of each facet
+    S: Array  # (N, d) first moment of each facet  int_{F_i} u dS
+
+
+def _complement_basis(a: Array) -> Array:
+    """Orthonormal basis `(d, d-1)` of the hyperplane `a^perp` (`a` unit), by a
+    Householder reflection that maps `a` to a multiple of `e_0`."""
+    d = a.shape[0]
+    s = jnp.where(a[0] >= 0, 1.0, -1.0)
+    v = a.at[0].add(s)
+    H = jnp.eye(d, dtype=a.dtype) - 2.0 * jnp.outer(v, v) / (v @ v)
+    return H[:, 1:]
+
+
+def _interval(a: Array, b: Array, live: Array) -> _Measure:
+    """1-D: rows `a_j u <= b_j` with `a_j = +-1`."""
+    N = a.shape[0]
+    up = live & (a > 0)
+    lo_rows = live & (a < 0)
+    hi = jnp.min(jnp.where(up, b, jnp.inf))
+    lo = jnp.max(jnp.where(lo_rows, -b, -jnp.inf))
+    j_hi = jnp.argmin(jnp.where(up, b, jnp.inf))
+    j_lo = jnp.argmax(jnp.where(lo_rows, -b, -jnp.inf))
+    has_up, has_lo = jnp.any(up), jnp.any(lo_rows)
+    nonempty = hi >= lo
+    F = jnp.zeros(N, a.dtype)
+    F = F.at[j_hi].add(jnp.where(has_up & nonempty, 1.0, 0.0))
+    F = F.at[j_lo].add(jnp.where(has_lo & nonempty, 1.0, 0.0))
+    point = jnp.where(a > 0, b, -b)  # where row j's facet sits
+    S = (F * point)[:, None]
+    bounded = has_up & has_lo
+    vol = jnp.where(bounded & nonempty, hi - lo, 0.0)
+    hi_s = jnp.where(bounded, hi, 0.0)
+    lo_s = jnp.where(bounded, lo, 0.0)
+    moment = jnp.where(bounded & nonempty, 0.5 * (hi_s**2 - lo_s**2), 0.0)[None]
+    return _Measure(vol, moment, nonempty & ~bounded, nonempty, F, S)
+
+
+def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
+    """Volume, first moment, facets of `{u in R^d | a_j u <= b_j, live j}`, unit rows."""
+    if d == 1:
+        return _interval(a[:, 0], b, live)
+    N = a.shape[0]
+    idx = jnp.arange(N)
+    scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(b), 0.0))
+    eps_a = 1e3 * jnp.finfo(a.dtype).eps
+    eps_b = 1e3 * jnp.finfo(a.dtype).eps * scale
+
+    def facet(i: Array) -> tuple[Array, Array, Array, Array]:
+        T = _complement_basis(a[i])
+        p = a[i] * b[i]
+        a2 = a @ T  # (N, d-1): rows restricted to the hyperplane of row i
+        b2 = b - a @ p
+        n2 = jnp.linalg.norm(a2, axis=1)
+        par = n2 <= eps_a
+        other = idx != i
+        coincident = par & (jnp.abs(b2) <= eps_b) & (a @ a[i] > 0)
+        kill = live & other & par & ((b2 < -eps_b) | (coincident & (idx < i)))
+        empty = jnp.any(kill) | ~live[i]
+        live2 = live & other & ~par
+        n2s = jnp.where(par, 1.0, n2)
+        sub = _measure(a2 / n2s[:, None], jnp.where(live2, b2 / n2s, 1.0), live2, d - 1)
+        F = jnp.where(empty, 0.0, sub.vol)
+        S = jnp.where(empty, 0.0, sub.vol * p + T @ sub.moment)
+        return F, S, sub.unbounded & ~empty, sub.nonempty & ~empty
+
+    F, S, unb, ne = jax.vmap(facet)(idx)
+    vol = jnp.sum(b * F) / d
+    moment = jnp.sum(b[:, None] * S, axis=0) / (d + 1)
+    no_rows = ~jnp.any(live)
+    return _Measure(vol, moment, jnp.any(unb) | no_rows, jnp.any(ne) | no_rows, F, S)
+
+
+@jax.custom_vjp
+def _exact_volume(a: Array, b: Array, live: Array) -> Array:
+    return _measure(a, b, live, a.shape[1]).vol
+
+
+def _exact_fwd(a: Array, b: Array, live: Array) -> tuple[Array, tuple[Array, Array]]:
+    r = _measure(a, b, live, a.shape[1])
+    ok = ~r.unbounded
+    return r.vol, (jnp.where(ok, r.F, 0.0), jnp.where(ok, r.S, 0.0))
+
+
+def _exact_bwd(res: tuple[Array, Array], g: Array) -> tuple[Array, Array, None]:
+    F, S = res
+    return -g * S, g * F, None
+
+
+_exact_volume.defvjp(_exact_fwd, _exact_bwd)
+
+
+def exact_volume(P: Polytope) -> tuple[Array, Array]:
+    """`(volume, status)`: the exact `m`-volume of `P` for `m <= 3`; 0 when empty, `inf`
+    when unbounded, NaN for bad input. Differentiable in `P.A`, `P.b` (analytic)."""
+    m = P.A.shape[1]
+    if not 1 <= m <= MAX_DIM:
+        raise ValueError(
+            f'volume(..., method="exact") supports m = 1, 2 or 3 controls; got m = {m} '
+            f'(`P.A` has shape {P.A.shape}). Use method="ellipsoid", "chebyshev", '
+            f'"smooth" or "monte_carlo" for larger m.'
+        )
+    rows = clean_rows(P)
+    meas = jax.lax.stop_gradient(_measure(rows.a, rows.b, rows.live, m))
+    v = _exact_volume(rows.a, rows.b, rows.live)
+    empty = rows.empty_zero_row | ~meas.nonempty
+    status = jnp.where(
+        rows.bad,
+        GeometryStatus.BAD_INPUT,
+        jnp.where(
+            empty,
+            GeometryStatus.EMPTY,
+            jnp.where(meas.unbounded, GeometryStatus.UNBOUNDED, GeometryStatus.OK),
+        ),
+    ).astype(jnp.int32)
+    v = jnp.where(status == GeometryStatus.OK, v, 0.0)
+    v = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, v)
+    v = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, v)
+    return v, status

@@ -1,0 +1,112 @@
+r"""A small dense LP solver: $\max_y c^\top y$ s.t. $G y \le h$ on live rows.
+
+Two-phase revised simplex with Bland's rule on the standard-form dual
+$\min h^\top\lambda$ s.t. $G^\top\lambda = c$, $\lambda \ge 0$ (k = len(y) equality rows,
+N columns), which has a `k x k` basis for `k <= 5` variables and any number of rows. Its
+simplex multipliers are the primal solution `y`. Every iterate is a fixed-size pytree, so
+the solver runs under `jit` and `vmap`.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+
+class LPStatus(enum.IntEnum):
+    OPTIMAL = 0
+    INFEASIBLE = 1  # the primal has no feasible y
+    UNBOUNDED = 2  # c^T y is unbounded above
+    NOT_CONVERGED = 3
+
+
+class LPResult(eqx.Module):
+    y: Array  # (k,) primal solution
+    lam: Array  # (N,) dual solution (multipliers of G y <= h)
+    basis: Array  # (k,) int32 basis columns; >= N are artificial
+    status: Array  # () int32 LPStatus
+
+
+class _S(eqx.Module):
+    B: Array
+    phase: Array
+    it: Array
+    status: Array
+
+
+def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = None) -> LPResult:
+    """`max c^T y  s.t.  G[i] y <= h[i]` for live rows; `G: (N, k)`, `h: (N,)`, `c: (k,)`."""
+    N, k = G.shape
+    dtype = G.dtype
+    max_iter = 20 * (N + k) if max_iter is None else max_iter
+    sign = jnp.where(c < 0, -1.0, 1.0).astype(dtype)
+    cols = jnp.concatenate([G.T, jnp.diag(sign)], axis=1)  # (k, N + k)
+    scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(h), 0.0))
+    tol_d = 1e3 * jnp.finfo(dtype).eps * scale
+    tol_piv = 1e3 * jnp.finfo(dtype).eps
+    cost1 = jnp.concatenate([jnp.zeros(N, dtype), jnp.ones(k, dtype)])
+    cost2 = jnp.concatenate([jnp.where(live, h, 0.0), jnp.zeros(k, dtype)])
+    allowed = jnp.concatenate([live, jnp.zeros(k, dtype=bool)])
+
+    def body(s: _S) -> _S:
+        Bm = cols[:, s.B]
+        xB = jnp.linalg.solve(Bm, c)
+        cost = jnp.where(s.phase == 1, cost1, cost2)
+        y = jnp.linalg.solve(Bm.T, cost[s.B])
+        d = cost - cols.T @ y
+        in_b = jnp.zeros(N + k, dtype=bool).at[s.B].set(True)
+        enter_ok = allowed & ~in_b & (d < -tol_d)
+        any_enter = jnp.any(enter_ok)
+        j = jnp.argmax(enter_ok)  # Bland: lowest eligible index
+        alpha = jnp.linalg.solve(Bm, cols[:, j])
+        art = s.B >= N
+        forced = art & (s.phase == 2) & (jnp.abs(alpha) > tol_piv)
+        pos = alpha > tol_piv
+        ratio = jnp.where(forced, 0.0, jnp.where(pos, jnp.maximum(xB, 0.0) / jnp.where(pos, alpha, 1.0), jnp.inf))
+        rmin = jnp.min(ratio)
+        # Bland: among ties the lowest basic index leaves
+        ties = ratio <= rmin + tol_piv * (1.0 + rmin)
+        leave = jnp.argmin(jnp.where(ties, s.B, N + k + 1))
+        unbounded_dir = ~jnp.isfinite(rmin)
+        phase1_obj = cost1[s.B] @ xB
+        # phase transitions and stops
+        done_phase = ~any_enter
+        infeasible_dual = done_phase & (s.phase == 1) & (phase1_obj > 1e3 * tol_d)
+        optimal = done_phase & (s.phase == 2)
+        to_phase2 = done_phase & (s.phase == 1) & ~infeasible_dual
+        dual_unbounded = any_enter & unbounded_dir
+        pivot = any_enter & ~unbounded_dir
+        B = jnp.where(pivot, s.B.at[leave].set(j.astype(jnp.int32)), s.B)
+        it = s.it + 1
+        status = jnp.where(
+            optimal,
+            LPStatus.OPTIMAL,
+            jnp.where(
+                infeasible_dual,
+                LPStatus.UNBOUNDED,
+                jnp.where(
+                    dual_unbounded,
+                    LPStatus.INFEASIBLE,
+                    jnp.where(it >= max_iter, LPStatus.NOT_CONVERGED, -1),
+                ),
+            ),
+        ).astype(jnp.int32)
+        phase = jnp.where(to_phase2, 2, s.phase)
+        return _S(B=B, phase=phase, it=it, status=status)
+
+    init = _S(
+        B=jnp.arange(N, N + k, dtype=jnp.int32),
+        phase=jnp.asarray(1, jnp.int32),
+        it=jnp.asarray(0, jnp.int32),
+        status=jnp.asarray(-1, jnp.int32),
+    )
+    s = jax.lax.while_loop(lambda s: s.status < 0, body, init)
+    Bm = cols[:, s.B]
+    y = jnp.linalg.solve(Bm.T, cost2[s.B])
+    xB = jnp.linalg.solve(Bm, c)
+    lam = jnp.zeros(N + k, dtype).at[s.B].set(xB)[:N]
+    return LPResult(y=y, lam=jnp.where(live, jnp.maximum(lam, 0.0), 0.0), basis=s.B, status=s.status)
