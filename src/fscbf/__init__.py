@@ -10,12 +10,19 @@ from importlib.metadata import PackageNotFoundError, version
 
 from . import barriers as barriers
 from . import dynamics as dynamics
+from . import geometry as geometry
 from . import nominal as nominal
 from .barriers import HOCBF as HOCBF
 from .barriers import Env as Env
 from .constraints import feasible_polytope as feasible_polytope
 from .controllers import CBFQP as CBFQP
 from .controllers import FilterResult as FilterResult
+from .geometry import GeometryStatus as GeometryStatus
+from .geometry import chebyshev_ball as chebyshev_ball
+from .geometry import diagnose as diagnose
+from .geometry import inscribed_ellipsoid as inscribed_ellipsoid
+from .geometry import volume as volume
+from .geometry import volume_result as volume_result
 from .polytope import Box as Box
 from .polytope import Polytope as Polytope
 from .qp import QPResult as QPResult

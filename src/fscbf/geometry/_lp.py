@@ -66,7 +66,9 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
         art = s.B >= N
         forced = art & (s.phase == 2) & (jnp.abs(alpha) > tol_piv)
         pos = alpha > tol_piv
-        ratio = jnp.where(forced, 0.0, jnp.where(pos, jnp.maximum(xB, 0.0) / jnp.where(pos, alpha, 1.0), jnp.inf))
+        ratio = jnp.where(
+            forced, 0.0, jnp.where(pos, jnp.maximum(xB, 0.0) / jnp.where(pos, alpha, 1.0), jnp.inf)
+        )
         rmin = jnp.min(ratio)
         # Bland: among ties the lowest basic index leaves
         ties = ratio <= rmin + tol_piv * (1.0 + rmin)
@@ -109,4 +111,6 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
     y = jnp.linalg.solve(Bm.T, cost2[s.B])
     xB = jnp.linalg.solve(Bm, c)
     lam = jnp.zeros(N + k, dtype).at[s.B].set(xB)[:N]
-    return LPResult(y=y, lam=jnp.where(live, jnp.maximum(lam, 0.0), 0.0), basis=s.B, status=s.status)
+    return LPResult(
+        y=y, lam=jnp.where(live, jnp.maximum(lam, 0.0), 0.0), basis=s.B, status=s.status
+    )

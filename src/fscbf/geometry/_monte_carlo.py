@@ -1,0 +1,56 @@
+r"""Monte Carlo volume (paper eq. (14)): the fraction of `K` uniform samples of a box that
+fall in the polytope, times the box's volume.
+
+$$\hat V = \mathrm{vol}(\text{box}) \cdot \frac1K \sum_{k=1}^K \mathbb 1(p_k \in P),$$
+
+(the paper's eq. (14) prints a division by $\mathrm{vol}(U)$; the estimator multiplies).
+Its standard error is $\mathrm{vol}(\text{box})\sqrt{\hat q (1 - \hat q) / K}$. The
+estimate is piecewise constant in `A`, `b`, so its gradient is zero almost everywhere:
+use `"smooth"` or `"exact"` for gradients (the paper's own observation, section IV-D).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..polytope import Box, Polytope
+from ._chebyshev import bounding_box
+from ._status import GeometryStatus, clean_rows
+
+
+def monte_carlo_volume(
+    P: Polytope, key: Array, samples: int = 4096, box: Box | None = None
+) -> tuple[Array, Array, Array]:
+    """`(volume, standard error, status)` from `samples` uniform draws in `box` (default:
+    the bounding box of `P`, by LPs). `key` is a `jax.random` key; record it with results."""
+    if key is None:
+        raise ValueError('volume(..., method="monte_carlo") needs `key=jax.random.key(seed)`.')
+    rows = clean_rows(P)
+    m = P.A.shape[1]
+    if box is None:
+        lo, hi, status = bounding_box(P)
+    else:
+        if box.dim != m:
+            raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
+        lo, hi = box.lo.astype(rows.a.dtype), box.hi.astype(rows.a.dtype)
+        status = jnp.where(
+            rows.bad,
+            GeometryStatus.BAD_INPUT,
+            jnp.where(rows.empty_zero_row, GeometryStatus.EMPTY, GeometryStatus.OK),
+        ).astype(jnp.int32)
+    ok = status == GeometryStatus.OK
+    lo_s, hi_s = jnp.where(ok, lo, 0.0), jnp.where(ok, hi, 1.0)
+    u = jax.random.uniform(key, (samples, m), dtype=rows.a.dtype)
+    pts = lo_s + (hi_s - lo_s) * u
+    inside = jnp.all((pts @ rows.a.T <= rows.b) | ~rows.live, axis=1)
+    q = jnp.mean(inside)
+    box_vol = jnp.prod(hi_s - lo_s)
+    v = box_vol * q
+    se = box_vol * jnp.sqrt(q * (1 - q) / samples)
+    status = jnp.where(ok & (q == 0), GeometryStatus.EMPTY, status).astype(jnp.int32)
+    v = jnp.where(ok, v, 0.0)
+    v = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, v)
+    v = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, v)
+    return jax.lax.stop_gradient(v), jax.lax.stop_gradient(jnp.where(ok, se, 0.0)), status
