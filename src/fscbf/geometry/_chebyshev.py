@@ -108,7 +108,7 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     `UNBOUNDED` (some bound infinite), `OK`, or `BAD_INPUT`. Not differentiated.
     """
     rows = clean_rows(jax.lax.stop_gradient(P))
-    N, m = P.A.shape
+    m = P.A.shape[1]
     dirs = jnp.concatenate([jnp.eye(m, dtype=rows.a.dtype), -jnp.eye(m, dtype=rows.a.dtype)])
     lps = jax.vmap(lambda c: solve_lp(rows.a, rows.b, rows.live, c))(dirs)
     vals = jnp.einsum("kj,kj->k", lps.y, dirs)

@@ -61,15 +61,17 @@ def _pack(B: Array, d: Array) -> Array:
     return jnp.concatenate([B[_tri(B.shape[0])], d])
 
 
-def _slacks(z: Array, a: Array, b: Array, m: int) -> Array:
+def _slacks(z: Array, a: Array, b: Array, live: Array, m: int) -> Array:
     B, d = _unpack(z, m)
     Ba = a @ B  # rows B a_i (B symmetric)
-    return b - a @ d - jnp.sqrt(jnp.sum(Ba * Ba, axis=1))
+    # dead rows are a_i = 0: keep sqrt away from 0 there, or its gradient is NaN
+    sq = jnp.where(live, jnp.sum(Ba * Ba, axis=1), 1.0)
+    return b - a @ d - jnp.sqrt(sq)
 
 
 def _phi(z: Array, a: Array, b: Array, live: Array, t: Array, m: int) -> Array:
     B, _ = _unpack(z, m)
-    s = _slacks(z, a, b, m)
+    s = _slacks(z, a, b, live, m)
     L = jnp.linalg.cholesky(B)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
     barrier = jnp.sum(jnp.where(live, jnp.log(jnp.where(live, s, 1.0)), 0.0))
@@ -170,7 +172,7 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     c0 = jnp.where(ok, ball.center, 0.0)
     z0 = _pack(0.5 * r0 * eye, c0)
     z_star, t_fin, iters = jax.lax.stop_gradient(_solve(a, b, live, z0, m))
-    z = _optimal_z(rows.a, rows.b, rows.live, z_star, t_fin)
+    z = _optimal_z(a, b, live, z_star, t_fin)  # the problem solved: dummy where not ok
     B, d = _unpack(z, m)
     status = jnp.where((iters >= MAX_NEWTON) & ok, GeometryStatus.NOT_CONVERGED, status)
     B = jnp.where(ok, B, 0.0)

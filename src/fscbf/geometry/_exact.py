@@ -104,10 +104,32 @@ def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
         return F, S, sub.unbounded & ~empty, sub.nonempty & ~empty
 
     F, S, unb, ne = jax.vmap(facet)(idx)
-    vol = jnp.sum(b * F) / d
+    vol = _shoelace(a, b, live, F) if d == 2 else jnp.sum(b * F) / d
     moment = jnp.sum(b[:, None] * S, axis=0) / (d + 1)
     no_rows = ~jnp.any(live)
     return _Measure(vol, moment, jnp.any(unb) | no_rows, jnp.any(ne) | no_rows, F, S)
+
+
+def _shoelace(a: Array, b: Array, live: Array, F: Array) -> Array:
+    """Polygon area from its vertices, each computed once (Cramer's rule is bitwise
+    symmetric in the two rows), so vertex errors telescope away between adjacent
+    edges. Same value as `sum(b * F) / 2`, but exact to round-off for nearly parallel
+    rows, whose intersection points are ill-conditioned."""
+    N = a.shape[0]
+    det = a[:, None, 0] * a[None, :, 1] - a[:, None, 1] * a[None, :, 0]  # (N, N)
+    dets = jnp.where(det == 0, 1.0, det)
+    vx = (b[:, None] * a[None, :, 1] - b[None, :] * a[:, None, 1]) / dets
+    vy = (a[:, None, 0] * b[None, :] - a[None, :, 0] * b[:, None]) / dets
+    t = jnp.stack([-a[:, 1], a[:, 0]], axis=1)  # edge directions, counter-clockwise
+    s = vx * t[:, None, 0] + vy * t[:, None, 1]  # position of vertex (i, j) along edge i
+    up = live[None, :] & (det > 0) & ~jnp.eye(N, dtype=bool)  # row j ends edge i
+    dn = live[None, :] & (det < 0) & ~jnp.eye(N, dtype=bool)  # row j starts edge i
+    j_hi = jnp.argmin(jnp.where(up, s, jnp.inf), axis=1)
+    j_lo = jnp.argmax(jnp.where(dn, s, -jnp.inf), axis=1)
+    rows = jnp.arange(N)
+    x0, y0 = vx[rows, j_lo], vy[rows, j_lo]
+    x1, y1 = vx[rows, j_hi], vy[rows, j_hi]
+    return 0.5 * jnp.sum(jnp.where(F > 0, x0 * y1 - x1 * y0, 0.0))
 
 
 @jax.custom_vjp

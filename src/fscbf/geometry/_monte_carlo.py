@@ -43,8 +43,8 @@ def monte_carlo_volume(
     ok = status == GeometryStatus.OK
     lo_s, hi_s = jnp.where(ok, lo, 0.0), jnp.where(ok, hi, 1.0)
     u = jax.random.uniform(key, (samples, m), dtype=rows.a.dtype)
-    pts = lo_s + (hi_s - lo_s) * u
-    inside = jnp.all((pts @ rows.a.T <= rows.b) | ~rows.live, axis=1)
+    pts = lo_s[None, :] + (hi_s - lo_s)[None, :] * u
+    inside = jnp.all((pts @ rows.a.T <= rows.b[None, :]) | ~rows.live[None, :], axis=1)
     q = jnp.mean(inside)
     box_vol = jnp.prod(hi_s - lo_s)
     v = box_vol * q
