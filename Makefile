@@ -30,6 +30,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_qp.py
+	$(BIN)/python benchmarks/bench_geometry.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

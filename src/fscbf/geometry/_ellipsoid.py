@@ -2,15 +2,16 @@ r"""The maximum-volume inscribed ellipsoid (paper eq. (16)) and its implicit gra
 
 $$\max_{B \succ 0,\ d}\ \log\det B \quad\text{s.t.}\quad \|B a_i\| + a_i d \le b_i,$$
 
-$E = \{B v + d : \|v\| \le 1\}$, $\mathrm{vol}(E) = \kappa_m \det B$. Solved by a
-log-barrier path-following Newton method on $z = (\mathrm{vech}\,B, d)$ (Boyd &
-Vandenberghe, *Convex Optimization*, sections 8.4.2 and 11.3),
+$E = \{B v + d : \|v\| \le 1\}$, $\mathrm{vol}(E) = \kappa_m \det B$. Solved by
+path-following Newton on $z = (\mathrm{vech}\,B, d)$ with the self-concordant barrier
+of each second-order-cone row (Boyd & Vandenberghe, *Convex Optimization*, 8.4.2, 11.5),
 
-$$\phi_t(z) = -\log\det B - \tfrac1t \sum_i \log\big(b_i - a_i d - \|B a_i\|\big),$$
+$$\phi_t(z) = -\log\det B - \tfrac1t \sum_i
+  \log\big((b_i - a_i d)^2 - \|B a_i\|^2\big),$$
 
-from the Chebyshev ball up to $t = 10^{10} N$ (a duality gap of $N/t = 10^{-10}$ in
-$\log\det B$), with a backtracking line search that keeps $B \succ 0$ and every slack
-positive.
+from the Chebyshev ball up to a duality gap $\nu / t \le 10^{-9}$ in $\log\det B$
+($\nu = m + 2N$), with damped Newton steps $1 / (1 + \lambda)$, which stay strictly
+feasible by self-concordance, and loose centring except at the last `t`.
 
 The gradient with respect to `A`, `b` is implicit differentiation of the optimality
 condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_vjp`):
@@ -29,10 +30,12 @@ from ..polytope import Polytope
 from ._chebyshev import bounding_box, chebyshev_ball, unit_ball_volume
 from ._status import GeometryStatus, clean_rows
 
-GAP = 1e-10  # final duality gap in log det B
-MU = 10.0  # barrier parameter growth per centring
+GAP = 1e-9  # final duality gap in log det B
+MU = 20.0  # barrier parameter growth per centring
 MAX_NEWTON = 200
-LINE_SEARCH = 40  # candidate step sizes 2^0 .. 2^-39
+CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
+CENTRED_FINAL = 1e-8  # ... and the last one (t phi_t within 1e-8 of its minimum)
+SAFEGUARD = 8  # halvings tried if a damped step still leaves the domain (round-off)
 
 
 class Ellipsoid(eqx.Module):
@@ -61,23 +64,37 @@ def _pack(B: Array, d: Array) -> Array:
     return jnp.concatenate([B[_tri(B.shape[0])], d])
 
 
-def _slacks(z: Array, a: Array, b: Array, live: Array, m: int) -> Array:
-    B, d = _unpack(z, m)
-    Ba = a @ B  # rows B a_i (B symmetric)
-    # dead rows are a_i = 0: keep sqrt away from 0 there, or its gradient is NaN
-    sq = jnp.where(live, jnp.sum(Ba * Ba, axis=1), 1.0)
-    return b - a @ d - jnp.sqrt(sq)
+def _logdet(B: Array) -> Array:
+    """`log det B`, `-inf` unless `B` is positive definite; closed forms for m <= 3."""
+    m = B.shape[0]
+    if m == 1:
+        det, pd = B[0, 0], B[0, 0] > 0
+    elif m == 2:
+        det = B[0, 0] * B[1, 1] - B[0, 1] ** 2
+        pd = (B[0, 0] > 0) & (det > 0)
+    elif m == 3:
+        m2 = B[0, 0] * B[1, 1] - B[0, 1] ** 2
+        det = (
+            B[0, 0] * (B[1, 1] * B[2, 2] - B[1, 2] ** 2)
+            - B[0, 1] * (B[0, 1] * B[2, 2] - B[1, 2] * B[0, 2])
+            + B[0, 2] * (B[0, 1] * B[1, 2] - B[1, 1] * B[0, 2])
+        )
+        pd = (B[0, 0] > 0) & (m2 > 0) & (det > 0)
+    else:
+        L = jnp.linalg.cholesky(B)
+        return jnp.where(jnp.all(jnp.isfinite(L)), 2.0 * jnp.sum(jnp.log(jnp.diag(L))), -jnp.inf)
+    return jnp.where(pd, jnp.log(jnp.where(pd, det, 1.0)), -jnp.inf)
 
 
 def _phi(z: Array, a: Array, b: Array, live: Array, t: Array, m: int) -> Array:
-    B, _ = _unpack(z, m)
-    s = _slacks(z, a, b, live, m)
-    L = jnp.linalg.cholesky(B)
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
-    barrier = jnp.sum(jnp.where(live, jnp.log(jnp.where(live, s, 1.0)), 0.0))
-    val = -logdet - barrier / t
-    ok = jnp.all(jnp.isfinite(L)) & jnp.all(jnp.where(live, s > 0, True))
-    return jnp.where(ok, val, jnp.inf)
+    B, d = _unpack(z, m)
+    Ba = a @ B  # rows B a_i (B symmetric)
+    lin = b - a @ d
+    q = lin**2 - jnp.sum(Ba * Ba, axis=1)  # SOC slack (b - a d)^2 - |B a|^2
+    inside = jnp.where(live, (q > 0) & (lin > 0), True)
+    barrier = jnp.sum(jnp.where(live, jnp.log(jnp.where(live & (q > 0), q, 1.0)), 0.0))
+    val = -_logdet(B) - barrier / t
+    return jnp.where(jnp.all(inside), val, jnp.inf)
 
 
 class _N(eqx.Module):
@@ -87,34 +104,68 @@ class _N(eqx.Module):
     done: Array
 
 
+def _soc_slack(z: Array, a_i: Array, b_i: Array, m: int) -> Array:
+    B, d = _unpack(z, m)
+    Ba = B @ a_i
+    return (b_i - a_i @ d) ** 2 - Ba @ Ba
+
+
 def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array]:
-    """Barrier path following from a strictly feasible `z0`; returns `(z, t, iterations)`."""
-    N = a.shape[0]
-    t_max = jnp.asarray(jnp.sum(live) / GAP, a.dtype)
-    taus = 0.5 ** jnp.arange(LINE_SEARCH, dtype=a.dtype)
+    """Barrier path following from a strictly feasible `z0`; returns `(z, t, iterations)`.
+
+    Each SOC slack `q_i(z)` is quadratic in `z`, so its gradient and Hessian come from
+    constants computed once (`q_i = q0_i + g0_i z + z^T Q_i z / 2`): a Newton step costs
+    a few `(N, n_z, n_z)` contractions, not an automatic Hessian.
+    """
+    nz = z0.shape[0]
+    zero = jnp.zeros(nz, a.dtype)
+    q0 = jax.vmap(lambda ai, bi: _soc_slack(zero, ai, bi, m))(a, b)
+    g0 = jax.vmap(lambda ai, bi: jax.grad(_soc_slack)(zero, ai, bi, m))(a, b)
+    Q = jax.vmap(lambda ai, bi: jax.hessian(_soc_slack)(zero, ai, bi, m))(a, b)  # (N, nz, nz)
+    da = jnp.zeros((a.shape[0], nz), a.dtype).at[:, nz - m :].set(-a)  # lin_i = b_i + da_i z
+    nu = m + 2.0 * jnp.sum(live)
+    t_max = jnp.asarray(nu / GAP, a.dtype)
+    halvings = 0.5 ** jnp.arange(SAFEGUARD, dtype=a.dtype)
+    logdet = lambda z: _logdet(_unpack(z, m)[0])  # noqa: E731
+
+    def phi(z: Array, t: Array) -> Array:
+        q = q0 + g0 @ z + 0.5 * jnp.einsum("nij,i,j->n", Q, z, z)
+        inside = jnp.where(live, (q > 0) & (b + da @ z > 0), True)
+        bar = jnp.sum(jnp.where(live, jnp.log(jnp.where(live & (q > 0), q, 1.0)), 0.0))
+        return jnp.where(jnp.all(inside), -logdet(z) - bar / t, jnp.inf)
 
     def body(s: _N) -> _N:
-        f = lambda z: _phi(z, a, b, live, s.t, m)  # noqa: E731
-        val, g = jax.value_and_grad(f)(s.z)
-        H = jax.hessian(f)(s.z)
+        Qz = jnp.einsum("nij,j->ni", Q, s.z)
+        q = q0 + g0 @ s.z + 0.5 * (Qz @ s.z)
+        gq = g0 + Qz  # (N, nz)
+        w = jnp.where(live, 1.0 / jnp.where(live, q, 1.0), 0.0)
+        g = -jax.grad(logdet)(s.z) - (w @ gq) / s.t
+        H = (
+            -jax.hessian(logdet)(s.z)
+            + (jnp.einsum("n,ni,nj->ij", w**2, gq, gq) - jnp.einsum("n,nij->ij", w, Q)) / s.t
+        )
+        val = phi(s.z, s.t)
         step = -jnp.linalg.solve(H, g)
-        dec = -(g @ step)  # Newton decrement squared
-        trial = jax.vmap(lambda tau: f(s.z + tau * step))(taus)
-        armijo = trial <= val + 0.25 * taus * (g @ step)
-        k = jnp.argmax(armijo)
-        moved = jnp.any(armijo) & jnp.isfinite(dec)
-        z = jnp.where(moved, s.z + taus[k] * step, s.z)
-        centred = (dec < 1e-9) | ~moved
-        final = centred & (s.t >= t_max)
-        t = jnp.where(centred & ~final, jnp.minimum(s.t * MU, t_max), s.t)
+        dec = s.t * -(g @ step)  # Newton decrement^2 of the self-concordant t * phi_t
+        tau = jnp.where(dec > 0.0625, 1.0 / (1.0 + jnp.sqrt(jnp.maximum(dec, 0.0))), 1.0)
+        # a full step first when it is feasible and decreasing: faster than the damped one
+        cand = jnp.concatenate([jnp.ones(1, a.dtype), tau * halvings])
+        trial = jax.vmap(lambda h: phi(s.z + h * step, s.t))(cand)
+        good = jnp.isfinite(trial) & (trial <= val + 0.25 * cand * (g @ step))
+        good = good.at[1:].set(good[1:] | (jnp.isfinite(trial[1:]) & (trial[1:] <= val)))
+        k = jnp.argmax(good)
+        moved = jnp.any(good) & jnp.isfinite(dec)
+        z = jnp.where(moved, s.z + cand[k] * step, s.z)
+        last = s.t >= t_max
+        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | ~moved
+        t = jnp.where(centred & ~last, jnp.minimum(s.t * MU, t_max), s.t)
         it = s.it + 1
-        return _N(z=z, t=t, it=it, done=final | (it >= MAX_NEWTON))
+        return _N(z=z, t=t, it=it, done=(centred & last) | (it >= MAX_NEWTON))
 
     init = _N(
         z=z0, t=jnp.asarray(1.0, a.dtype), it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False)
     )
     out = jax.lax.while_loop(lambda s: ~s.done, body, init)
-    del N
     return out.z, out.t, out.it
 
 
