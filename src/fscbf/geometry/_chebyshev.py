@@ -40,6 +40,7 @@ def unit_ball_volume(m: int) -> float:
     return math.pi ** (m / 2) / math.gamma(m / 2 + 1)
 
 
+@eqx.filter_jit
 def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     """The largest ball `{c + r v : ||v|| <= 1}` inside `P` (paper eq. (15)).
 
@@ -101,6 +102,7 @@ def chebyshev_volume(P: Polytope) -> tuple[Array, Array]:
     return v, ball.status
 
 
+@eqx.filter_jit
 def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     """The axis-aligned bounding box of `P` by `2m` LPs: `(lo: (m,), hi: (m,), status)`.
 

@@ -32,6 +32,7 @@ class Diagnostics(eqx.Module):
     status: Array
 
 
+@eqx.filter_jit
 def diagnose(P: Polytope) -> Diagnostics:
     """Compatibility diagnostics of the polytope `P` (`A: (N, m)`, `b: (N,)`)."""
     rows = clean_rows(P)

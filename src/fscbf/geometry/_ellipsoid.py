@@ -21,6 +21,8 @@ $H = \nabla_z^2\phi_t$, never an unrolled iteration.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -128,15 +130,25 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
     halvings = 0.5 ** jnp.arange(SAFEGUARD, dtype=a.dtype)
     logdet = lambda z: _logdet(_unpack(z, m)[0])  # noqa: E731
 
-    def phi(z: Array, t: Array) -> Array:
-        q = q0 + g0 @ z + 0.5 * jnp.einsum("nij,i,j->n", Q, z, z)
-        inside = jnp.where(live, (q > 0) & (b + da @ z > 0), True)
-        bar = jnp.sum(jnp.where(live, jnp.log(jnp.where(live & (q > 0), q, 1.0)), 0.0))
-        return jnp.where(jnp.all(inside), -logdet(z) - bar / t, jnp.inf)
+    def phi_line(z: Array, step: Array, q: Array, lin: Array, t: Array) -> Callable:
+        """`h -> phi_t(z + h step)`: the slacks are quadratic (SOC) and linear in `h`, so
+        every candidate step costs O(N), not a fresh contraction with `Q`."""
+        dq = (g0 + jnp.einsum("nij,j->ni", Q, z)) @ step
+        qq = jnp.einsum("nij,i,j->n", Q, step, step)
+        dl = da @ step
+
+        def at(h: Array) -> Array:
+            qh = q + h * dq + 0.5 * h * h * qq
+            inside = jnp.where(live, (qh > 0) & (lin + h * dl > 0), True)
+            bar = jnp.sum(jnp.where(live, jnp.log(jnp.where(live & (qh > 0), qh, 1.0)), 0.0))
+            return jnp.where(jnp.all(inside), -logdet(z + h * step) - bar / t, jnp.inf)
+
+        return at
 
     def body(s: _N) -> _N:
         Qz = jnp.einsum("nij,j->ni", Q, s.z)
         q = q0 + g0 @ s.z + 0.5 * (Qz @ s.z)
+        lin = b + da @ s.z
         gq = g0 + Qz  # (N, nz)
         w = jnp.where(live, 1.0 / jnp.where(live, q, 1.0), 0.0)
         g = -jax.grad(logdet)(s.z) - (w @ gq) / s.t
@@ -144,13 +156,14 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
             -jax.hessian(logdet)(s.z)
             + (jnp.einsum("n,ni,nj->ij", w**2, gq, gq) - jnp.einsum("n,nij->ij", w, Q)) / s.t
         )
-        val = phi(s.z, s.t)
         step = -jnp.linalg.solve(H, g)
+        line = phi_line(s.z, step, q, lin, s.t)
+        val = line(jnp.zeros((), a.dtype))
         dec = s.t * -(g @ step)  # Newton decrement^2 of the self-concordant t * phi_t
         tau = jnp.where(dec > 0.0625, 1.0 / (1.0 + jnp.sqrt(jnp.maximum(dec, 0.0))), 1.0)
         # a full step first when it is feasible and decreasing: faster than the damped one
         cand = jnp.concatenate([jnp.ones(1, a.dtype), tau * halvings])
-        trial = jax.vmap(lambda h: phi(s.z + h * step, s.t))(cand)
+        trial = jax.vmap(line)(cand)
         good = jnp.isfinite(trial) & (trial <= val + 0.25 * cand * (g @ step))
         good = good.at[1:].set(good[1:] | (jnp.isfinite(trial[1:]) & (trial[1:] <= val)))
         k = jnp.argmax(good)
@@ -194,6 +207,7 @@ def _bwd(res, zbar):  # type: ignore[no-untyped-def]
 _optimal_z.defvjp(_fwd, _bwd)
 
 
+@eqx.filter_jit
 def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     """The maximum-volume ellipsoid `{B v + d : ||v|| <= 1}` inside `P` (paper eq. (16)).
 

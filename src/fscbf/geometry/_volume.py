@@ -26,6 +26,7 @@ class VolumeResult(eqx.Module):
     stderr: Array | float = 0.0
 
 
+@eqx.filter_jit
 def volume_result(P: Polytope, method: str = "exact", **options: Any) -> VolumeResult:
     """The volume of `P` with its status; see :func:`volume`."""
     if not isinstance(P, Polytope):
