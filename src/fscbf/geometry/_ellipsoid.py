@@ -33,6 +33,7 @@ from ._chebyshev import bounding_box, chebyshev_ball, unit_ball_volume
 from ._status import GeometryStatus, clean_rows
 
 GAP = 1e-9  # final duality gap in log det B
+T0 = 1.0  # initial barrier parameter
 MU = 20.0  # barrier parameter growth per centring
 MAX_NEWTON = 200
 CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
@@ -176,7 +177,7 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
         return _N(z=z, t=t, it=it, done=(centred & last) | (it >= MAX_NEWTON))
 
     init = _N(
-        z=z0, t=jnp.asarray(1.0, a.dtype), it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False)
+        z=z0, t=jnp.asarray(T0, a.dtype), it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False)
     )
     out = jax.lax.while_loop(lambda s: ~s.done, body, init)
     return out.z, out.t, out.it

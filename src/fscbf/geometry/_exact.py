@@ -133,22 +133,22 @@ def _shoelace(a: Array, b: Array, live: Array, F: Array) -> Array:
 
 
 @jax.custom_vjp
-def _exact_volume(a: Array, b: Array, live: Array) -> Array:
-    return _measure(a, b, live, a.shape[1]).vol
+def _with_facet_gradient(a: Array, b: Array, vol: Array, F: Array, S: Array) -> Array:
+    """`vol`, carrying the analytic gradient `dV/db_i = F_i`, `dV/da_i = -S_i` (unit rows)
+    of the measure computed once, without gradient, by `_measure`."""
+    return vol
 
 
-def _exact_fwd(a: Array, b: Array, live: Array) -> tuple[Array, tuple[Array, Array]]:
-    r = _measure(a, b, live, a.shape[1])
-    ok = ~r.unbounded
-    return r.vol, (jnp.where(ok, r.F, 0.0), jnp.where(ok, r.S, 0.0))
+def _facet_fwd(a, b, vol, F, S):  # type: ignore[no-untyped-def]
+    return vol, (F, S)
 
 
-def _exact_bwd(res: tuple[Array, Array], g: Array) -> tuple[Array, Array, None]:
+def _facet_bwd(res, g):  # type: ignore[no-untyped-def]
     F, S = res
-    return -g * S, g * F, None
+    return -g * S, g * F, jnp.zeros_like(g), jnp.zeros_like(F), jnp.zeros_like(S)
 
 
-_exact_volume.defvjp(_exact_fwd, _exact_bwd)
+_with_facet_gradient.defvjp(_facet_fwd, _facet_bwd)
 
 
 def exact_volume(P: Polytope) -> tuple[Array, Array]:
@@ -163,7 +163,9 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
         )
     rows = clean_rows(P)
     meas = jax.lax.stop_gradient(_measure(rows.a, rows.b, rows.live, m))
-    v = _exact_volume(rows.a, rows.b, rows.live)
+    ok = ~meas.unbounded
+    F, S = jnp.where(ok, meas.F, 0.0), jnp.where(ok, meas.S, 0.0)
+    v = _with_facet_gradient(rows.a, rows.b, meas.vol, F, S)
     empty = rows.empty_zero_row | ~meas.nonempty
     status = jnp.where(
         rows.bad,
