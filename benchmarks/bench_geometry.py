@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 import warnings
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import cvxpy as cp  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from cvxpylayers.jax import CvxpyLayer  # noqa: E402
+from timing import median_time  # noqa: E402
 
 import fscbf  # noqa: E402
 from fscbf import Polytope  # noqa: E402
@@ -41,16 +41,6 @@ def instances(rng: np.random.Generator, N: int, count: int) -> tuple[np.ndarray,
     A = np.concatenate([A, np.broadcast_to(box, (count, 4, 2))], axis=1)
     b = np.concatenate([b, np.full((count, 4), 2.0)], axis=1)
     return A, b
-
-
-def median_time(fn, reps: int) -> float:
-    fn()  # compile / warm up
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def cvxpylayers_cheb(N: int):

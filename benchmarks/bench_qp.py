@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import platform
-import time
 from pathlib import Path
 
 import jax
@@ -24,6 +23,7 @@ import cvxpy as cp  # noqa: E402
 import daqp  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from timing import median_time  # noqa: E402
 
 import fscbf  # noqa: E402
 from fscbf.barriers import Circle  # noqa: E402
@@ -42,15 +42,6 @@ def sample_states(rng: np.random.Generator, centers: np.ndarray, k: int) -> np.n
         if np.min(np.linalg.norm(centers - p, axis=1)) > 0.6:
             out.append([p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.0)])
     return np.asarray(out)
-
-
-def median_time(fn, reps: int) -> float:
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def main() -> None:

@@ -19,9 +19,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..polytope import Polytope
+from ..polytope import Box, Polytope
 from ._lp import LPStatus, solve_lp
-from ._status import GeometryStatus, clean_rows
+from ._status import GeometryStatus, Rows, clean_rows
 
 
 class ChebyshevBall(eqx.Module):
@@ -136,3 +136,19 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
         ),
     ).astype(jnp.int32)
     return lo, hi, status
+
+
+def sampling_box(P: Polytope, rows: Rows, box: Box | None) -> tuple[Array, Array, Array]:
+    """The box that Monte Carlo and the smooth quadrature integrate over: `box` if given
+    (checked against `m`), else the bounding box of `P`; with the status that goes with it."""
+    m = P.A.shape[1]
+    if box is None:
+        return bounding_box(P)
+    if box.dim != m:
+        raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
+    status = jnp.where(
+        rows.bad,
+        GeometryStatus.BAD_INPUT,
+        jnp.where(rows.empty_zero_row, GeometryStatus.EMPTY, GeometryStatus.OK),
+    ).astype(jnp.int32)
+    return box.lo.astype(rows.a.dtype), box.hi.astype(rows.a.dtype), status

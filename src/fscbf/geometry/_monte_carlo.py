@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Box, Polytope
-from ._chebyshev import bounding_box
+from ._chebyshev import sampling_box
 from ._status import GeometryStatus, clean_rows
 
 
@@ -29,17 +29,7 @@ def monte_carlo_volume(
         raise ValueError('volume(..., method="monte_carlo") needs `key=jax.random.key(seed)`.')
     rows = clean_rows(P)
     m = P.A.shape[1]
-    if box is None:
-        lo, hi, status = bounding_box(P)
-    else:
-        if box.dim != m:
-            raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
-        lo, hi = box.lo.astype(rows.a.dtype), box.hi.astype(rows.a.dtype)
-        status = jnp.where(
-            rows.bad,
-            GeometryStatus.BAD_INPUT,
-            jnp.where(rows.empty_zero_row, GeometryStatus.EMPTY, GeometryStatus.OK),
-        ).astype(jnp.int32)
+    lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
     lo_s, hi_s = jnp.where(ok, lo, 0.0), jnp.where(ok, hi, 1.0)
     u = jax.random.uniform(key, (samples, m), dtype=rows.a.dtype)

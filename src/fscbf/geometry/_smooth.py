@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Box, Polytope
-from ._chebyshev import bounding_box
+from ._chebyshev import sampling_box
 from ._status import GeometryStatus, clean_rows
 
 DEFAULT_RESOLUTION = {1: 512, 2: 96, 3: 32}
@@ -50,17 +50,7 @@ def smooth_volume(
     rows = clean_rows(P)
     m = P.A.shape[1]
     G = resolution or DEFAULT_RESOLUTION.get(m, 8)
-    if box is None:
-        lo, hi, status = bounding_box(P)
-    else:
-        if box.dim != m:
-            raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
-        lo, hi = box.lo.astype(rows.a.dtype), box.hi.astype(rows.a.dtype)
-        status = jnp.where(
-            rows.bad,
-            GeometryStatus.BAD_INPUT,
-            jnp.where(rows.empty_zero_row, GeometryStatus.EMPTY, GeometryStatus.OK),
-        ).astype(jnp.int32)
+    lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
     lo = jax.lax.stop_gradient(jnp.where(ok, lo, 0.0))
     hi = jax.lax.stop_gradient(jnp.where(ok, hi, 1.0))
