@@ -64,8 +64,11 @@ def scipy_volume(A: np.ndarray, b: np.ndarray) -> float:
     m = A.shape[1]
     nrm = np.linalg.norm(A, axis=1)
     lp = linprog(
-        np.r_[np.zeros(m), -1.0], A_ub=np.c_[A, nrm], b_ub=b,
-        bounds=[(None, None)] * m + [(0, None)], method="highs",
+        np.r_[np.zeros(m), -1.0],
+        A_ub=np.c_[A, nrm],
+        b_ub=b,
+        bounds=[(None, None)] * m + [(0, None)],
+        method="highs",
     )
     if lp.status != 0 or lp.x[-1] <= 1e-10:
         return 0.0

@@ -18,8 +18,10 @@ batched = jax.jit(jax.vmap(lambda A, b, k: fscbf.volume_result(Polytope(A, b, k)
 def test_against_scipy(m, kind):
     """3 kinds x 2 dims x 400 = 2400 random bounded polytopes, N = 2m+1 .. 40."""
     rng = np.random.default_rng(100 * m + len(kind))
-    data = [pad_rows(*random_polytope(rng, m, int(rng.integers(2 * m + 2, NMAX + 1)), kind),
-                     NMAX, rng) for _ in range(400)]
+    data = [
+        pad_rows(*random_polytope(rng, m, int(rng.integers(2 * m + 2, NMAX + 1)), kind), NMAX, rng)
+        for _ in range(400)
+    ]
     A, b, mask = (np.stack([d[k] for d in data]) for k in range(3))
     res = batched(A, b, mask)
     assert np.all(np.asarray(res.status) == GeometryStatus.OK)
@@ -67,8 +69,9 @@ def test_degenerate_gradients_are_finite():
     # a redundant row, a duplicated row, and a row through the vertex (1, 1)
     A = jnp.array([*box, [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
     b = jnp.array([1.0, 1.0, 1.0, 1.0, 3.0, 2.0, 1.0])
-    v, (gA, gb) = jax.value_and_grad(
-        lambda A, b: fscbf.volume(Polytope(A, b), "exact"), (0, 1))(A, b)
+    v, (gA, gb) = jax.value_and_grad(lambda A, b: fscbf.volume(Polytope(A, b), "exact"), (0, 1))(
+        A, b
+    )
     assert float(v) == pytest.approx(4.0)
     assert np.all(np.isfinite(gA)) and np.all(np.isfinite(gb))
     assert float(gb.sum()) == pytest.approx(8.0)  # the perimeter, counted once

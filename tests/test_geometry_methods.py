@@ -33,8 +33,13 @@ def test_chebyshev_against_highs_and_clarabel(m):
     assert np.all(np.asarray(res.status) == GeometryStatus.OK)
     for i in range(len(A)):
         nrm = np.linalg.norm(A[i], axis=1)
-        lp = linprog(np.r_[np.zeros(m), -1], A_ub=np.c_[A[i], nrm], b_ub=b[i],
-                     bounds=[(None, None)] * (m + 1), method="highs")
+        lp = linprog(
+            np.r_[np.zeros(m), -1],
+            A_ub=np.c_[A[i], nrm],
+            b_ub=b[i],
+            bounds=[(None, None)] * (m + 1),
+            method="highs",
+        )
         assert float(res.radius[i]) == pytest.approx(lp.x[-1], abs=1e-9)
         c = np.asarray(res.center[i])
         assert np.all(A[i] @ c + nrm * float(res.radius[i]) <= b[i] + 1e-9)
@@ -96,8 +101,10 @@ def test_ordering_invariants():
     of 200 random polytopes in m = 2 and 3."""
     for m in (2, 3):
         A, b = _batch(20 + m, m, 14, 100)
-        vol = {k: jax.jit(jax.vmap(lambda A, b, k=k: fscbf.volume(Polytope(A, b), k)))(A, b)
-               for k in ("chebyshev", "ellipsoid", "exact", "smooth")}
+        vol = {
+            k: jax.jit(jax.vmap(lambda A, b, k=k: fscbf.volume(Polytope(A, b), k)))(A, b)
+            for k in ("chebyshev", "ellipsoid", "exact", "smooth")
+        }
         lo, hi, _ = jax.vmap(lambda A, b: bounding_box(Polytope(A, b)))(A, b)
         box = np.prod(np.asarray(hi - lo), axis=1)
         v = {k: np.asarray(x) for k, x in vol.items()}
@@ -116,8 +123,9 @@ def test_monte_carlo_converges_at_sqrt_rate():
     Ks = np.array([256, 1024, 4096, 16384])
     rmse = []
     for K in Ks:
-        f = jax.jit(jax.vmap(lambda key, K=int(K): fscbf.volume(P, "monte_carlo", key=key,
-                                                               samples=K)))
+        f = jax.jit(
+            jax.vmap(lambda key, K=int(K): fscbf.volume(P, "monte_carlo", key=key, samples=K))
+        )
         est = np.asarray(f(jax.random.split(jax.random.key(1), 200)))
         rmse.append(np.sqrt(np.mean((est - exact) ** 2)))
     slope = np.polyfit(np.log(Ks), np.log(rmse), 1)[0]
@@ -184,12 +192,14 @@ def _case_jits(method):
     return jax.jit(value), jax.jit(grad)
 
 
-CASE_JITS = {m: _case_jits(m) for m in ("exact", "chebyshev", "ellipsoid", "smooth",
-                                         "monte_carlo")}
+CASE_JITS = {m: _case_jits(m) for m in ("exact", "chebyshev", "ellipsoid", "smooth", "monte_carlo")}
 CASES = {
-    "empty": GeometryStatus.EMPTY, "zero_bad": GeometryStatus.EMPTY,
-    "unbounded": GeometryStatus.UNBOUNDED, "nan": GeometryStatus.BAD_INPUT,
-    "zero_ok": GeometryStatus.OK, "masked_nan": GeometryStatus.OK,
+    "empty": GeometryStatus.EMPTY,
+    "zero_bad": GeometryStatus.EMPTY,
+    "unbounded": GeometryStatus.UNBOUNDED,
+    "nan": GeometryStatus.BAD_INPUT,
+    "zero_ok": GeometryStatus.OK,
+    "masked_nan": GeometryStatus.OK,
 }
 
 

@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import fscbf
 from fscbf import CBFQP, HOCBF, QPStatus, rollout
 from fscbf.barriers import Circle, Env, EnvCircle, Halfspace
 from fscbf.dynamics import DynamicUnicycle, SingleIntegrator2D
@@ -118,4 +117,3 @@ def test_nan_midway_gives_status_not_crash():
     assert status[first] == QPStatus.BAD_INPUT
     assert np.all(np.isfinite(np.asarray(traj.x)))
     assert float(traj.run_time) == pytest.approx(first * 0.1)
-    assert isinstance(fscbf.__version__, str)

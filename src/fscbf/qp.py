@@ -189,7 +189,11 @@ def _projection_dual(
         status = jnp.where(
             optimal,
             QPStatus.SOLVED,
-            jnp.where(infeasible, QPStatus.INFEASIBLE, jnp.where(it >= max_iter, 2, -1)),
+            jnp.where(
+                infeasible,
+                QPStatus.INFEASIBLE,
+                jnp.where(it >= max_iter, QPStatus.NOT_CONVERGED, -1),
+            ),
         ).astype(jnp.int32)
         # certificate: e_p - sum_j r_j e_{W_j} >= 0 with G^T y = 0 and h^T y < 0
         conflict = jnp.zeros(N, dtype=bool).at[p].set(True)

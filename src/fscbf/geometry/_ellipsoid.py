@@ -10,10 +10,10 @@ $$\phi_t(z) = -\log\det B - \tfrac1t \sum_i
   \log\big((b_i - a_i d)^2 - \|B a_i\|^2\big),$$
 
 from the Chebyshev ball up to a duality gap $\nu / t \le 10^{-9}$ in $\log\det B$
-($\nu = m + 2N$): Newton steps with a fraction-to-the-boundary rule (each slack is
-quadratic in the step, so the largest feasible step is a root) and backtracking, and
-loose centring except at the last `t`. (A central-path predictor step saved ~20% of the
-Newton steps but cost more than it saved under `vmap`, where both branches run.)
+($\nu = m + 2N$): Newton steps that try the full step first, then the damped step
+$1 / (1 + \lambda)$ (feasible by self-concordance) with a few halvings against round-off,
+and loose centring except at the last `t`. (Fraction-to-the-boundary steps with a
+central-path predictor took fewer Newton steps but ran slower under `vmap`.)
 
 The gradient with respect to `A`, `b` is implicit differentiation of the optimality
 condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_vjp`):
@@ -91,12 +91,18 @@ def _logdet(B: Array) -> Array:
     return jnp.where(pd, jnp.log(jnp.where(pd, det, 1.0)), -jnp.inf)
 
 
-def _phi(z: Array, a: Array, b: Array, live: Array, t: Array, m: int) -> Array:
+def _soc_slack(z: Array, a_i: Array, b_i: Array, m: int) -> Array:
     B, d = _unpack(z, m)
-    Ba = a @ B  # rows B a_i (B symmetric)
-    lin = b - a @ d
-    q = lin**2 - jnp.sum(Ba * Ba, axis=1)  # SOC slack (b - a d)^2 - |B a|^2
-    inside = jnp.where(live, (q > 0) & (lin > 0), True)
+    Ba = B @ a_i
+    return (b_i - a_i @ d) ** 2 - Ba @ Ba
+
+
+def _phi(z: Array, a: Array, b: Array, live: Array, t: Array, m: int) -> Array:
+    """`phi_t(z)`, the objective `_solve` minimises (it expands the same `_soc_slack`
+    into precomputed quadratics); used by the implicit VJP."""
+    B, d = _unpack(z, m)
+    q = jax.vmap(lambda ai, bi: _soc_slack(z, ai, bi, m))(a, b)
+    inside = jnp.where(live, (q > 0) & (b - a @ d > 0), True)
     barrier = jnp.sum(jnp.where(live, jnp.log(jnp.where(live & (q > 0), q, 1.0)), 0.0))
     val = -_logdet(B) - barrier / t
     return jnp.where(jnp.all(inside), val, jnp.inf)
@@ -107,12 +113,6 @@ class _N(eqx.Module):
     t: Array
     it: Array
     done: Array
-
-
-def _soc_slack(z: Array, a_i: Array, b_i: Array, m: int) -> Array:
-    B, d = _unpack(z, m)
-    Ba = B @ a_i
-    return (b_i - a_i @ d) ** 2 - Ba @ Ba
 
 
 def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array]:

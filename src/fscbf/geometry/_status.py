@@ -32,7 +32,6 @@ class Rows(eqx.Module):
 
     a: Array
     b: Array
-    norm: Array
     live: Array
     bad: Array
     empty_zero_row: Array
@@ -54,4 +53,4 @@ def clean_rows(P: Polytope) -> Rows:
     live = mask & finite & nz
     a_hat = jnp.where(live[:, None], A / norm[:, None], 0.0)
     b_hat = jnp.where(live, b / norm, 1.0)
-    return Rows(a=a_hat, b=b_hat, norm=norm, live=live, bad=bad, empty_zero_row=empty_zero_row)
+    return Rows(a=a_hat, b=b_hat, live=live, bad=bad, empty_zero_row=empty_zero_row)
