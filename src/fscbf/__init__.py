@@ -3,7 +3,8 @@
 Many CBF/HOCBF conditions of a control-affine robot plus its input bounds form the
 feasible control polytope `U_c(x) = {u | A(x) u <= b(x)}`; the CBF-QP fails exactly when
 it is empty. fscbf builds that polytope by automatic differentiation and solves the QP
-exactly, with a status that says when and why it failed.
+exactly, with a status that says when and why it failed. The FS-CBF-QP adds a barrier on
+the polytope's volume that keeps it from collapsing (paper eq. (12)).
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -11,12 +12,15 @@ from importlib.metadata import PackageNotFoundError, version
 from . import barriers as barriers
 from . import dynamics as dynamics
 from . import geometry as geometry
+from . import humans as humans
 from . import nominal as nominal
 from .barriers import HOCBF as HOCBF
 from .barriers import Env as Env
 from .constraints import feasible_polytope as feasible_polytope
 from .controllers import CBFQP as CBFQP
+from .controllers import FSCBFQP as FSCBFQP
 from .controllers import FilterResult as FilterResult
+from .controllers import FSInfo as FSInfo
 from .geometry import GeometryStatus as GeometryStatus
 from .geometry import chebyshev_ball as chebyshev_ball
 from .geometry import diagnose as diagnose

@@ -26,8 +26,6 @@ Everything here is pure and jit/vmap-compatible; :class:`Crowd` plugs the model 
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp

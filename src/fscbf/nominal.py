@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-__all__ = ["GoToGoal"]
+__all__ = ["GoToGoal", "UnicycleToGoal", "wrap_angle"]
 
 
 class GoToGoal(eqx.Module):
@@ -26,3 +26,37 @@ class GoToGoal(eqx.Module):
         u = self.gain * (jnp.asarray(self.goal, dtype=x.dtype) - x[:2])
         nrm = jnp.linalg.norm(u)
         return u * jnp.minimum(1.0, self.max_speed / jnp.maximum(nrm, 1e-12))
+
+
+def wrap_angle(a: Array) -> Array:
+    """`a` wrapped to `[-pi, pi)`."""
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+class UnicycleToGoal(eqx.Module):
+    r"""Go-to-goal for the dynamic unicycle, state `(p_x, p_y, psi, v)`, input `(a, omega)`
+    (paper section V-B):
+
+    $$\psi_{ref} = \operatorname{atan2}(g_y - p_y, g_x - p_x),\quad
+      \psi_e = \mathrm{wrap}(\psi - \psi_{ref}),\quad \omega_{ref} = -k_\omega \psi_e,$$
+    $$v_{ref} = k_x \|p - g\| \cos\psi_e,\quad a_{ref} = k_v (v_{ref} - v).$$
+
+    The paper prints $\omega_{ref} = k_\omega \psi_e$ and $a_{ref} = k_v (v - v_{ref})$:
+    with $k_\omega, k_v > 0$ both are positive feedback (the heading error and the speed
+    error grow), so the signs here are flipped to the ones that converge.
+
+    **Arguments:** `goal: (2,)`, gains `k_omega`, `k_x`, `k_v` (> 0; may be traced, e.g.
+    vmapped over a sweep).
+    """
+
+    goal: Array
+    k_omega: float | Array = 2.0
+    k_x: float | Array = 1.0
+    k_v: float | Array = 1.5
+
+    def __call__(self, t: Array, x: Array, env: Any = None) -> Array:
+        g = jnp.asarray(self.goal, dtype=x.dtype)
+        d = g - x[:2]
+        psi_e = wrap_angle(x[2] - jnp.arctan2(d[1], d[0]))
+        v_ref = self.k_x * jnp.sqrt(jnp.sum(d**2)) * jnp.cos(psi_e)
+        return jnp.stack([self.k_v * (v_ref - x[3]), -self.k_omega * psi_e])

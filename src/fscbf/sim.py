@@ -46,6 +46,9 @@ class Trajectory(eqx.Module):
     - `num_rows: (T,)` live rows of the polytope, `num_active: (T,)` rows active in the QP;
     - `margin: (T,)` `min_i (b_i - a_i u)` over live rows (>= 0 when `u` is feasible);
     - `A: (T, N, m)`, `b: (T, N)`, `mask: (T, N)` the polytopes, when recorded, else `None`;
+    - `env`: the scene at every step (leaves stacked `(T+1, ...)`) when recorded, else `None`;
+    - `fs`: the FS-CBF-QP's :class:`~fscbf.FSInfo` per step (every field `(T,)`: volume,
+      `h_v`, slack, ...) when the controller returns one, else `None`;
     - `dt: ()` the step.
     """
 
@@ -63,6 +66,8 @@ class Trajectory(eqx.Module):
     A: Array | None = None
     b: Array | None = None
     mask: Array | None = None
+    fs: Any = None
+    env: Any = None
 
     @property
     def solved(self) -> Array:
@@ -101,6 +106,7 @@ def rollout(
     t0: float | Array = 0.0,
     stop_on_infeasible: bool = True,
     record_polytope: bool = False,
+    record_env: bool = False,
 ) -> Trajectory:
     """Simulate `steps` closed-loop Euler steps from `x0`.
 
@@ -113,6 +119,7 @@ def rollout(
     - `env`: the scene pytree (or `None`); `env_step(t, env, x, u, dt) -> env` advances it.
     - `stop_on_infeasible`: freeze at the first failed step (default), else apply `u` anyway.
     - `record_polytope`: also return every step's `A, b, mask` (memory `T * N * m`).
+    - `record_env`: also return the scene at every step (e.g. the humans' positions).
 
     **Returns:** a :class:`Trajectory`. jit-compiled; `jax.vmap` it over `x0`, gains, ...
     for sweeps. Eager inputs are checked first (`dt`, `steps`, `x0` shape and finiteness,
@@ -123,7 +130,17 @@ def rollout(
     if not isinstance(x0, jax.core.Tracer) and not _has_tracer(env):
         controller.check(t0, x0, env)
     return _rollout(
-        controller, nominal, x0, dt, env, env_step, t0, steps, stop_on_infeasible, record_polytope
+        controller,
+        nominal,
+        x0,
+        dt,
+        env,
+        env_step,
+        t0,
+        steps,
+        stop_on_infeasible,
+        record_polytope,
+        record_env,
     )
 
 
@@ -143,6 +160,7 @@ def _rollout(
     steps: int,
     stop_on_infeasible: bool,
     record_polytope: bool,
+    record_env: bool,
 ) -> Trajectory:
     dyn = controller.dynamics
     dtype = x0.dtype if jnp.issubdtype(x0.dtype, jnp.floating) else jnp.result_type(float)
@@ -177,6 +195,10 @@ def _rollout(
         }
         if record_polytope:
             rec.update(A=P.A, b=P.b, mask=P.mask)
+        if res.fs is not None:
+            rec["fs"] = res.fs
+        if record_env:
+            rec["env"] = env_k
         running_next = running & (ok | (not stop_on_infeasible))
         return (x_next, env_next, running_next), rec
 
@@ -202,4 +224,8 @@ def _rollout(
         A=rec.get("A"),
         b=rec.get("b"),
         mask=rec.get("mask"),
+        fs=rec.get("fs"),
+        env=None
+        if not record_env
+        else jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), rec["env"], env_T),
     )

@@ -6,6 +6,7 @@ matplotlib is imported lazily with the non-interactive Agg backend.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -13,7 +14,16 @@ import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection
 
-__all__ = ["plot_feasible_polygon", "plot_trajectory_figure", "polygon_vertices"]
+__all__ = [
+    "animate_crowd",
+    "plot_crowd_paths",
+    "plot_feasible_polygon",
+    "plot_kv_sweep",
+    "plot_polygon_grid",
+    "plot_trajectory_figure",
+    "plot_volume_series",
+    "polygon_vertices",
+]
 
 
 def _plt() -> Any:
@@ -128,3 +138,203 @@ def plot_trajectory_figure(
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+_COLORS = {"CBF-QP": "tab:red", "FS-CBF-QP": "tab:blue"}
+
+
+def _draw_zones(ax: Any, zones: Sequence[tuple[Sequence[float], float]]) -> None:
+    plt = _plt()
+    for c, r in zones:
+        ax.add_patch(plt.Circle(c, r, color="k", alpha=0.85))
+
+
+def _steps_run(tr: Any) -> int:
+    return int(np.sum(np.cumprod(np.asarray(tr.status) == 0)))
+
+
+def plot_crowd_paths(
+    path: str,
+    trajs: dict[str, Any],
+    zones: Sequence[tuple[Sequence[float], float]],
+    goal: Sequence[float],
+    title: str = "",
+) -> None:
+    """Robot paths of several controllers (`{name: Trajectory}` with `env` recorded) with the
+    humans' paths, prohibited zones and goal (paper Fig. 5 a-b). A cross marks where a
+    controller became infeasible."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    _draw_zones(ax, zones)
+    for i, (name, tr) in enumerate(trajs.items()):
+        k = _steps_run(tr)
+        x = np.asarray(tr.x)[: k + 1]
+        col = _COLORS.get(name, f"C{i}")
+        ax.plot(
+            x[:, 0], x[:, 1], "-", color=col, lw=1.8, label=f"{name} ({k * float(tr.dt):.2f} s)"
+        )
+        if k < len(tr.status):
+            ax.plot(*x[-1, :2], "x", color=col, ms=10, mew=2)
+    longest = max(trajs.values(), key=_steps_run)
+    if longest.env is not None:
+        hp = np.asarray(longest.env.positions)[: _steps_run(longest) + 1]
+        for j in range(hp.shape[1]):
+            ax.plot(hp[:, j, 0], hp[:, j, 1], "-", color="tab:green", alpha=0.5, lw=1)
+            ax.plot(*hp[0, j], "o", color="tab:green", ms=4)
+    ax.plot(*goal, "*", color="gold", mec="k", ms=14, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title or "robot (lines), humans (green)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_kv_sweep(
+    path: str,
+    runs: dict[str, dict[str, Any]],
+    zones: Sequence[tuple[Sequence[float], float]],
+    goal: Sequence[float],
+) -> None:
+    """One panel per controller (`{controller: {label: Trajectory}}`), one path per gain
+    (paper Fig. 5 a-b)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 4.2), squeeze=False)
+    for ax, (ctrl, by_gain) in zip(axes[0], runs.items(), strict=True):
+        _draw_zones(ax, zones)
+        for i, (label, tr) in enumerate(by_gain.items()):
+            k = _steps_run(tr)
+            x = np.asarray(tr.x)[: k + 1]
+            ax.plot(
+                x[:, 0], x[:, 1], "-", color=f"C{i}", label=f"{label}: {k * float(tr.dt):.2f} s"
+            )
+            if k < len(tr.status):
+                ax.plot(*x[-1, :2], "x", color=f"C{i}", ms=9, mew=2)
+        ax.plot(*goal, "*", color="gold", mec="k", ms=14)
+        ax.set_aspect("equal")
+        ax.set_title(ctrl)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) -> None:
+    """Feasible polygon with `u_ref` and the chosen `u` at each of `times`, one row per
+    controller (paper Fig. 5 c-f). Trajectories need `A, b, mask` recorded."""
+    plt = _plt()
+    fig, axes = plt.subplots(
+        len(trajs), len(times), figsize=(2.6 * len(times), 2.7 * len(trajs)), squeeze=False
+    )
+    for row, (name, tr) in zip(axes, trajs.items(), strict=True):
+        k_run = _steps_run(tr)
+        for ax, ts in zip(row, times, strict=True):
+            k = min(round(ts / float(tr.dt)), len(tr.status) - 1)
+            if k > k_run:
+                ax.text(
+                    0.5,
+                    0.5,
+                    f"infeasible\nat {k_run * float(tr.dt):.2f} s",
+                    transform=ax.transAxes,
+                    ha="center",
+                    va="center",
+                    color="tab:red",
+                )
+                ax.set_title(f"{name}, t = {k * float(tr.dt):.2f} s", fontsize=8)
+                ax.set_axis_off()
+                continue
+            plot_feasible_polygon(
+                ax,
+                tr.A[k],
+                tr.b[k],
+                tr.mask[k],
+                tr.u_ref[k],
+                tr.u[k],
+                title=f"{name}, t = {k * float(tr.dt):.2f} s",
+            )
+            ax.set_xlabel("a", fontsize=8)
+            ax.set_ylabel(r"$\omega$", fontsize=8)
+    axes[-1, 0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_volume_series(path: str, series: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Volume of `U_c` over time: `{label: (t, V)}`."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 3.5))
+    for i, (label, (t, v)) in enumerate(series.items()):
+        ax.plot(t, v, "-" if "exact" in label else "--", color=f"C{i}", label=label)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("volume of $U_c$")
+    ax.set_yscale("symlog", linthresh=1e-2)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def animate_crowd(
+    path: str,
+    tr: Any,
+    zones: Sequence[tuple[Sequence[float], float]],
+    goal: Sequence[float],
+    *,
+    title: str = "",
+    safe_distance: float = 0.5,
+    fps: int = 10,
+) -> None:
+    """A GIF: robot, humans (with safety circles) and zones on the left, the feasible
+    polygon with `u_ref` and `u` on the right, one frame per `1 / fps` s until the end or
+    the first infeasible step."""
+    plt = _plt()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    dt = float(tr.dt)
+    k_run = _steps_run(tr)
+    last = min(k_run, len(tr.status) - 1)
+    frames = list(range(0, last + 1, max(1, round(1 / (fps * dt)))))
+    if frames[-1] != last:
+        frames.append(last)
+    x = np.asarray(tr.x)
+    hp = np.asarray(tr.env.positions)
+    fig, (ax, axu) = plt.subplots(1, 2, figsize=(9, 4))
+    lo = np.minimum(x[:, :2].min(0), hp.reshape(-1, 2).min(0)) - 0.7
+    hi = np.maximum(x[:, :2].max(0), hp.reshape(-1, 2).max(0)) + 0.7
+
+    def draw(k: int) -> None:
+        ax.clear()
+        axu.clear()
+        _draw_zones(ax, zones)
+        ax.plot(x[: k + 1, 0], x[: k + 1, 1], "-", color="tab:blue", lw=1.5)
+        ax.plot(*x[k, :2], "o", color="tab:blue", ms=7)
+        ax.arrow(*x[k, :2], 0.3 * np.cos(x[k, 2]), 0.3 * np.sin(x[k, 2]), width=0.02)
+        for j in range(hp.shape[1]):
+            ax.add_patch(plt.Circle(hp[k, j], safe_distance, color="tab:green", alpha=0.2))
+            ax.plot(*hp[k, j], "o", color="tab:green", ms=5)
+        ax.plot(*goal, "*", color="gold", mec="k", ms=14)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        end = " (infeasible next)" if k == k_run and k_run < len(tr.status) else ""
+        ax.set_title(f"{title}  t = {k * dt:.2f} s{end}", fontsize=9)
+        plot_feasible_polygon(
+            axu,
+            tr.A[k],
+            tr.b[k],
+            tr.mask[k],
+            tr.u_ref[k],
+            tr.u[k],
+            lim=4.0,
+            title="feasible space (a, omega)",
+        )
+        axu.legend(fontsize=7, loc="lower left")
+
+    anim = FuncAnimation(fig, draw, frames=frames)
+    tmp = path + ".tmp.gif"
+    anim.save(tmp, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    os.replace(tmp, path)  # whole or not at all
