@@ -1,0 +1,182 @@
+"""The FS-CBF-QP (paper eq. (12)): its row against finite differences of the volume along
+the closed loop (through the humans), and its QP against cvxpy + Clarabel."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fscbf import CBFQP, FSCBFQP, GeometryStatus, QPStatus, rollout
+from fscbf.studies import crowd
+
+SCENE = crowd.build(crowd.load_scenario())
+
+
+def _states(n: int = 4, steps: int = 60) -> list[tuple[float, jax.Array, object]]:
+    """`(t, x, env)` along an FS-CBF-QP rollout of the crowd scene (humans moving)."""
+    ctrl = crowd.controller(SCENE, "fs", method="exact", margin=False)
+    tr = crowd.simulate(SCENE, ctrl, dt=0.01, record=True)
+    assert int(tr.steps_run) > steps
+    ks = np.linspace(5, steps, n).astype(int)
+    envs = tr.env
+    return [
+        (float(tr.t[k]), tr.x[k], jax.tree_util.tree_map(lambda a, k=k: a[k], envs)) for k in ks
+    ]
+
+
+def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: float) -> float:
+    """V at (t + h, x + h xdot, env + h env_rate): the closed loop, first order in h."""
+    rate = SCENE.crowd.rate(t, env, x)
+    env_h = jax.tree_util.tree_map(
+        lambda e, r: e + h * r if jnp.issubdtype(e.dtype, jnp.floating) else e, env, rate
+    )
+    return float(ctrl.volume(t + h, x + h * SCENE.dynamics(x, u), env_h)[0])
+
+
+@pytest.mark.parametrize("method", ["exact", "ellipsoid", "chebyshev"])
+def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> None:
+    ctrl = crowd.controller(SCENE, "fs", method=method, margin=False)
+    rng = np.random.default_rng(0)
+    for t, x, env in _states():
+        V, status, drift, lgv, _ = ctrl.volume_rate(t, x, env)
+        assert int(status) == GeometryStatus.OK
+        for u in rng.uniform(-2, 2, (2, 2)):
+            u = jnp.asarray(u)
+            h = 1e-6
+            fd = (_along(ctrl, t, x, env, u, h) - _along(ctrl, t, x, env, u, -h)) / (2 * h)
+            pred = float(drift + lgv @ u)
+            assert pred == pytest.approx(fd, rel=1e-4, abs=1e-6 * max(1.0, abs(float(V))))
+
+
+def test_humans_motion_enters_the_rate() -> None:
+    """Dropping `env_rate` (frozen-velocity humans) changes dV/dt measurably here, so the
+    test above does check the chain rule through the crowd."""
+    with_rate = crowd.controller(SCENE, "fs", method="exact", margin=False)
+    without = eqx.tree_at(lambda c: c.env_rate, with_rate, None, is_leaf=lambda v: v is None)
+    diffs = []
+    for t, x, env in _states():
+        d1 = with_rate.volume_rate(t, x, env)[2]
+        d0 = without.volume_rate(t, x, env)[2]
+        diffs.append(abs(float(d1 - d0)) / max(1e-9, abs(float(d1))))
+    assert max(diffs) > 1e-3
+
+
+def test_rollout_volume_differences_match_the_predicted_rate() -> None:
+    """(V_{k+1} - V_k) / dt along the recorded FS rollout (Euler robot, semi-implicit
+    humans) against the step's predicted dV/dt: first-order agreement at dt = 1e-3."""
+    ctrl = crowd.controller(SCENE, "fs", method="exact", margin=False)
+    dt = 1e-3
+    tr = rollout(
+        ctrl, SCENE.nominal, SCENE.x0, dt=dt, steps=300, env=SCENE.env, env_step=SCENE.crowd.step
+    )
+    V = np.asarray(tr.fs.volume)
+    dv = np.asarray(tr.fs.dh_v)  # linear barrier: dh_V / dt = dV / dt
+    assert np.all(np.asarray(tr.solved))
+    fd = np.diff(V) / dt
+    mid = 0.5 * (dv[:-1] + dv[1:])
+    rel = np.abs(fd - mid) / (1 + np.abs(mid))
+    # the polygon's active set changes at a few steps, where V is only piecewise smooth
+    assert np.median(rel) < 2e-2, np.median(rel)
+
+
+def _fd_row(ctrl: FSCBFQP, t: float, x: jax.Array, env: object) -> tuple[float, np.ndarray]:
+    """The FS row's pieces by finite differences only: c = dV/dt at u = 0, L_gV by columns."""
+    h = 1e-6
+    zero = jnp.zeros(2)
+    c = (_along(ctrl, t, x, env, zero, h) - _along(ctrl, t, x, env, zero, -h)) / (2 * h)
+    lgv = []
+    for j in range(2):
+        e = jnp.eye(2)[j]
+        lgv.append((_along(ctrl, t, x, env, e, h) - _along(ctrl, t, x, env, e, -h)) / (2 * h) - c)
+    return c, np.array(lgv)
+
+
+@pytest.mark.parametrize("barrier", ["linear", "log"])
+def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
+    base = crowd.controller(SCENE, "fs", method="exact", margin=True)
+    ctrl = FSCBFQP(
+        SCENE.dynamics,
+        SCENE.cbfs,
+        method="exact",
+        alpha_v=1.0,
+        epsilon=0.01,
+        penalty=50.0,
+        barrier=barrier,
+        env_rate=SCENE.crowd.rate,
+    )
+    for t, x, env in _states():
+        u_ref = SCENE.nominal(t, x, env)
+        res = ctrl(t, x, env, u_ref)
+        assert int(res.status) == QPStatus.SOLVED
+        P = res.polytope
+        A, b = np.asarray(P.A), np.asarray(P.b)
+        V = float(base.volume(t, x, env)[0])
+        c, lgv = _fd_row(ctrl, t, x, env)
+        h = V - 0.01 if barrier == "linear" else np.log(V / 0.01)
+        s = 1.0 if barrier == "linear" else 1.0 / V
+        u, d = cp.Variable(2), cp.Variable()
+        prob = cp.Problem(
+            cp.Minimize(cp.sum_squares(u - np.asarray(u_ref)) + 50.0 * d**2),
+            [A @ u <= b, s * (c + lgv @ u) >= -1.0 * h + d],
+        )
+        prob.solve(solver=cp.CLARABEL)
+        np.testing.assert_allclose(np.asarray(res.u), u.value, atol=2e-5)
+        assert float(res.fs.slack) == pytest.approx(float(d.value), abs=2e-5)
+        assert float(res.fs.volume) == pytest.approx(V, rel=1e-12)
+        # the FS row holds at the solution (the sign convention of eq. (12))
+        assert float(res.fs.dh_v) >= -1.0 * float(res.fs.h_v) + float(res.fs.slack) - 1e-7
+        assert float(res.fs.margin) > 0
+
+
+def test_infeasible_step_reports_status_and_no_fs_row() -> None:
+    ctrl = crowd.controller(SCENE, "fs", method="ellipsoid")
+    x = jnp.array([-1.0, 0.2, 0.0, 2.0])  # inside the zone at (-1, -0.6)? no: heading into a human
+    env = eqx.tree_at(lambda e: e.positions, SCENE.env, SCENE.env.positions.at[0].set(x[:2] + 0.3))
+    res = ctrl(0.0, x, env, jnp.zeros(2))
+    assert int(res.status) == QPStatus.INFEASIBLE
+    assert not bool(res.fs.fs_row)
+    assert float(res.fs.margin) < 0
+    assert int(res.fs.volume_status) == GeometryStatus.EMPTY
+    assert np.all(np.isfinite(np.asarray(res.u)))
+
+
+def test_fs_rollout_vmaps_over_gains_and_records_fs() -> None:
+    ctrl = crowd.controller(SCENE, "fs", method="exact", margin=False)
+    draws = crowd.sample(
+        {"px": [0.9, 1.1], "py": [0.9, 1.1], "v": [1.2, 1.4], "k_x": [0.9, 1.1], "k_v": [1.5, 1.6]},
+        3,
+        seed=1,
+        scene=1,
+    )
+    out = crowd.run_times(SCENE, ctrl, draws, dt=0.03)
+    assert out["T"].shape == (3,)
+    for i in range(3):
+        x0 = SCENE.x0.at[0].set(draws[i, 0]).at[1].set(draws[i, 1]).at[3].set(draws[i, 2])
+        tr = crowd.simulate(
+            SCENE, ctrl, dt=0.03, x0=x0, k_x=draws[i, 3], k_v=draws[i, 4], record=False
+        )
+        assert float(tr.run_time) == pytest.approx(out["T"][i])
+        assert tr.fs.volume.shape == (233,)
+
+
+def test_bad_arguments_are_named() -> None:
+    d, c = SCENE.dynamics, SCENE.cbfs
+    with pytest.raises(ValueError, match="monte_carlo"):
+        FSCBFQP(d, c, method="monte_carlo")
+    with pytest.raises(ValueError, match="method"):
+        FSCBFQP(d, c, method="volume")
+    with pytest.raises(ValueError, match="barrier"):
+        FSCBFQP(d, c, barrier="exp")
+    with pytest.raises(ValueError, match="alpha_v"):
+        FSCBFQP(d, c, alpha_v=0.0)
+    with pytest.raises(ValueError, match="penalty"):
+        FSCBFQP(d, c, penalty=-1.0)
+    with pytest.raises(TypeError, match="env_rate"):
+        FSCBFQP(d, c, env_rate=3)
+    with pytest.raises(TypeError, match="cbfs"):
+        FSCBFQP(d, [1.0])
+    assert isinstance(CBFQP(d, c), CBFQP)
