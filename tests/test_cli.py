@@ -1,3 +1,4 @@
+import csv
 import json
 
 from typer.testing import CliRunner
@@ -10,16 +11,70 @@ runner = CliRunner()
 
 def test_help_and_version():
     res = runner.invoke(app, ["--help"])
-    assert res.exit_code == 0 and "demo" in res.output
+    assert res.exit_code == 0 and "demo" in res.output and "crowd" in res.output
     res = runner.invoke(app, ["--version"])
     assert res.exit_code == 0 and fscbf.__version__ in res.output
 
 
-def test_demo_writes_figure_and_summary(tmp_path):
-    res = runner.invoke(app, ["demo", "--out", str(tmp_path)])
+def test_three_circles_writes_figure_and_summary(tmp_path):
+    res = runner.invoke(app, ["three-circles", "--out", str(tmp_path)])
     assert res.exit_code == 0, res.output
     png = tmp_path / "trajectory.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["steps_solved"] == summary["steps"]
     assert summary["min_barrier_value"] >= 0
+
+
+def test_crowd_run_writes_figures_animation_and_summary(tmp_path):
+    res = runner.invoke(
+        app, ["crowd", "run", "--out", str(tmp_path), "--dt", "0.03", "--method", "chebyshev"]
+    )
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["controllers"]) == {"CBF-QP", "FS-CBF-QP"}
+    for name in ("paths.png", "polygons.png", "volume.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for name in ("crowd_cbf.gif", "crowd_fs.gif"):
+        assert (tmp_path / name).read_bytes()[:6] == b"GIF89a"
+    for d in summary["controllers"].values():
+        assert 0 < d["run_time_s"] <= 7.0
+        # safe while it ran: every barrier >= 0 up to the first infeasible step
+        assert d["min_barrier_value"] >= -1e-6
+
+
+def test_crowd_table1_end_to_end_and_reproducible(tmp_path):
+    args = ["crowd", "table1", "--samples", "3", "--seed", "5", "--dt", "0.03"]
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "a"), "--method", "chebyshev"])
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "a" / "table1.json").read_text())
+    assert data["seed"] == 5 and data["samples"] == 3 and data["dt"] == 0.03
+    assert data["volume_method"] == "chebyshev"
+    assert [s["scene"] for s in data["scenes"]] == [1, 2, 3]
+    for s in data["scenes"]:
+        assert s["cbf_qp"]["n"] == 3
+        assert [f["alpha_v"] for f in s["fs_cbf_qp"]] == [0.8, 1.0, 2.0]
+        for f in [s["cbf_qp"], *s["fs_cbf_qp"]]:
+            assert 0 < f["mean"] <= 7.0
+    with (tmp_path / "a" / "samples.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3 * 3 * 4
+    # the same draws for every controller of a scene
+    first = {(r["scene"], r["sample"]): r["px"] for r in rows if r["controller"] == "cbf_qp"}
+    assert all(first[(r["scene"], r["sample"])] == r["px"] for r in rows)
+    assert all(r["end"] in {"horizon", "INFEASIBLE", "NOT_CONVERGED", "BAD_INPUT"} for r in rows)
+    md = (tmp_path / "a" / "table1.md").read_text()
+    assert "| scene | T1 (CBF-QP)" in md and "[1.67]" in md  # next to the paper's numbers
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "b"), "--method", "chebyshev"])
+    assert res.exit_code == 0, res.output
+    again = json.loads((tmp_path / "b" / "table1.json").read_text())
+    assert again["scenes"] == data["scenes"]
+    assert (tmp_path / "a" / "samples.csv").read_text() == (
+        tmp_path / "b" / "samples.csv"
+    ).read_text()
+
+
+def test_crowd_run_rejects_a_bad_controller(tmp_path):
+    res = runner.invoke(app, ["crowd", "run", "--out", str(tmp_path), "--controller", "mpc"])
+    assert res.exit_code != 0
+    assert "--controller" in res.output

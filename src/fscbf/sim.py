@@ -42,7 +42,8 @@ class Trajectory(eqx.Module):
     - `t: (T+1,)`, `x: (T+1, n)` times and states (held after a stop);
     - `u: (T, m)`, `u_ref: (T, m)` filtered and nominal controls;
     - `status: (T,)` int32 :class:`~fscbf.QPStatus` per step, `NOT_RUN` after a stop;
-    - `h: (T+1, K)` barrier values, `h_mask: (T+1, K)` which were active;
+    - `h: (T+1, K)` barrier values, `h_mask: (T+1, K)` which were active (all `False`
+      after a stop);
     - `num_rows: (T,)` live rows of the polytope, `num_active: (T,)` rows active in the QP;
     - `margin: (T,)` `min_i (b_i - a_i u)` over live rows (>= 0 when `u` is feasible);
     - `A: (T, N, m)`, `b: (T, N)`, `mask: (T, N)` the polytopes, when recorded, else `None`;
@@ -187,7 +188,8 @@ def _rollout(
             "u_ref": u_ref,
             "status": jnp.where(running, status, NOT_RUN).astype(jnp.int32),
             "h": controller.barrier_values(t, x, env_k),
-            "h_mask": controller.barrier_mask(env_k),
+            # after a stop the held state meets a scene extrapolated in time: not recorded
+            "h_mask": controller.barrier_mask(env_k) & running,
             "num_rows": jnp.sum(P.mask).astype(jnp.int32),
             "num_active": jnp.sum(res.qp.active).astype(jnp.int32),
             "margin": jnp.min(resid),
@@ -202,13 +204,13 @@ def _rollout(
         running_next = running & (ok | (not stop_on_infeasible))
         return (x_next, env_next, running_next), rec
 
-    (x_T, env_T, _), rec = jax.lax.scan(
+    (x_T, env_T, running_T), rec = jax.lax.scan(
         step, (x0, env, jnp.asarray(True)), jnp.arange(steps, dtype=dtype)
     )
     t_T = t0 + steps * dt
     xs = jnp.concatenate([x0[None], rec["x_next"]])
     h_T = controller.barrier_values(t_T, x_T, env_T)[None]
-    hm_T = controller.barrier_mask(env_T)[None]
+    hm_T = (controller.barrier_mask(env_T) & running_T)[None]
     return Trajectory(
         t=t0 + dt * jnp.arange(steps + 1, dtype=dtype),
         x=xs,

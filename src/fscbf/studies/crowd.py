@@ -252,7 +252,8 @@ def _table1_markdown(res: dict[str, Any], paper: list[dict[str, Any]]) -> str:
             t1 = f"{c['mean']:.2f} ({c['std']:.2f}) [{p['T1']}]" if i == 0 else ""
             t2 = f"{f['mean']:.2f} ({f['std']:.2f}) [{p['T2'][i]}]"
             head = f"{s['scene']}" if i == 0 else ""
-            lines.append(f"| {head} | {t1} | {t2} | {f['alpha_v']} | {rng if i == 0 else ''} |")
+            cells = rng if i == 0 else " | ".join([""] * len(PARAMS))
+            lines.append(f"| {head} | {t1} | {t2} | {f['alpha_v']} | {cells} |")
     lines += ["", f"Wall time of the batch runs: {res['wall_s']:.1f} s (incl. compilation)."]
     return "\n".join(lines) + "\n"
 
