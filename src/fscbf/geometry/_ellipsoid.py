@@ -10,20 +10,26 @@ $$\phi_t(z) = -\log\det B - \tfrac1t \sum_i
   \log\big((b_i - a_i d)^2 - \|B a_i\|^2\big),$$
 
 from the Chebyshev ball up to a duality gap $\nu / t \le 10^{-9}$ in $\log\det B$
-($\nu = m + 2N$): Newton steps that try the full step first, then the damped step
-$1 / (1 + \lambda)$ (feasible by self-concordance) with a few halvings against round-off,
-and loose centring except at the last `t`. (Fraction-to-the-boundary steps with a
-central-path predictor took fewer Newton steps but ran slower under `vmap`.)
+($\nu = m + 2N$), in one flat loop of Newton steps on $F = t\,\phi_t$. Gradient and
+Hessian are closed forms (row $i$: $s_i = b_i - a_i d$, $y_i = B a_i$, slack
+$q_i = s_i^2 - \|y_i\|^2$; the $\log\det$ terms through $B^{-1}$), solved by an unrolled
+Cholesky. Step rule: along the Newton direction every slack is a quadratic in the step
+length $h$ (and so is $\det B$ for $m = 2$; for $m \ge 3$ the Dikin bound
+$h \le 1 / \|B^{-1/2}\Delta B\,B^{-1/2}\|_F$ keeps $B \succ 0$), so the largest feasible
+$h$ is a smallest positive root in closed form; the step is
+$\min(1, 0.8\,h_{\max})$, no line search. Stopping rule: $t \leftarrow 20t$ once the
+Newton decrement $\lambda^2 < 1$, and the loop ends at the last $t$ once
+$\lambda^2 < 10^{-8}$ (or after 200 steps: `NOT_CONVERGED`). Unboundedness (for $m = 2$)
+is a closed-form test for a recession direction; for other $m$, the bounding-box LPs.
 
 The gradient with respect to `A`, `b` is implicit differentiation of the optimality
 condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_vjp`):
 $\bar\theta = -(\partial_\theta \nabla_z\phi_t)^\top H^{-1} \bar z$ with the Newton Hessian
-$H = \nabla_z^2\phi_t$, never an unrolled iteration.
+$H = \nabla_z^2\phi_t$ (the same closed form and small Cholesky), never an unrolled
+iteration.
 """
 
 from __future__ import annotations
-
-from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -32,7 +38,7 @@ from jax import Array
 
 from ..polytope import Polytope
 from ._chebyshev import bounding_box, chebyshev_ball, unit_ball_volume
-from ._status import GeometryStatus, clean_rows
+from ._status import GeometryStatus, Rows, clean_rows
 
 GAP = 1e-9  # final duality gap in log det B
 T0 = 1.0  # initial barrier parameter
@@ -40,7 +46,8 @@ MU = 20.0  # barrier parameter growth per centring
 MAX_NEWTON = 200
 CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
 CENTRED_FINAL = 1e-8  # ... and the last one (t phi_t within 1e-8 of its minimum)
-SAFEGUARD = 8  # halvings tried if a damped step still leaves the domain (round-off)
+FRAC = 0.8  # fraction of the step to the boundary of the domain
+RECESSION_TOL = 1e-12  # |a_j . rot90(a_i)| below this counts as parallel (m = 2)
 
 
 class Ellipsoid(eqx.Module):
@@ -69,45 +76,6 @@ def _pack(B: Array, d: Array) -> Array:
     return jnp.concatenate([B[_tri(B.shape[0])], d])
 
 
-def _logdet(B: Array) -> Array:
-    """`log det B`, `-inf` unless `B` is positive definite; closed forms for m <= 3."""
-    m = B.shape[0]
-    if m == 1:
-        det, pd = B[0, 0], B[0, 0] > 0
-    elif m == 2:
-        det = B[0, 0] * B[1, 1] - B[0, 1] ** 2
-        pd = (B[0, 0] > 0) & (det > 0)
-    elif m == 3:
-        m2 = B[0, 0] * B[1, 1] - B[0, 1] ** 2
-        det = (
-            B[0, 0] * (B[1, 1] * B[2, 2] - B[1, 2] ** 2)
-            - B[0, 1] * (B[0, 1] * B[2, 2] - B[1, 2] * B[0, 2])
-            + B[0, 2] * (B[0, 1] * B[1, 2] - B[1, 1] * B[0, 2])
-        )
-        pd = (B[0, 0] > 0) & (m2 > 0) & (det > 0)
-    else:
-        L = jnp.linalg.cholesky(B)
-        return jnp.where(jnp.all(jnp.isfinite(L)), 2.0 * jnp.sum(jnp.log(jnp.diag(L))), -jnp.inf)
-    return jnp.where(pd, jnp.log(jnp.where(pd, det, 1.0)), -jnp.inf)
-
-
-def _soc_slack(z: Array, a_i: Array, b_i: Array, m: int) -> Array:
-    B, d = _unpack(z, m)
-    Ba = B @ a_i
-    return (b_i - a_i @ d) ** 2 - Ba @ Ba
-
-
-def _phi(z: Array, a: Array, b: Array, live: Array, t: Array, m: int) -> Array:
-    """`phi_t(z)`, the objective `_solve` minimises (it expands the same `_soc_slack`
-    into precomputed quadratics); used by the implicit VJP."""
-    B, d = _unpack(z, m)
-    q = jax.vmap(lambda ai, bi: _soc_slack(z, ai, bi, m))(a, b)
-    inside = jnp.where(live, (q > 0) & (b - a @ d > 0), True)
-    barrier = jnp.sum(jnp.where(live, jnp.log(jnp.where(live & (q > 0), q, 1.0)), 0.0))
-    val = -_logdet(B) - barrier / t
-    return jnp.where(jnp.all(inside), val, jnp.inf)
-
-
 class _N(eqx.Module):
     z: Array
     t: Array
@@ -115,67 +83,154 @@ class _N(eqx.Module):
     done: Array
 
 
-def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array]:
-    """Barrier path following from a strictly feasible `z0`; returns `(z, t, iterations)`.
+def _pairs(m: int) -> list[list[tuple[int, int]]]:
+    """`vech` coordinate `k` of `B` is `sum_{(p, q) in pairs[k]} B_pq` -- the symmetric
+    unit matrix `E_k` as a list of its nonzero `(row, col)`, in `triu_indices` order."""
+    return [[(p, q), (q, p)] if p != q else [(p, p)] for p in range(m) for q in range(p, m)]
 
-    Each SOC slack `q_i(z)` is quadratic in `z`, so its gradient and Hessian come from
-    constants computed once (`q_i = q0_i + g0_i z + z^T Q_i z / 2`): a Newton step costs
-    a few `(N, n_z, n_z)` contractions, not an automatic Hessian.
-    """
+
+def _mat(z: Array, m: int) -> list[list[Array]]:
+    """`B` of `z` as nested lists of scalars (unrolled; `m` is tiny)."""
+    k = {(p, q): i for i, (p, q) in enumerate((p, q) for p in range(m) for q in range(p, m))}
+    return [[z[k[(min(p, q), max(p, q))]] for q in range(m)] for p in range(m)]
+
+
+def _inv_det(B: list[list[Array]], m: int) -> tuple[list[list[Array]], Array]:
+    """`(B^{-1}, det B)` by the adjugate for `m <= 3`, LAPACK otherwise."""
+    if m == 1:
+        return [[1.0 / B[0][0]]], B[0][0]
+    if m == 2:
+        det = B[0][0] * B[1][1] - B[0][1] * B[1][0]
+        return [[B[1][1] / det, -B[0][1] / det], [-B[1][0] / det, B[0][0] / det]], det
+    if m == 3:
+        cof = [
+            [
+                B[(j + 1) % 3][(i + 1) % 3] * B[(j + 2) % 3][(i + 2) % 3]
+                - B[(j + 1) % 3][(i + 2) % 3] * B[(j + 2) % 3][(i + 1) % 3]
+                for j in range(3)
+            ]
+            for i in range(3)
+        ]  # cof[i][j] = adj(B)_ij
+        det = B[0][0] * cof[0][0] + B[0][1] * cof[1][0] + B[0][2] * cof[2][0]
+        return [[cof[i][j] / det for j in range(3)] for i in range(3)], det
+    Bm = jnp.stack([jnp.stack(r) for r in B])
+    C = jnp.linalg.inv(Bm)
+    return [[C[i, j] for j in range(m)] for i in range(m)], jnp.linalg.det(Bm)
+
+
+def _chol_solve(H: list[list[Array]], r: list[Array]) -> list[Array]:
+    """Solve `H x = r` for a small SPD `H` by an unrolled Cholesky: plain scalar ops
+    that XLA fuses, far faster under `vmap` than a batched LAPACK call."""
+    n = len(r)
+    tiny = jnp.finfo(jnp.result_type(r[0])).tiny
+    L: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
+    for j in range(n):
+        dj = H[j][j] - sum(L[j][k] ** 2 for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(dj, tiny))
+        for i in range(j + 1, n):
+            L[i][j] = (H[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y: list[Array] = []
+    for i in range(n):
+        y.append((r[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x: list[Array] = [None] * n  # type: ignore[list-item]
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return x
+
+
+def _first_root(c0: Array, c1: Array, c2: Array) -> Array:
+    """The smallest `h > 0` with `c0 + c1 h + c2 h^2 = 0` for `c0 > 0` (`inf` if none),
+    in the cancellation-free form."""
+    disc = c1 * c1 - 4.0 * c2 * c0
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    lo = 2.0 * c0 / jnp.where(c1 < 0, sq - c1, 1.0)  # c1 < 0: the smaller positive root
+    hi = (c1 + sq) / jnp.where(c2 < 0, -2.0 * c2, 1.0)  # c1 >= 0, c2 < 0: the one root
+    h = jnp.where(c1 < 0, lo, jnp.where(c2 < 0, hi, jnp.inf))
+    return jnp.where(disc >= 0, h, jnp.inf)
+
+
+def _newton(  # type: ignore[no-untyped-def]
+    z: Array, t: Array, ac: list[Array], b: Array, live: Array, m: int
+):
+    """Gradient and Hessian of `F = t phi_t = -t log det B - sum_i log q_i` at `z`, in
+    closed form. Row `i`: `s_i = b_i - a_i d`, `y_i = B a_i`, `q_i = s_i^2 - |y_i|^2`;
+    `dq_i/dB_k = -2 y_i^T E_k a_i`, `dq_i/dd = -2 s_i a_i`, and `sum_i w_i d^2 q_i` is
+    `2 M` on `d` and `-2 tr(E_k E_l M)` on `B`, `M = sum_i w_i a_i a_i^T`."""
+    S = _pairs(m)
+    nb = len(S)
+    B = _mat(z, m)
+    d = [z[nb + j] for j in range(m)]
+    y = [sum(B[p][q] * ac[q] for q in range(m)) for p in range(m)]
+    s = b - sum(ac[j] * d[j] for j in range(m))
+    q = s * s - sum(yp * yp for yp in y)
+    w = jnp.where(live, 1.0 / jnp.where(live, q, 1.0), 0.0)
+    G = [-2.0 * sum(y[al] * ac[be] for al, be in Sk) for Sk in S]
+    G += [-2.0 * s * ac[j] for j in range(m)]
+    M = [[jnp.sum(w * ac[i] * ac[j]) for j in range(m)] for i in range(m)]
+    C, det = _inv_det(B, m)
+    n = nb + m
+    wG = [w * Gk for Gk in G]
+    g = [-jnp.sum(wG[k]) for k in range(n)]
+    for k in range(nb):
+        g[k] = g[k] - t * sum(C[be][al] for al, be in S[k])
+    Hld = [
+        [sum(C[be][ga] * C[de][al] for al, be in S[k] for ga, de in S[l]) for l in range(nb)]
+        for k in range(nb)
+    ]
+    H: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
+    for k in range(n):
+        for l in range(k, n):
+            h = jnp.sum(wG[k] * wG[l])
+            if l < nb:
+                h = (
+                    h
+                    + t * Hld[k][l]
+                    + 2.0 * sum(M[de][al] for al, be in S[k] for ga, de in S[l] if be == ga)
+                )
+            elif k >= nb:
+                h = h - 2.0 * M[k - nb][l - nb]
+            H[k][l] = H[l][k] = h
+    return g, H, (B, y, s, q, det, Hld)
+
+
+def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array]:
+    """Barrier path following from a strictly feasible `z0`; returns `(z, t, iterations)`."""
     nz = z0.shape[0]
-    zero = jnp.zeros(nz, a.dtype)
-    q0 = jax.vmap(lambda ai, bi: _soc_slack(zero, ai, bi, m))(a, b)
-    g0 = jax.vmap(lambda ai, bi: jax.grad(_soc_slack)(zero, ai, bi, m))(a, b)
-    Q = jax.vmap(lambda ai, bi: jax.hessian(_soc_slack)(zero, ai, bi, m))(a, b)  # (N, nz, nz)
-    da = jnp.zeros((a.shape[0], nz), a.dtype).at[:, nz - m :].set(-a)  # lin_i = b_i + da_i z
+    nb = nz - m
+    ac = [a[:, j] for j in range(m)]
     nu = m + 2.0 * jnp.sum(live)
     t_max = jnp.asarray(nu / GAP, a.dtype)
-    halvings = 0.5 ** jnp.arange(SAFEGUARD, dtype=a.dtype)
-    logdet = lambda z: _logdet(_unpack(z, m)[0])  # noqa: E731
 
-    def phi_line(z: Array, step: Array, q: Array, lin: Array, t: Array) -> Callable:
-        """`h -> phi_t(z + h step)`: the slacks are quadratic (SOC) and linear in `h`, so
-        every candidate step costs O(N), not a fresh contraction with `Q`."""
-        dq = (g0 + jnp.einsum("nij,j->ni", Q, z)) @ step
-        qq = jnp.einsum("nij,i,j->n", Q, step, step)
-        dl = da @ step
-
-        def at(h: Array) -> Array:
-            qh = q + h * dq + 0.5 * h * h * qq
-            inside = jnp.where(live, (qh > 0) & (lin + h * dl > 0), True)
-            bar = jnp.sum(jnp.where(live, jnp.log(jnp.where(live & (qh > 0), qh, 1.0)), 0.0))
-            return jnp.where(jnp.all(inside), -logdet(z + h * step) - bar / t, jnp.inf)
-
-        return at
-
-    def body(s: _N) -> _N:
-        Qz = jnp.einsum("nij,j->ni", Q, s.z)
-        q = q0 + g0 @ s.z + 0.5 * (Qz @ s.z)
-        lin = b + da @ s.z
-        gq = g0 + Qz  # (N, nz)
-        w = jnp.where(live, 1.0 / jnp.where(live, q, 1.0), 0.0)
-        g = -jax.grad(logdet)(s.z) - (w @ gq) / s.t
-        H = (
-            -jax.hessian(logdet)(s.z)
-            + (jnp.einsum("n,ni,nj->ij", w**2, gq, gq) - jnp.einsum("n,nij->ij", w, Q)) / s.t
-        )
-        step = -jnp.linalg.solve(H, g)
-        line = phi_line(s.z, step, q, lin, s.t)
-        val = line(jnp.zeros((), a.dtype))
-        dec = s.t * -(g @ step)  # Newton decrement^2 of the self-concordant t * phi_t
-        tau = jnp.where(dec > 0.0625, 1.0 / (1.0 + jnp.sqrt(jnp.maximum(dec, 0.0))), 1.0)
-        # a full step first when it is feasible and decreasing: faster than the damped one
-        cand = jnp.concatenate([jnp.ones(1, a.dtype), tau * halvings])
-        trial = jax.vmap(line)(cand)
-        good = jnp.isfinite(trial) & (trial <= val + 0.25 * cand * (g @ step))
-        good = good.at[1:].set(good[1:] | (jnp.isfinite(trial[1:]) & (trial[1:] <= val)))
-        k = jnp.argmax(good)
-        moved = jnp.any(good) & jnp.isfinite(dec)
-        z = jnp.where(moved, s.z + cand[k] * step, s.z)
-        last = s.t >= t_max
-        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | ~moved
-        t = jnp.where(centred & ~last, jnp.minimum(s.t * MU, t_max), s.t)
-        it = s.it + 1
+    def body(st: _N) -> _N:
+        g, H, (B, y, s, q, det, Hld) = _newton(st.z, st.t, ac, b, live, m)
+        dz = _chol_solve(H, [-gk for gk in g])
+        dec = -sum(gk * dk for gk, dk in zip(g, dz, strict=True))  # Newton decrement^2 of F
+        dB = _mat(jnp.stack(dz), m)
+        ds = -sum(ac[j] * dz[nb + j] for j in range(m))
+        dy = [sum(dB[p][r] * ac[r] for r in range(m)) for p in range(m)]
+        c1 = 2.0 * (s * ds - sum(yp * dp for yp, dp in zip(y, dy, strict=True)))
+        c2 = ds * ds - sum(dp * dp for dp in dy)
+        h_soc = jnp.min(jnp.where(live, _first_root(q, c1, c2), jnp.inf))
+        if m == 2:
+            h_pd = _first_root(
+                det,
+                B[0][0] * dB[1][1] + B[1][1] * dB[0][0] - 2.0 * B[0][1] * dB[0][1],
+                dB[0][0] * dB[1][1] - dB[0][1] ** 2,
+            )
+        elif m == 1:
+            h_pd = jnp.where(
+                dB[0][0] < 0, -B[0][0] / jnp.where(dB[0][0] < 0, dB[0][0], -1.0), jnp.inf
+            )
+        else:
+            quad = sum(dz[k] * dz[l] * Hld[k][l] for k in range(nb) for l in range(nb))
+            h_pd = 1.0 / jnp.sqrt(jnp.maximum(quad, 0.0))
+        h = jnp.minimum(1.0, FRAC * jnp.minimum(h_soc, h_pd))
+        ok = jnp.isfinite(dec) & jnp.isfinite(h)
+        z = jnp.where(ok, st.z + h * jnp.stack(dz), st.z)
+        last = st.t >= t_max
+        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | ~ok
+        t = jnp.where(centred & ~last, jnp.minimum(st.t * MU, t_max), st.t)
+        it = st.it + 1
         return _N(z=z, t=t, it=it, done=(centred & last) | (it >= MAX_NEWTON))
 
     init = _N(
@@ -197,17 +252,49 @@ def _fwd(a, b, live, z0, t_fin):  # type: ignore[no-untyped-def]
 
 
 def _bwd(res, zbar):  # type: ignore[no-untyped-def]
+    """`theta_bar = -(d_theta grad phi_t)^T H^{-1} zbar`. With `F = t phi_t` and
+    `v = (d^2 F)^{-1} zbar` this is `d_theta sum_i r_i / q_i`, `r_i = Dq_i(z)[v]` (the
+    `log det` term does not depend on `A`, `b`): one small solve, first-order autodiff."""
     a, b, live, z, t = res
     m = a.shape[1]
-    grad_z = lambda z_, a_, b_: jax.grad(_phi)(z_, a_, b_, live, t, m)  # noqa: E731
-    H = jax.hessian(_phi)(z, a, b, live, t, m)
-    w = jnp.linalg.solve(H, zbar)
-    _, vjp = jax.vjp(lambda a_, b_: grad_z(z, a_, b_), a, b)
-    abar, bbar = vjp(-w)
+    nb = z.shape[0] - m
+    ac = [a[:, j] for j in range(m)]
+    _, H, _ = _newton(z, t, ac, b, live, m)
+    v = jnp.stack(_chol_solve(H, [zbar[k] for k in range(z.shape[0])]))
+    B, V = _mat(z, m), _mat(v, m)
+
+    def f(a_: Array, b_: Array) -> Array:
+        ac_ = [a_[:, j] for j in range(m)]
+        s = b_ - sum(ac_[j] * z[nb + j] for j in range(m))
+        y = [sum(B[p][q] * ac_[q] for q in range(m)) for p in range(m)]
+        vy = [sum(V[p][q] * ac_[q] for q in range(m)) for p in range(m)]
+        q = s * s - sum(yp * yp for yp in y)
+        r = -2.0 * s * sum(ac_[j] * v[nb + j] for j in range(m)) - 2.0 * sum(
+            yp * vp for yp, vp in zip(y, vy, strict=True)
+        )
+        return jnp.sum(jnp.where(live, r / jnp.where(live, q, 1.0), 0.0))
+
+    abar, bbar = jax.grad(f, argnums=(0, 1))(a, b)
     return abar, bbar, None, jnp.zeros_like(z), jnp.zeros_like(t)
 
 
 _optimal_z.defvjp(_fwd, _bwd)
+
+
+def _unbounded(P: Polytope, rows: Rows) -> Array:
+    """Whether `P` has a recession direction `v != 0` (`a_i v <= 0` on every live row).
+
+    For `m = 2` in closed form: the cone of such `v` is the plane (no live rows) or has
+    its edges on lines `a_i v = 0`, so it is nonzero iff some `v = +-rot90(a_i)` is in
+    it -- an `(N, N)` sign test, no LP. Otherwise the bounding-box LPs decide."""
+    if P.A.shape[1] != 2:
+        return bounding_box(P)[2] == GeometryStatus.UNBOUNDED
+    a = jax.lax.stop_gradient(rows.a)
+    cross = a[:, None, 0] * a[None, :, 1] - a[:, None, 1] * a[None, :, 0]  # a_j . rot90(a_i)
+    dead = ~rows.live[None, :]
+    fwd = jnp.all((cross <= RECESSION_TOL) | dead, axis=1)
+    bwd = jnp.all((cross >= -RECESSION_TOL) | dead, axis=1)
+    return ~jnp.any(rows.live) | jnp.any(rows.live & (fwd | bwd))
 
 
 @eqx.filter_jit
@@ -223,11 +310,10 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     N, m = P.A.shape
     rows = clean_rows(P)
     ball = chebyshev_ball(jax.lax.stop_gradient(P))
-    _, _, box_status = bounding_box(P)
     status = jnp.where(
         ball.status != GeometryStatus.OK,
         ball.status,
-        jnp.where(box_status == GeometryStatus.UNBOUNDED, GeometryStatus.UNBOUNDED, ball.status),
+        jnp.where(_unbounded(P, rows), GeometryStatus.UNBOUNDED, ball.status),
     ).astype(jnp.int32)
     ok = status == GeometryStatus.OK
     # solve on a harmless unit box where there is nothing to solve, so vmap stays finite
