@@ -17,7 +17,7 @@ Cholesky. Step rule: along the Newton direction every slack is a quadratic in th
 length $h$ (and so is $\det B$ for $m = 2$; for $m \ge 3$ the Dikin bound
 $h \le 1 / \|B^{-1/2}\Delta B\,B^{-1/2}\|_F$ keeps $B \succ 0$), so the largest feasible
 $h$ is a smallest positive root in closed form; the step is
-$\min(1, 0.8\,h_{\max})$, no line search. Stopping rule: $t \leftarrow 20t$ once the
+$\min(1, 0.75\,h_{\max})$, no line search. Stopping rule: $t \leftarrow 30t$ once the
 Newton decrement $\lambda^2 < 1$, and the loop ends at the last $t$ once
 $\lambda^2 < 10^{-8}$ (or after 200 steps: `NOT_CONVERGED`). Unboundedness (for $m = 2$)
 is a closed-form test for a recession direction; for other $m$, the bounding-box LPs.
@@ -41,12 +41,12 @@ from ._chebyshev import bounding_box, chebyshev_ball, unit_ball_volume
 from ._status import GeometryStatus, Rows, clean_rows
 
 GAP = 1e-9  # final duality gap in log det B
-T0 = 1.0  # initial barrier parameter
-MU = 20.0  # barrier parameter growth per centring
+T0 = 10.0  # initial barrier parameter
+MU = 30.0  # barrier parameter growth per centring
 MAX_NEWTON = 200
 CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
 CENTRED_FINAL = 1e-8  # ... and the last one (t phi_t within 1e-8 of its minimum)
-FRAC = 0.8  # fraction of the step to the boundary of the domain
+FRAC = 0.75  # fraction of the step to the boundary of the domain
 RECESSION_TOL = 1e-12  # |a_j . rot90(a_i)| below this counts as parallel (m = 2)
 
 
