@@ -28,7 +28,21 @@ def test_three_circles_writes_figure_and_summary(tmp_path):
 
 def test_crowd_run_writes_figures_animation_and_summary(tmp_path):
     res = runner.invoke(
-        app, ["crowd", "run", "--out", str(tmp_path), "--dt", "0.03", "--method", "chebyshev"]
+        app,
+        [
+            "crowd",
+            "run",
+            "--out",
+            str(tmp_path),
+            "--dt",
+            "0.03",
+            "--method",
+            "chebyshev",
+            "--time",
+            "0.3",
+            "--time",
+            "1.2",
+        ],
     )
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "summary.json").read_text())

@@ -101,6 +101,9 @@ def crowd_run(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the --table-scene draw.")] = 0,
     animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
+    time: Annotated[
+        list[float] | None, typer.Option(help="Times of the polygon panels (repeatable).")
+    ] = None,
     scenario: Scenario = None,
 ) -> None:
     """One rollout per controller: paths, feasible polygons, volume, animation."""
@@ -123,6 +126,7 @@ def crowd_run(
         table_scene=table_scene,
         seed=seed,
         animate=animate,
+        times=time,
         scenario=scenario or study.SCENARIO,
     )
     _print_summary("crowd run", summary)

@@ -378,13 +378,15 @@ def run(
     table_scene: int | None = None,
     seed: int = 0,
     animate: bool = True,
+    times: Sequence[float] | None = None,
     scenario: str | os.PathLike = SCENARIO,
 ) -> dict[str, Any]:
     """One rollout per controller; writes `paths.png`, `polygons.png` (Fig. 5 c-f),
     `volume.png`, `summary.json` and (with `animate`) `crowd_<controller>.gif` under `out`.
 
     With `table_scene` in {1, 2, 3}, the start and gains are one draw (`seed`) from that
-    Table 1 scene's ranges; else the scenario's start with `k_x`, `k_v` overrides."""
+    Table 1 scene's ranges; else the scenario's start with `k_x`, `k_v` overrides.
+    `times` are the polygon panels' times (default the scenario's `snapshot_times`)."""
     from .. import viz
 
     sc = load_scenario(scenario)
@@ -445,7 +447,7 @@ def run(
         goal,
         title=f"k_v = {float(kv):.2f}, k_x = {float(kx):.2f}",
     )
-    viz.plot_polygon_grid(str(figs["polygons"]), trajs, sc["snapshot_times"])
+    viz.plot_polygon_grid(str(figs["polygons"]), trajs, times or sc["snapshot_times"])
     series = {}
     for name, tr in trajs.items():
         k = int(tr.steps_run)
