@@ -173,7 +173,13 @@ class Barrier(AbstractBarrier):
 
 
 def _pos(x: Array, index: tuple[int, int]) -> Array:
-    return x[jnp.asarray(index)]
+    # static slices, not a gather: small ops XLA fuses
+    return jnp.stack([x[index[0]], x[index[1]]])
+
+
+def _sq(d: Array) -> Array:
+    # not `d @ d`: a dot is a separate kernel on XLA:CPU, and under vmap a batched GEMM
+    return jnp.sum(d * d)
 
 
 class Circle(AbstractBarrier):
@@ -208,7 +214,7 @@ class Circle(AbstractBarrier):
 
     def __call__(self, t: Array, x: Array, env: Any) -> Array:
         d = _pos(x, self.position_index) - self.center_at(t)
-        return d @ d - jnp.asarray(self.radius) ** 2
+        return _sq(d) - jnp.asarray(self.radius) ** 2
 
 
 class EnvCircle(AbstractBarrier):
@@ -224,7 +230,7 @@ class EnvCircle(AbstractBarrier):
 
     def __call__(self, t: Array, x: Array, env: Env) -> Array:
         d = _pos(x, self.position_index) - env.position_at(self.slot, t)
-        return d @ d - jnp.asarray(self.radius) ** 2
+        return _sq(d) - jnp.asarray(self.radius) ** 2
 
     def active(self, env: Env) -> Array:
         return env.active[self.slot]
@@ -248,7 +254,7 @@ class Halfspace(AbstractBarrier):
             raise ValueError(f"`normal` must have shape (2,); got {jnp.shape(self.normal)}.")
 
     def __call__(self, t: Array, x: Array, env: Any) -> Array:
-        return jnp.asarray(self.normal) @ _pos(x, self.position_index) - self.offset
+        return jnp.sum(jnp.asarray(self.normal) * _pos(x, self.position_index)) - self.offset
 
 
 # --------------------------------------------------------------------------- HOCBF rows

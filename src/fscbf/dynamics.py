@@ -58,7 +58,8 @@ class AbstractDynamics(eqx.Module):
 
     def __call__(self, x: Array, u: Array) -> Array:
         """State derivative `f(x) + g(x) u`: `x: (n,)`, `u: (m,)` -> `(n,)`."""
-        return self.f(x) + self.g(x) @ u
+        # elementwise, not `g @ u`: tiny dots are separate kernels on XLA:CPU
+        return self.f(x) + jnp.sum(self.g(x) * u[None, :], axis=-1)
 
     def position(self, x: Array) -> Array:
         """Planar position `(2,)` of the robot in state `x: (n,)`."""

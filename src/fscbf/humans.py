@@ -102,7 +102,7 @@ class SocialForce(eqx.Module):
         )(r_safe, speed, e)
         f = jnp.where(off[..., None], -grad, 0.0)
         cosphi = jnp.cos(jnp.deg2rad(self.fov_deg) / 2)
-        seen = jnp.einsum("aj,abj->ab", e, -f) > jnp.sqrt(jnp.sum(f**2, axis=-1)) * cosphi
+        seen = jnp.sum(e[:, None, :] * -f, axis=-1) > jnp.sqrt(jnp.sum(f**2, axis=-1)) * cosphi
         w = jnp.where(seen, 1.0, self.out_of_view)
         return w[..., None] * f
 
