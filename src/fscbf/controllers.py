@@ -22,7 +22,7 @@ from .constraints import feasible_polytope
 from .dynamics import AbstractDynamics
 from .geometry import METHODS, GeometryStatus, chebyshev_ball, volume_result
 from .polytope import Polytope
-from .qp import QPResult, cbf_qp, solve_qp
+from .qp import QPResult, cbf_qp
 
 __all__ = ["CBFQP", "FSCBFQP", "FSInfo", "FilterResult"]
 
@@ -57,7 +57,7 @@ class FilterResult(eqx.Module):
     - `u_ref: (m,)` the nominal control it was asked to track;
     - `status: ()` int32 :class:`~fscbf.QPStatus`;
     - `qp`: the full :class:`~fscbf.QPResult` (active set, multipliers, conflict rows);
-      for the FS-CBF-QP it is the QP in `(u, delta)` whose last row is the FS row;
+      for the FS-CBF-QP it is the QP in `(u, sqrt(M) delta)` whose last row is the FS row;
     - `polytope`: the feasible polytope `U_c(t, x)`: `A: (N, m)`;
     - `fs`: the :class:`FSInfo` of an FS-CBF-QP step, else `None`.
     """
@@ -252,10 +252,10 @@ class FSCBFQP(AbstractFilter):
 
         V, pullback, (status, P) = eqx.filter_vjp(vol, t, x, env, has_aux=True)
         gt, gx, genv = pullback(jnp.ones_like(V))
-        drift = gt + gx @ self.dynamics.f(x)
+        drift = gt + jnp.sum(gx * self.dynamics.f(x))  # elementwise: no tiny dots on CPU
         if self.env_rate is not None and env is not None:
             drift = drift + _tree_dot(genv, self.env_rate(t, env, x))
-        return V, status, drift, gx @ self.dynamics.g(x), P
+        return V, status, drift, jnp.sum(gx[:, None] * self.dynamics.g(x), axis=0), P
 
     def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:
         V, vstatus, drift, lgv, P = self.volume_rate(t, x, env)
@@ -269,24 +269,25 @@ class FSCBFQP(AbstractFilter):
             h, scale = V_safe - eps, 1.0
         else:
             h, scale = jnp.log(V_safe / eps), 1.0 / V_safe
-        # -(dh/dx g) u + delta <= dh/dt|_drift + alpha_v h, in z = (u, delta)
-        a_fs = jnp.where(ok, jnp.concatenate([-scale * lgv, jnp.ones(1, dtype)]), 0.0)
+        # -(dh/dx g) u + delta <= dh/dt|_drift + alpha_v h, solved in z = (u, sqrt(M) delta)
+        # so that the objective is ||z - (u_ref, 0)||^2 and the QP takes its identity path
+        root_m = jnp.sqrt(jnp.asarray(self.penalty, dtype))
+        a_fs = jnp.concatenate([-scale * lgv, (1.0 / root_m)[None]])
+        a_fs = jnp.where(ok, a_fs, 0.0)
         b_fs = jnp.where(ok, scale * drift + self.alpha_v * h, 0.0)
         Q = Polytope(
             jnp.concatenate([jnp.concatenate([P.A, jnp.zeros((N, 1), dtype)], axis=1), a_fs[None]]),
             jnp.concatenate([P.b, b_fs[None]]),
             jnp.concatenate([P.mask, ok[None]]),
         )
-        H = jnp.diag(jnp.concatenate([jnp.ones(m, dtype), jnp.full(1, self.penalty, dtype)]))
-        c = jnp.concatenate([-jnp.asarray(u_ref, dtype), jnp.zeros(1, dtype)])
-        res = solve_qp(H, c, Q)
-        u, delta = res.u[:m], res.u[m]
+        res = cbf_qp(Q, jnp.concatenate([jnp.asarray(u_ref, dtype), jnp.zeros(1, dtype)]))
+        u, delta = res.u[:m], res.u[m] / root_m
         nan = jnp.asarray(jnp.nan, dtype)
         margin = chebyshev_ball(P).radius if self.margin else nan
         fs = FSInfo(
             volume=V,
             h_v=jnp.where(ok, h, nan),
-            dh_v=jnp.where(ok, scale * (drift + lgv @ u), nan),
+            dh_v=jnp.where(ok, scale * (drift + jnp.sum(lgv * u)), nan),
             slack=jnp.where(ok, delta, 0.0),
             volume_status=vstatus.astype(jnp.int32),
             fs_row=ok,
