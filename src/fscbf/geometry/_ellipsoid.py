@@ -9,9 +9,31 @@ of each second-order-cone row (Boyd & Vandenberghe, *Convex Optimization*, 8.4.2
 $$\phi_t(z) = -\log\det B - \tfrac1t \sum_i
   \log\big((b_i - a_i d)^2 - \|B a_i\|^2\big),$$
 
-from the Chebyshev ball up to a duality gap $\nu / t \le 10^{-9}$ in $\log\det B$
-($\nu = m + 2N$), in one flat loop of Newton steps on $F = t\,\phi_t$. Gradient and
-Hessian are closed forms (row $i$: $s_i = b_i - a_i d$, $y_i = B a_i$, slack
+in two Newton loops (each a flat `while_loop`, no `lax.cond`, so `vmap` pays each
+phase's own iteration count once). Rows are normalised, $\|a_i\| = 1$.
+
+*Phase I* finds a strictly interior start: barrier Newton on $x = (d, s)$ for the
+Chebyshev problem $\min s$ s.t. $\sigma_i = b_i - a_i d + s > 0$ (margin $r = -s$),
+$F_I = t s - \sum_i \log\sigma_i$, strictly feasible from $d = 0$,
+$s = \max_i(-b_i) + \beta$, $\beta = \max_i |b_i|$ (1 if all $b_i = 0$), with
+$t_0 = \sum_i 1/\sigma_i$; the same fraction-to-boundary step (each $\sigma_i$ is linear
+in the step), $t \leftarrow 30t$ once $\lambda^2 < 1$. At each such centred point, with
+the central-path gap estimate $g = N_{\text{live}} / t$ (so $r \le r^\star \lesssim r + g$):
+phase II starts once $r \ge \tfrac14 (r + g)$ (then $r > 0$); the polytope is `EMPTY`
+once $r + 2g \le \epsilon\,\beta$, $\epsilon = \max(10^{-10}, 100\,\varepsilon_{\text{mach}})$,
+i.e. when the Chebyshev radius is (up to the centring error) at most $10^{-10}$ times
+the largest normalised offset $\max_i |b_i|$ -- so a polytope thinner than that counts
+as empty, and one with $r^\star$ near the threshold may go either way. After 100
+phase-I steps: `NOT_CONVERGED`. For $m = 2$ a closed-form test finds a recession
+direction first (for other $m$, the bounding-box LPs decide `EMPTY` / `UNBOUNDED`);
+with one, phase I adds $\tfrac{\rho}{2}\|d\|^2$ to the objective
+($\rho = 10^{-6}/\beta$) so that it stays bounded, and decides only `EMPTY` (by the rule
+above) versus `UNBOUNDED`.
+
+*Phase II* is the path following above from $B = 0.7\,r I$ at the phase-I $d$ up to a
+duality gap $\nu / t \le 10^{-9}$ in $\log\det B$ ($\nu = m + 2N$), in one flat loop of
+Newton steps on $F = t\,\phi_t$. Gradient and Hessian are closed forms
+(row $i$: $s_i = b_i - a_i d$, $y_i = B a_i$, slack
 $q_i = s_i^2 - \|y_i\|^2$; the $\log\det$ terms through $B^{-1}$), solved by an unrolled
 Cholesky. Step rule: along the Newton direction every slack is a quadratic in the step
 length $h$ (and so is $\det B$ for $m = 2$; for $m \ge 3$ the Dikin bound
@@ -19,8 +41,7 @@ $h \le 1 / \|B^{-1/2}\Delta B\,B^{-1/2}\|_F$ keeps $B \succ 0$), so the largest 
 $h$ is a smallest positive root in closed form; the step is
 $\min(1, 0.75\,h_{\max})$, no line search. Stopping rule: $t \leftarrow 30t$ once the
 Newton decrement $\lambda^2 < 1$, and the loop ends at the last $t$ once
-$\lambda^2 < 10^{-8}$ (or after 200 steps: `NOT_CONVERGED`). Unboundedness (for $m = 2$)
-is a closed-form test for a recession direction; for other $m$, the bounding-box LPs.
+$\lambda^2 < 10^{-8}$ (or after 200 steps: `NOT_CONVERGED`).
 
 The gradient with respect to `A`, `b` is implicit differentiation of the optimality
 condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_vjp`):
@@ -37,7 +58,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Polytope
-from ._chebyshev import bounding_box, chebyshev_ball, unit_ball_volume
+from ._chebyshev import bounding_box, unit_ball_volume
 from ._status import GeometryStatus, Rows, clean_rows
 
 GAP = 1e-9  # final duality gap in log det B
@@ -47,6 +68,13 @@ MAX_NEWTON = 200
 CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
 CENTRED_FINAL = 1e-8  # ... and the last one (t phi_t within 1e-8 of its minimum)
 FRAC = 0.75  # fraction of the step to the boundary of the domain
+EMPTY_RTOL = 1e-10  # phase I: EMPTY once the Chebyshev radius is <= this * max|b_i|
+MU_I = 30.0  # phase-I barrier parameter growth per centring
+CENTRED_I = 1.0  # phase-I Newton decrement^2 that counts as centred
+START_FRAC = 0.25  # phase II starts once the margin r >= this * (r + nu_I / t)
+MAX_PHASE1 = 100
+START_B = 0.7  # phase II starts from B = START_B * r * I
+RHO = 1e-6  # phase-I proximal weight (relative to 1 / max|b_i|), with a recession direction
 RECESSION_TOL = 1e-12  # |a_j . rot90(a_i)| below this counts as parallel (m = 2)
 
 
@@ -74,6 +102,15 @@ def _unpack(z: Array, m: int) -> tuple[Array, Array]:
 
 def _pack(B: Array, d: Array) -> Array:
     return jnp.concatenate([B[_tri(B.shape[0])], d])
+
+
+class _P1(eqx.Module):
+    x: Array
+    t: Array
+    it: Array
+    empty: Array
+    stop: Array
+    done: Array
 
 
 class _N(eqx.Module):
@@ -281,14 +318,69 @@ def _bwd(res, zbar):  # type: ignore[no-untyped-def]
 _optimal_z.defvjp(_fwd, _bwd)
 
 
-def _unbounded(P: Polytope, rows: Rows) -> Array:
-    """Whether `P` has a recession direction `v != 0` (`a_i v <= 0` on every live row).
+def _phase1(  # type: ignore[no-untyped-def]
+    a: Array, b: Array, live: Array, rho: Array, m: int
+):
+    """Phase I: barrier Newton on `x = (d, s)` for the Chebyshev problem in the form
+    `min s + rho/2 |d|^2` s.t. `sigma_i = b_i - a_i d + s > 0` (unit rows; the margin is
+    `r = -s`), from `d = 0`, `s = max_i(-b_i) + scale`, `t0 = sum_i 1/sigma_i`. Returns
+    `(d, r, empty, iterations, capped)`."""
+    ac = [a[:, j] for j in range(m)]
+    n1 = jnp.sum(live).astype(a.dtype)
+    scale = jnp.max(jnp.where(live, jnp.abs(b), 0.0))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    tol = jnp.maximum(EMPTY_RTOL, 100.0 * jnp.finfo(a.dtype).eps) * scale
+    s0 = jnp.max(jnp.where(live, -b, -jnp.inf)) + scale
+    t0 = jnp.sum(jnp.where(live, 1.0 / jnp.where(live, b + s0, 1.0), 0.0))
+    rho = rho / scale
+    cs = [-c for c in ac] + [1.0]  # d sigma_i / d x
 
-    For `m = 2` in closed form: the cone of such `v` is the plane (no live rows) or has
-    its edges on lines `a_i v = 0`, so it is nonzero iff some `v = +-rot90(a_i)` is in
-    it -- an `(N, N)` sign test, no LP. Otherwise the bounding-box LPs decide."""
-    if P.A.shape[1] != 2:
-        return bounding_box(P)[2] == GeometryStatus.UNBOUNDED
+    def body(st: _P1) -> _P1:
+        x, t = st.x, st.t
+        sig = b - sum(ac[j] * x[j] for j in range(m)) + x[m]
+        w = jnp.where(live, 1.0 / jnp.where(live, sig, 1.0), 0.0)
+        w2 = w * w
+        g = [jnp.sum(w * ac[j]) + t * rho * x[j] for j in range(m)] + [t - jnp.sum(w)]
+        H: list[list[Array]] = [[None] * (m + 1) for _ in range(m + 1)]  # type: ignore[list-item]
+        for k in range(m + 1):
+            for l in range(k, m + 1):
+                h = jnp.sum(w2 * cs[k] * cs[l])
+                if k == l and k < m:
+                    h = h + t * rho
+                H[k][l] = H[l][k] = h
+        dx = _chol_solve(H, [-gk for gk in g])
+        dec = -sum(gk * dk for gk, dk in zip(g, dx, strict=True))
+        dsig = sum(cs[k] * dx[k] for k in range(m + 1))
+        neg = live & (dsig < 0)
+        h_max = jnp.min(jnp.where(neg, sig / jnp.where(neg, -dsig, 1.0), jnp.inf))
+        h = jnp.minimum(1.0, FRAC * h_max)
+        ok = jnp.isfinite(dec) & jnp.isfinite(h)
+        centred = (dec < CENTRED_I) | ~ok
+        r, gap = -x[m], n1 / t
+        empty = centred & (r + 2.0 * gap <= tol)  # 2x: a margin for inexact centring
+        stop = empty | (centred & (r >= START_FRAC * (r + gap)))
+        x = jnp.where(ok & ~stop, x + h * jnp.stack(dx), x)
+        t = jnp.where(centred & ~stop, t * MU_I, t)
+        it = st.it + 1
+        return _P1(x=x, t=t, it=it, empty=empty, stop=stop, done=stop | (it >= MAX_PHASE1))
+
+    init = _P1(
+        x=jnp.zeros(m + 1, a.dtype).at[m].set(s0),
+        t=t0,
+        it=jnp.asarray(0, jnp.int32),
+        empty=jnp.asarray(False),
+        stop=jnp.asarray(False),
+        done=jnp.asarray(False),
+    )
+    out = jax.lax.while_loop(lambda s: ~s.done, body, init)
+    return out.x[:m], -out.x[m], out.empty, out.it, ~out.stop
+
+
+def _recession(rows: Rows) -> Array:
+    """Whether the `m = 2` polytope has a recession direction `v != 0` (`a_i v <= 0` on
+    every live row), in closed form: the cone of such `v` is the plane (no live rows) or
+    has its edges on lines `a_i v = 0`, so it is nonzero iff some `v = +-rot90(a_i)` is
+    in it -- an `(N, N)` sign test, no LP."""
     a = jax.lax.stop_gradient(rows.a)
     cross = a[:, None, 0] * a[None, :, 1] - a[:, None, 1] * a[None, :, 0]  # a_j . rot90(a_i)
     dead = ~rows.live[None, :]
@@ -304,34 +396,62 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`.
 
     **Returns:** an :class:`Ellipsoid`; for an empty, unbounded or bad polytope, `status`
-    says so and `B = 0`, `d` = the Chebyshev centre (or NaN for bad input).
-    Differentiable in `P.A`, `P.b` by implicit differentiation.
+    says so and `B = 0`, `d` = the phase-I point (for an empty polytope: an approximate
+    least-violating centre; 0 for bad input). `iterations` counts the Newton steps of
+    both phases. Differentiable in `P.A`, `P.b` by implicit differentiation.
     """
     N, m = P.A.shape
-    rows = clean_rows(P)
-    ball = chebyshev_ball(jax.lax.stop_gradient(P))
-    status = jnp.where(
-        ball.status != GeometryStatus.OK,
-        ball.status,
-        jnp.where(_unbounded(P, rows), GeometryStatus.UNBOUNDED, ball.status),
-    ).astype(jnp.int32)
-    ok = status == GeometryStatus.OK
-    # solve on a harmless unit box where there is nothing to solve, so vmap stays finite
+    rows_d = clean_rows(P)  # differentiable: phase II and its VJP
+    rows = jax.lax.stop_gradient(rows_d)
     eye = jnp.eye(m, dtype=rows.a.dtype)
     dummy_a = jnp.zeros_like(rows.a).at[: 2 * m].set(jnp.concatenate([eye, -eye])[: min(N, 2 * m)])
-    a = jnp.where(ok, rows.a, dummy_a) if N >= 2 * m else rows.a
-    b = jnp.where(ok, rows.b, 1.0)
-    live = jnp.where(ok, rows.live, jnp.arange(N) < 2 * m)
-    r0 = jnp.where(ok, ball.radius, 1.0)
-    c0 = jnp.where(ok, ball.center, 0.0)
-    z0 = _pack(0.5 * r0 * eye, c0)
-    z_star, t_fin, iters = jax.lax.stop_gradient(_solve(a, b, live, z0, m))
+    dummy_live = jnp.arange(N) < 2 * m
+
+    def substitute(use: Array, r: Rows) -> tuple[Array, Array, Array]:
+        """The rows, or a harmless unit box where there is nothing to solve (vmap-safe)."""
+        if N < 2 * m:
+            return r.a, jnp.where(use, r.b, 1.0), r.live
+        return (
+            jnp.where(use, r.a, dummy_a),
+            jnp.where(use, r.b, 1.0),
+            jnp.where(use, r.live, dummy_live),
+        )
+
+    if m == 2:
+        rec = _recession(rows)
+        pre = jnp.where(~jnp.any(rows.live), GeometryStatus.UNBOUNDED, GeometryStatus.OK)
+    else:  # exact bounding-box LPs: EMPTY / UNBOUNDED / NOT_CONVERGED as they say
+        rec = jnp.asarray(False)
+        pre = bounding_box(P)[2]
+    pre = jnp.where(
+        rows.bad,
+        GeometryStatus.BAD_INPUT,
+        jnp.where(rows.empty_zero_row, GeometryStatus.EMPTY, pre),
+    )
+    run1 = pre == GeometryStatus.OK
+    a1, b1, live1 = substitute(run1, rows)
+    c0, r0, empty, it1, capped = _phase1(a1, b1, live1, jnp.where(run1 & rec, RHO, 0.0), m)
+    status = jnp.where(
+        ~run1,
+        pre,
+        jnp.where(
+            empty,
+            GeometryStatus.EMPTY,
+            jnp.where(
+                capped, GeometryStatus.NOT_CONVERGED, jnp.where(rec, GeometryStatus.UNBOUNDED, pre)
+            ),
+        ),
+    ).astype(jnp.int32)
+    ok = status == GeometryStatus.OK
+    a, b, live = substitute(ok, rows_d)
+    z0 = _pack(START_B * jnp.where(ok, r0, 1.0) * eye, jnp.where(ok, c0, 0.0))
+    z_star, t_fin, it2 = jax.lax.stop_gradient(_solve(a, b, live, z0, m))
     z = _optimal_z(a, b, live, z_star, t_fin)  # the problem solved: dummy where not ok
     B, d = _unpack(z, m)
-    status = jnp.where((iters >= MAX_NEWTON) & ok, GeometryStatus.NOT_CONVERGED, status)
+    status = jnp.where((it2 >= MAX_NEWTON) & ok, GeometryStatus.NOT_CONVERGED, status)
     B = jnp.where(ok, B, 0.0)
-    d = jnp.where(ok, d, ball.center)
-    return Ellipsoid(B=B, d=d, status=status.astype(jnp.int32), iterations=iters)
+    d = jnp.where(ok, d, jnp.where(status == GeometryStatus.BAD_INPUT, 0.0, c0))
+    return Ellipsoid(B=B, d=d, status=status.astype(jnp.int32), iterations=it1 + it2)
 
 
 def ellipsoid_volume(P: Polytope) -> tuple[Array, Array]:
