@@ -70,6 +70,24 @@ def test_ellipsoid_against_clarabel(m):
         np.testing.assert_allclose(res.d[i], d, atol=1e-5)
 
 
+def test_ellipsoid_converges_on_thin_slivers():
+    """Slivers of width 1e-3..0.3 across the input box: the final centring used to stall at
+    the float64 round-off floor (about 26 of these 400 ended NOT_CONVERGED)."""
+    rng = np.random.default_rng(0)
+    A, b = [], []
+    for _ in range(400):
+        th, w, c = rng.uniform(0, np.pi), 10 ** rng.uniform(-3, -0.5), rng.uniform(-1, 1)
+        n = np.array([np.cos(th), np.sin(th)])
+        A.append(np.vstack([np.eye(2), -np.eye(2), n, -n]))
+        b.append(np.array([2, 2, 2, 2, c + w, w - c]))
+    A, b = np.asarray(A), np.asarray(b)
+    res = ell(A, b)
+    assert np.all(np.asarray(res.status) == GeometryStatus.OK)
+    for i in range(0, 400, 40):
+        B, _ = _clarabel_ellipsoid(A[i], b[i])
+        assert float(jnp.linalg.det(res.B[i])) == pytest.approx(np.linalg.det(B), rel=1e-5)
+
+
 @pytest.mark.parametrize("method", ["chebyshev", "ellipsoid", "smooth"])
 def test_gradients_against_finite_differences(method):
     rng = np.random.default_rng(5)

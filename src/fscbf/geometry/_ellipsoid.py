@@ -41,7 +41,9 @@ $h \le 1 / \|B^{-1/2}\Delta B\,B^{-1/2}\|_F$ keeps $B \succ 0$), so the largest 
 $h$ is a smallest positive root in closed form; the step is
 $\min(1, 0.75\,h_{\max})$, no line search. Stopping rule: $t \leftarrow 30t$ once the
 Newton decrement $\lambda^2 < 1$, and the loop ends at the last $t$ once
-$\lambda^2 < 10^{-8}$ (or after 200 steps: `NOT_CONVERGED`).
+$\lambda^2 < 10^{-8}$, or once $\lambda^2 < 10^{-6}$ and a step no longer halves it
+(the round-off floor of float64 at $t \sim 10^{10}$, seen on thin polygons), or after
+200 steps: `NOT_CONVERGED`.
 
 The gradient with respect to `A`, `b` is implicit differentiation of the optimality
 condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_vjp`):
@@ -67,6 +69,7 @@ MU = 30.0  # barrier parameter growth per centring
 MAX_NEWTON = 200
 CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
 CENTRED_FINAL = 1e-8  # ... and the last one (t phi_t within 1e-8 of its minimum)
+FLOOR = 1e-6  # ... or below this if a step no longer halves it (round-off floor at large t)
 FRAC = 0.75  # fraction of the step to the boundary of the domain
 EMPTY_RTOL = 1e-10  # phase I: EMPTY once the Chebyshev radius is <= this * max|b_i|
 MU_I = 30.0  # phase-I barrier parameter growth per centring
@@ -118,6 +121,7 @@ class _N(eqx.Module):
     t: Array
     it: Array
     done: Array
+    dec: Array  # the previous Newton decrement^2
 
 
 def _pairs(m: int) -> list[list[tuple[int, int]]]:
@@ -265,13 +269,21 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
         ok = jnp.isfinite(dec) & jnp.isfinite(h)
         z = jnp.where(ok, st.z + h * jnp.stack(dz), st.z)
         last = st.t >= t_max
-        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | ~ok
+        # Newton converges quadratically until round-off: at t ~ 1e10 the decrement can
+        # stall just above CENTRED_FINAL, which is as centred as float64 gets
+        stalled = last & (dec < FLOOR) & (dec > 0.5 * st.dec)
+        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | stalled | ~ok
         t = jnp.where(centred & ~last, jnp.minimum(st.t * MU, t_max), st.t)
         it = st.it + 1
-        return _N(z=z, t=t, it=it, done=(centred & last) | (it >= MAX_NEWTON))
+        done = (centred & last) | (it >= MAX_NEWTON)
+        return _N(z=z, t=t, it=it, done=done, dec=jnp.where(last, dec, jnp.inf))
 
     init = _N(
-        z=z0, t=jnp.asarray(T0, a.dtype), it=jnp.asarray(0, jnp.int32), done=jnp.asarray(False)
+        z=z0,
+        t=jnp.asarray(T0, a.dtype),
+        it=jnp.asarray(0, jnp.int32),
+        done=jnp.asarray(False),
+        dec=jnp.asarray(jnp.inf, a.dtype),
     )
     out = jax.lax.while_loop(lambda s: ~s.done, body, init)
     return out.z, out.t, out.it
