@@ -164,7 +164,8 @@ class FSCBFQP(AbstractFilter):
       + \langle \nabla_{\mathrm{env}} V, \dot{\mathrm{env}} \rangle,$$
 
     with $\nabla V$ from one reverse pass through the HOCBF rows and the estimator's own
-    gradient (implicit for the ellipsoid/Chebyshev, analytic for `exact`), and
+    gradient (implicit differentiation for the ellipsoid, the optimal-basis system for the
+    Chebyshev LP, the analytic facet formula for `exact`), and
     $\dot{\mathrm{env}}$ from `env_rate` (e.g. :meth:`fscbf.humans.Crowd.rate`: the humans'
     velocities and social-force accelerations). Without `env_rate` the scene is taken as
     frozen except for its explicit time dependence (constant-velocity agents).
@@ -180,7 +181,10 @@ class FSCBFQP(AbstractFilter):
     - `alpha_v > 0`: the FS barrier's linear class-K gain; `epsilon > 0`; `penalty` $M > 0$.
     - `barrier`: `"linear"` (default) or `"log"`.
     - `env_rate`: `env_rate(t, env, x) -> d env / dt`, a pytree like `env`.
-    - `volume_options`: keyword options of the estimator (see :func:`fscbf.volume`).
+    - `volume_options`: keyword options of the estimator (see :func:`fscbf.volume`); kept
+      as static (hashable) configuration.
+    - The QP's `conflict` (in `FilterResult.qp`) names the rows of an infeasible step; the
+      FS row never appears there (its free slack cannot be part of a certificate).
     - `margin`: also compute the signed Chebyshev radius each step (one LP; default True).
     """
 
