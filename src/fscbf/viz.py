@@ -302,8 +302,10 @@ def animate_crowd(
     x = np.asarray(tr.x)
     hp = np.asarray(tr.env.positions)
     fig, (ax, axu) = plt.subplots(1, 2, figsize=(9, 4))
-    lo = np.minimum(x[:, :2].min(0), hp.reshape(-1, 2).min(0)) - 0.7
-    hi = np.maximum(x[:, :2].max(0), hp.reshape(-1, 2).max(0)) + 0.7
+    lo = np.minimum(np.minimum(x[:, :2].min(0), hp.reshape(-1, 2).min(0)), goal) - 0.7
+    hi = np.maximum(np.maximum(x[:, :2].max(0), hp.reshape(-1, 2).max(0)), goal) + 0.7
+    # one control-space window for every frame, wide enough for u_ref
+    ulim = max(4.0, 1.15 * float(np.abs(np.asarray(tr.u_ref)[frames]).max()))
 
     def draw(k: int) -> None:
         ax.clear()
@@ -328,7 +330,7 @@ def animate_crowd(
             tr.mask[k],
             tr.u_ref[k],
             tr.u[k],
-            lim=4.0,
+            lim=ulim,
             title="feasible space (a, omega)",
         )
         axu.legend(fontsize=7, loc="lower left")
