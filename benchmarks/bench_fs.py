@@ -158,6 +158,8 @@ def main() -> None:
         f"same step on {len(sts)} states: max |u - u_reference| = {max(du):.2e}, "
         f"max relative |V - V_reference| = {max(dv):.2e}"
     )
+    if max(du) > 1e-3 or max(dv) > 1e-2:
+        raise SystemExit("fscbf and the reference disagree beyond tolerance (1e-3 in u, 1e-2 in V)")
     t_ref = time_reference(ref, scene, sts, args.ref_reps)
     rows = []
     for margin in (True, False):

@@ -74,8 +74,11 @@ def test_crowd_table1_end_to_end_and_reproducible(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 3 * 3 * 4
     # the same draws for every controller of a scene
-    first = {(r["scene"], r["sample"]): r["px"] for r in rows if r["controller"] == "cbf_qp"}
-    assert all(first[(r["scene"], r["sample"])] == r["px"] for r in rows)
+    cols = ("px", "py", "v", "k_x", "k_v")
+    first = {
+        (r["scene"], r["sample"]): [r[c] for c in cols] for r in rows if r["controller"] == "cbf_qp"
+    }
+    assert all(first[(r["scene"], r["sample"])] == [r[c] for c in cols] for r in rows)
     assert all(r["end"] in {"horizon", "INFEASIBLE", "NOT_CONVERGED", "BAD_INPUT"} for r in rows)
     md = (tmp_path / "a" / "table1.md").read_text()
     assert "| scene | T1 (CBF-QP)" in md and "[1.67]" in md  # next to the paper's numbers

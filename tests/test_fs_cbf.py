@@ -80,7 +80,7 @@ def test_rollout_volume_differences_match_the_predicted_rate() -> None:
     mid = 0.5 * (dv[:-1] + dv[1:])
     rel = np.abs(fd - mid) / (1 + np.abs(mid))
     # the polygon's active set changes at a few steps, where V is only piecewise smooth
-    assert np.median(rel) < 2e-2, np.median(rel)
+    assert np.quantile(rel, 0.9) < 2e-2, np.quantile(rel, 0.9)
 
 
 def _fd_row(ctrl: FSCBFQP, t: float, x: jax.Array, env: object) -> tuple[float, np.ndarray]:
@@ -102,7 +102,7 @@ def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
         SCENE.dynamics,
         SCENE.cbfs,
         method="exact",
-        alpha_v=1.0,
+        alpha_v=0.8,
         epsilon=0.01,
         penalty=50.0,
         barrier=barrier,
@@ -121,20 +121,20 @@ def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
         u, d = cp.Variable(2), cp.Variable()
         prob = cp.Problem(
             cp.Minimize(cp.sum_squares(u - np.asarray(u_ref)) + 50.0 * d**2),
-            [A @ u <= b, s * (c + lgv @ u) >= -1.0 * h + d],
+            [A @ u <= b, s * (c + lgv @ u) >= -0.8 * h + d],
         )
         prob.solve(solver=cp.CLARABEL)
         np.testing.assert_allclose(np.asarray(res.u), u.value, atol=2e-5)
         assert float(res.fs.slack) == pytest.approx(float(d.value), abs=2e-5)
         assert float(res.fs.volume) == pytest.approx(V, rel=1e-12)
         # the FS row holds at the solution (the sign convention of eq. (12))
-        assert float(res.fs.dh_v) >= -1.0 * float(res.fs.h_v) + float(res.fs.slack) - 1e-7
+        assert float(res.fs.dh_v) >= -0.8 * float(res.fs.h_v) + float(res.fs.slack) - 1e-7
         assert float(res.fs.margin) > 0
 
 
 def test_infeasible_step_reports_status_and_no_fs_row() -> None:
     ctrl = crowd.controller(SCENE, "fs", method="ellipsoid")
-    x = jnp.array([-1.0, 0.2, 0.0, 2.0])  # inside the zone at (-1, -0.6)? no: heading into a human
+    x = jnp.array([-1.0, 0.2, 0.0, 2.0])  # fast, with a human placed inside the safe distance
     env = eqx.tree_at(lambda e: e.positions, SCENE.env, SCENE.env.positions.at[0].set(x[:2] + 0.3))
     res = ctrl(0.0, x, env, jnp.zeros(2))
     assert int(res.status) == QPStatus.INFEASIBLE
@@ -160,7 +160,7 @@ def test_fs_rollout_vmaps_over_gains_and_records_fs() -> None:
             SCENE, ctrl, dt=0.03, x0=x0, k_x=draws[i, 3], k_v=draws[i, 4], record=False
         )
         assert float(tr.run_time) == pytest.approx(out["T"][i])
-        assert tr.fs.volume.shape == (233,)
+        assert tr.fs.volume.shape == (234,)  # ceil(7 / 0.03) steps cover the horizon
 
 
 def test_bad_arguments_are_named() -> None:
@@ -173,6 +173,11 @@ def test_bad_arguments_are_named() -> None:
         FSCBFQP(d, c, barrier="exp")
     with pytest.raises(ValueError, match="alpha_v"):
         FSCBFQP(d, c, alpha_v=0.0)
+    with pytest.raises(ValueError, match="epsilon"):
+        FSCBFQP(d, c, barrier="log", epsilon=0.0)
+    with pytest.raises(ValueError, match="epsilon"):
+        FSCBFQP(d, c, epsilon=-0.1)
+    assert float(FSCBFQP(d, c, epsilon=0.0).epsilon) == 0.0  # the paper's V_c = V
     with pytest.raises(ValueError, match="penalty"):
         FSCBFQP(d, c, penalty=-1.0)
     with pytest.raises(TypeError, match="env_rate"):

@@ -155,9 +155,11 @@ class FSCBFQP(AbstractFilter):
       \dot h_V(t, x, u) \ge -\alpha_V h_V(t, x) + \delta,\quad \text{every HOCBF row},$$
 
     where $V(t, x) = \mathrm{vol}\,U_c(t, x)$ by the chosen estimator and
-    $h_V = V - \epsilon$ (`barrier="linear"`, the paper's Theorem 1 with
-    $\mathcal V_c = \mathcal V$) or $h_V = \log(V / \epsilon)$ (`barrier="log"`, whose row
-    is the linear one divided by `V`). The time derivative is the chain rule through
+    $h_V = V - \epsilon$ (`barrier="linear"`: the barrier of Theorem 1's compatible set
+    $\{V \ge \epsilon\}$; the paper's experiments take $\mathcal V_c = \mathcal V$, i.e.
+    `epsilon=0`, and the two rows differ by $\alpha_V \epsilon$) or
+    $h_V = \log(V / \epsilon)$ (`barrier="log"`, whose row is the linear one divided by
+    `V`). The time derivative is the chain rule through
     everything `U_c` depends on,
 
     $$\dot V = \partial_t V + \nabla_x V \cdot (f(x) + g(x) u)
@@ -178,7 +180,8 @@ class FSCBFQP(AbstractFilter):
     - `dynamics`, `cbfs`: as :class:`CBFQP`.
     - `method`: volume estimator, one of `"ellipsoid"` (default), `"chebyshev"`, `"exact"`
       (m <= 3), `"smooth"` (Monte Carlo has no gradient and is refused).
-    - `alpha_v > 0`: the FS barrier's linear class-K gain; `epsilon > 0`; `penalty` $M > 0$.
+    - `alpha_v > 0`: the FS barrier's linear class-K gain; `epsilon >= 0` (> 0 for `"log"`);
+      `penalty` $M > 0$.
     - `barrier`: `"linear"` (default) or `"log"`.
     - `env_rate`: `env_rate(t, env, x) -> d env / dt`, a pytree like `env`.
     - `volume_options`: keyword options of the estimator (see :func:`fscbf.volume`); kept
@@ -223,9 +226,14 @@ class FSCBFQP(AbstractFilter):
             raise ValueError(f"`method` must be one of {METHODS}; got {method!r}.")
         if barrier not in ("linear", "log"):
             raise ValueError(f"`barrier` must be 'linear' or 'log'; got {barrier!r}.")
-        for name, val in (("alpha_v", alpha_v), ("epsilon", epsilon), ("penalty", penalty)):
+        for name, val in (("alpha_v", alpha_v), ("penalty", penalty)):
             if not isinstance(val, jax.core.Tracer) and not np.all(np.asarray(val) > 0):
                 raise ValueError(f"`{name}` must be > 0; got {val}.")
+        if not isinstance(epsilon, jax.core.Tracer):
+            eps = np.asarray(epsilon)
+            if not (np.all(eps > 0) if barrier == "log" else np.all(eps >= 0)):
+                bound = "> 0 for barrier='log'" if barrier == "log" else ">= 0"
+                raise ValueError(f"`epsilon` must be {bound}; got {epsilon}.")
         if env_rate is not None and not callable(env_rate):
             raise TypeError(f"`env_rate` must be callable; got {type(env_rate).__name__}.")
         self.method = method
@@ -237,10 +245,15 @@ class FSCBFQP(AbstractFilter):
         self.volume_options = tuple(sorted((volume_options or {}).items()))
         self.margin = margin
 
+    def _volume(self, t: Array, x: Array, env: Any) -> tuple[Array, tuple[Array, Polytope]]:
+        P = self.constraints(t, x, env)
+        r = volume_result(P, self.method, **dict(self.volume_options))
+        return r.volume, (r.status, P)
+
     def volume(self, t: Array, x: Array, env: Any = None) -> tuple[Array, Array]:
         """`V(t, x)` and its :class:`~fscbf.GeometryStatus`."""
-        r = volume_result(self.constraints(t, x, env), self.method, **dict(self.volume_options))
-        return r.volume, r.status
+        V, (status, _) = self._volume(t, x, env)
+        return V, status
 
     def volume_rate(
         self, t: Array, x: Array, env: Any = None
@@ -248,13 +261,7 @@ class FSCBFQP(AbstractFilter):
         r"""The pieces of $\dot V = c + L_g V\, u$: returns `(V, status, c, L_gV: (m,), U_c)`
         with `c = dV/dt + grad_x V . f(x) + <grad_env V, env_rate>`."""
         t = jnp.asarray(t, dtype=x.dtype)
-
-        def vol(t: Array, x: Array, env: Any) -> tuple[Array, tuple[Array, Polytope]]:
-            P = self.constraints(t, x, env)
-            r = volume_result(P, self.method, **dict(self.volume_options))
-            return r.volume, (r.status, P)
-
-        V, pullback, (status, P) = eqx.filter_vjp(vol, t, x, env, has_aux=True)
+        V, pullback, (status, P) = eqx.filter_vjp(self._volume, t, x, env, has_aux=True)
         gt, gx, genv = pullback(jnp.ones_like(V))
         drift = gt + jnp.sum(gx * self.dynamics.f(x))  # elementwise: no tiny dots on CPU
         if self.env_rate is not None and env is not None:
@@ -278,7 +285,7 @@ class FSCBFQP(AbstractFilter):
         root_m = jnp.sqrt(jnp.asarray(self.penalty, dtype))
         a_fs = jnp.concatenate([-scale * lgv, (1.0 / root_m)[None]])
         a_fs = jnp.where(ok, a_fs, 0.0)
-        b_fs = jnp.where(ok, scale * drift + self.alpha_v * h, 0.0)
+        b_fs = jnp.where(ok, scale * drift + jnp.asarray(self.alpha_v, dtype) * h, 0.0)
         Q = Polytope(
             jnp.concatenate([jnp.concatenate([P.A, jnp.zeros((N, 1), dtype)], axis=1), a_fs[None]]),
             jnp.concatenate([P.b, b_fs[None]]),

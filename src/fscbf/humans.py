@@ -10,7 +10,9 @@ with $r_{ab} = r_a - r_b$ and the semi-minor axis of the elliptic potential
 
 $$2 b(r_{ab}) = \sqrt{(\|r_{ab}\| + \|r_{ab} - \Delta\, s_b e_b\|)^2 - (\Delta\, s_b)^2},$$
 
-$s_b = \|v_b\|$, $\Delta$ the model's step width. The field-of-view weight $w$ is 1 when
+$s_b = \|v_b\|$, $\Delta$ the model's step width (in `socialforce` and `pysocialforce`
+the integration step as well; here a parameter of its own, so that the ellipse keeps its
+shape when the humans are integrated at a small `dt`). The field-of-view weight $w$ is 1 when
 $e_a \cdot (-f_{ab}) > \|f_{ab}\| \cos\varphi$ ($2\varphi$ the field of view) and $c$
 otherwise. A step of length `dt` is semi-implicit Euler, as in `socialforce` and
 `pysocialforce`: $v^+ = \mathrm{cap}(v + \Delta t\, F)$ with $\|v^+\| \le$

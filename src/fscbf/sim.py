@@ -49,7 +49,7 @@ class Trajectory(eqx.Module):
     - `A: (T, N, m)`, `b: (T, N)`, `mask: (T, N)` the polytopes, when recorded, else `None`;
     - `env`: the scene at every step (leaves stacked `(T+1, ...)`) when recorded, else `None`;
     - `fs`: the FS-CBF-QP's :class:`~fscbf.FSInfo` per step (every field `(T,)`: volume,
-      `h_v`, slack, ...) when the controller returns one, else `None`;
+      `h_v`, slack, ...; NaN after a stop) when the controller returns one, else `None`;
     - `dt: ()` the step.
     """
 
@@ -198,7 +198,13 @@ def _rollout(
         if record_polytope:
             rec.update(A=P.A, b=P.b, mask=P.mask)
         if res.fs is not None:
-            rec["fs"] = res.fs
+            # like h: after a stop the held state meets an extrapolated scene -> NaN
+            rec["fs"] = jax.tree_util.tree_map(
+                lambda v: (
+                    jnp.where(running, v, jnp.nan) if jnp.issubdtype(v.dtype, jnp.floating) else v
+                ),
+                res.fs,
+            )
         if record_env:
             rec["env"] = env_k
         running_next = running & (ok | (not stop_on_infeasible))

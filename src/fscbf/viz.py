@@ -136,7 +136,7 @@ def plot_trajectory_figure(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -150,7 +150,20 @@ def _draw_zones(ax: Any, zones: Sequence[tuple[Sequence[float], float]]) -> None
 
 
 def _steps_run(tr: Any) -> int:
-    return int(np.sum(np.cumprod(np.asarray(tr.status) == 0)))
+    return int(tr.steps_run)
+
+
+def _save(fig: Any, path: str, dpi: int) -> None:
+    """Save whole or not at all: to a temporary beside `path`, then rename."""
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{ext}"
+    try:
+        fig.savefig(tmp, dpi=dpi)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    os.replace(tmp, path)
 
 
 def plot_crowd_paths(
@@ -188,7 +201,7 @@ def plot_crowd_paths(
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title or "robot (lines), humans (green)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -217,7 +230,7 @@ def plot_kv_sweep(
         ax.set_title(ctrl)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -258,7 +271,7 @@ def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) 
             ax.set_ylabel(r"$\omega$", fontsize=8)
     axes[-1, 0].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -273,7 +286,7 @@ def plot_volume_series(path: str, series: dict[str, tuple[np.ndarray, np.ndarray
     ax.set_yscale("symlog", linthresh=1e-2)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path, dpi=120)
     plt.close(fig)
 
 

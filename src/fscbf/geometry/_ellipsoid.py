@@ -43,7 +43,7 @@ $\min(1, 0.75\,h_{\max})$, no line search. Stopping rule: $t \leftarrow 30t$ onc
 Newton decrement $\lambda^2 < 1$, and the loop ends at the last $t$ once
 $\lambda^2 < 10^{-8}$, or once $\lambda^2 < 10^{-6}$ and a step no longer halves it
 (the round-off floor of float64 at $t \sim 10^{10}$, seen on thin polygons), or after
-200 steps: `NOT_CONVERGED`.
+200 steps, or at a non-finite Newton step (in either phase): `NOT_CONVERGED`.
 
 The gradient with respect to `A`, `b` is implicit differentiation of the optimality
 condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_vjp`):
@@ -122,6 +122,7 @@ class _N(eqx.Module):
     it: Array
     done: Array
     dec: Array  # the previous Newton decrement^2
+    conv: Array  # centred at the last t
 
 
 def _pairs(m: int) -> list[list[tuple[int, int]]]:
@@ -234,8 +235,9 @@ def _newton(  # type: ignore[no-untyped-def]
     return g, H, (B, y, s, q, det, Hld)
 
 
-def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array]:
-    """Barrier path following from a strictly feasible `z0`; returns `(z, t, iterations)`."""
+def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array, Array]:
+    """Barrier path following from a strictly feasible `z0`; returns
+    `(z, t, iterations, converged)`."""
     nz = z0.shape[0]
     nb = nz - m
     ac = [a[:, j] for j in range(m)]
@@ -272,11 +274,13 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
         # Newton converges quadratically until round-off: at t ~ 1e10 the decrement can
         # stall just above CENTRED_FINAL, which is as centred as float64 gets
         stalled = last & (dec < FLOOR) & (dec > 0.5 * st.dec)
-        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | stalled | ~ok
+        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | stalled
         t = jnp.where(centred & ~last, jnp.minimum(st.t * MU, t_max), st.t)
         it = st.it + 1
-        done = (centred & last) | (it >= MAX_NEWTON)
-        return _N(z=z, t=t, it=it, done=done, dec=jnp.where(last, dec, jnp.inf))
+        conv = centred & last
+        # a non-finite step ends the loop unconverged: NOT_CONVERGED, never a silent OK
+        done = conv | ~ok | (it >= MAX_NEWTON)
+        return _N(z=z, t=t, it=it, done=done, dec=jnp.where(last, dec, jnp.inf), conv=conv)
 
     init = _N(
         z=z0,
@@ -284,9 +288,10 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
         it=jnp.asarray(0, jnp.int32),
         done=jnp.asarray(False),
         dec=jnp.asarray(jnp.inf, a.dtype),
+        conv=jnp.asarray(False),
     )
     out = jax.lax.while_loop(lambda s: ~s.done, body, init)
-    return out.z, out.t, out.it
+    return out.z, out.t, out.it, out.conv
 
 
 @jax.custom_vjp
@@ -367,14 +372,16 @@ def _phase1(  # type: ignore[no-untyped-def]
         h_max = jnp.min(jnp.where(neg, sig / jnp.where(neg, -dsig, 1.0), jnp.inf))
         h = jnp.minimum(1.0, FRAC * h_max)
         ok = jnp.isfinite(dec) & jnp.isfinite(h)
-        centred = (dec < CENTRED_I) | ~ok
+        centred = dec < CENTRED_I  # False on a non-finite step: no verdict from junk
         r, gap = -x[m], n1 / t
         empty = centred & (r + 2.0 * gap <= tol)  # 2x: a margin for inexact centring
         stop = empty | (centred & (r >= START_FRAC * (r + gap)))
         x = jnp.where(ok & ~stop, x + h * jnp.stack(dx), x)
         t = jnp.where(centred & ~stop, t * MU_I, t)
         it = st.it + 1
-        return _P1(x=x, t=t, it=it, empty=empty, stop=stop, done=stop | (it >= MAX_PHASE1))
+        # a non-finite step ends the loop unstopped: NOT_CONVERGED
+        done = stop | ~ok | (it >= MAX_PHASE1)
+        return _P1(x=x, t=t, it=it, empty=empty, stop=stop, done=done)
 
     init = _P1(
         x=jnp.zeros(m + 1, a.dtype).at[m].set(s0),
@@ -457,10 +464,10 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     ok = status == GeometryStatus.OK
     a, b, live = substitute(ok, rows_d)
     z0 = _pack(START_B * jnp.where(ok, r0, 1.0) * eye, jnp.where(ok, c0, 0.0))
-    z_star, t_fin, it2 = jax.lax.stop_gradient(_solve(a, b, live, z0, m))
+    z_star, t_fin, it2, conv = jax.lax.stop_gradient(_solve(a, b, live, z0, m))
     z = _optimal_z(a, b, live, z_star, t_fin)  # the problem solved: dummy where not ok
     B, d = _unpack(z, m)
-    status = jnp.where((it2 >= MAX_NEWTON) & ok, GeometryStatus.NOT_CONVERGED, status)
+    status = jnp.where(~conv & ok, GeometryStatus.NOT_CONVERGED, status)
     B = jnp.where(ok, B, 0.0)
     d = jnp.where(ok, d, jnp.where(status == GeometryStatus.BAD_INPUT, 0.0, c0))
     return Ellipsoid(B=B, d=d, status=status.astype(jnp.int32), iterations=it1 + it2)

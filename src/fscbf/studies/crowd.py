@@ -12,7 +12,9 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Sequence
@@ -119,7 +121,8 @@ def controller(
 
 
 def _steps(sc: dict[str, Any], dt: float) -> int:
-    return max(1, round(sc["horizon"] / dt))
+    """Steps that cover the horizon (the run time is then clipped to it)."""
+    return max(1, math.ceil(sc["horizon"] / dt - 1e-9))
 
 
 def simulate(
@@ -174,6 +177,7 @@ def _batch(
     samples: jax.Array,
     dt: jax.Array,
     steps: int,
+    horizon: float,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     def one(s: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         x0 = scene_x0.at[0].set(s[0]).at[1].set(s[1]).at[3].set(s[2])
@@ -181,7 +185,7 @@ def _batch(
         tr = rollout(ctrl, nom, x0, dt=dt, steps=steps, env=env, env_step=crowd.step)
         k = tr.steps_run
         end = jnp.where(k < steps, tr.status[jnp.minimum(k, steps - 1)], NOT_RUN)
-        return tr.run_time, end, jnp.min(jnp.where(tr.h_mask, tr.h, jnp.inf))
+        return jnp.minimum(tr.run_time, horizon), end, jnp.min(jnp.where(tr.h_mask, tr.h, jnp.inf))
 
     return jax.vmap(one)(samples)
 
@@ -202,6 +206,7 @@ def run_times(
         jnp.asarray(samples, dtype=float),
         jnp.asarray(dt, dtype=float),
         _steps(scene.sc, dt),
+        float(scene.sc["horizon"]),
     )
     return {"T": np.asarray(T), "end": np.asarray(end), "min_h": np.asarray(min_h)}
 
@@ -219,13 +224,19 @@ def _stats(T: np.ndarray) -> dict[str, float | int]:
 
 
 def _write_all(files: dict[Path, str]) -> None:
-    """Write every file or none: all to temporaries first, then rename each into place."""
-    tmps = {}
+    """Write a set of results: every text is complete before any file is touched, each
+    goes to a unique temporary beside its target (flushed to disk), and only when all
+    of them are written are they renamed into place. A failure before the renames leaves
+    the old files as they were; each file is always whole."""
+    tmps: dict[Path, Path] = {}
     try:
         for path, text in files.items():
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.write_text(text)
-            tmps[path] = tmp
+            fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            tmps[path] = Path(name)
     except BaseException:
         for tmp in tmps.values():
             tmp.unlink(missing_ok=True)
@@ -351,11 +362,11 @@ def _np(tree: Any) -> Any:
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
-def _describe(tr: Trajectory, goal: np.ndarray) -> dict[str, Any]:
+def _describe(tr: Trajectory, goal: np.ndarray, horizon: float) -> dict[str, Any]:
     status = np.asarray(tr.status)
     k = int(tr.steps_run)
     out = {
-        "run_time_s": float(tr.run_time),
+        "run_time_s": min(float(tr.run_time), horizon),
         "end": "horizon" if k == len(status) else QPStatus(int(status[k])).name,
         "final_distance_to_goal": float(np.linalg.norm(np.asarray(tr.x)[k, :2] - goal)),
         "min_barrier_value": float(np.min(np.where(tr.h_mask, tr.h, np.inf)[: k + 1])),
@@ -428,7 +439,7 @@ def run(
         tr = simulate(scene, ctrl, dt=dt, x0=x0, k_x=kx, k_v=kv)
         tr.x.block_until_ready()
         name = "CBF-QP" if kind == "cbf" else "FS-CBF-QP"
-        d = _describe(tr, goal)
+        d = _describe(tr, goal, sc["horizon"])
         d["wall_s_incl_compile"] = time.perf_counter() - t0
         if kind == "fs":
             d.update(method=ctrl.method, alpha_v=float(ctrl.alpha_v))
@@ -494,7 +505,9 @@ def kv_sweep(
         for kv in k_vs:
             tr = _np(simulate(scene, ctrl, dt=dt, k_v=kv))
             paths[name][f"k_v = {kv:g}"] = tr
-            res["runs"].append({"controller": name, "k_v": kv, **_describe(tr, goal)})
+            res["runs"].append(
+                {"controller": name, "k_v": kv, **_describe(tr, goal, sc["horizon"])}
+            )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     zones = [(c, sc["obstacles"]["safe_distance"]) for c in sc["obstacles"]["centers"]]
