@@ -159,7 +159,7 @@ def test_fs_rollout_vmaps_over_gains_and_records_fs() -> None:
         tr = crowd.simulate(
             SCENE, ctrl, dt=0.03, x0=x0, k_x=draws[i, 3], k_v=draws[i, 4], record=False
         )
-        assert float(tr.run_time) == pytest.approx(out["T"][i])
+        assert min(float(tr.run_time), 7.0) == pytest.approx(out["T"][i])
         assert tr.fs.volume.shape == (234,)  # ceil(7 / 0.03) steps cover the horizon
 
 
