@@ -7,7 +7,7 @@ matplotlib is imported lazily with the non-interactive Agg backend.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -153,17 +153,21 @@ def _steps_run(tr: Any) -> int:
     return int(tr.steps_run)
 
 
-def _save(fig: Any, path: str, dpi: int) -> None:
-    """Save whole or not at all: to a temporary beside `path`, then rename."""
+def _atomic(write: Callable[[str], None], path: str) -> None:
+    """`write(tmp)` to a temporary beside `path`, then rename: whole or not at all."""
     root, ext = os.path.splitext(path)
     tmp = f"{root}.tmp{ext}"
     try:
-        fig.savefig(tmp, dpi=dpi)
+        write(tmp)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
     os.replace(tmp, path)
+
+
+def _save(fig: Any, path: str, dpi: int) -> None:
+    _atomic(lambda tmp: fig.savefig(tmp, dpi=dpi), path)
 
 
 def plot_crowd_paths(
@@ -349,7 +353,5 @@ def animate_crowd(
         axu.legend(fontsize=7, loc="lower left")
 
     anim = FuncAnimation(fig, draw, frames=frames)
-    tmp = path + ".tmp.gif"
-    anim.save(tmp, writer=PillowWriter(fps=fps))
+    _atomic(lambda tmp: anim.save(tmp, writer=PillowWriter(fps=fps)), path)
     plt.close(fig)
-    os.replace(tmp, path)  # whole or not at all

@@ -14,7 +14,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Sequence
@@ -32,6 +31,7 @@ from ..dynamics import DynamicUnicycle
 from ..humans import Crowd, SocialForce
 from ..nominal import UnicycleToGoal
 from ..sim import NOT_RUN, Trajectory
+from ._results import write_all
 
 SCENARIO = Path(__file__).parent / "scenarios" / "crowd.toml"
 #: the sampled quantities of Table 1, in column order
@@ -223,28 +223,6 @@ def _stats(T: np.ndarray) -> dict[str, float | int]:
     }
 
 
-def _write_all(files: dict[Path, str]) -> None:
-    """Write a set of results: every text is complete before any file is touched, each
-    goes to a unique temporary beside its target (flushed to disk), and only when all
-    of them are written are they renamed into place. A failure before the renames leaves
-    the old files as they were; each file is always whole."""
-    tmps: dict[Path, Path] = {}
-    try:
-        for path, text in files.items():
-            fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            tmps[path] = Path(name)
-    except BaseException:
-        for tmp in tmps.values():
-            tmp.unlink(missing_ok=True)
-        raise
-    for path, tmp in tmps.items():
-        os.replace(tmp, path)
-
-
 def _table1_markdown(res: dict[str, Any], paper: list[dict[str, Any]]) -> str:
     lines = [
         f"# Table 1 (fscbf): {res['samples']} samples per scene, seed {res['seed']}, "
@@ -339,7 +317,7 @@ def table1(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paper = [s["paper"] for s in sc["table1"]["scenes"]]
-    _write_all(
+    write_all(
         {
             out / "table1.json": json.dumps(res, indent=2),
             out / "table1.md": _table1_markdown(res, paper),
@@ -349,13 +327,15 @@ def table1(
     return res
 
 
+@jax.jit
+@jax.vmap
+def _areas(A: jax.Array, b: jax.Array, mask: jax.Array) -> jax.Array:
+    return volume(Polytope(A, b, mask), "exact")
+
+
 def _exact_area(tr: Trajectory) -> np.ndarray:
     """The exact area of each recorded `U_c`: `(T,)`."""
-
-    def area(A: jax.Array, b: jax.Array, m: jax.Array) -> jax.Array:
-        return volume(Polytope(A, b, m), "exact")
-
-    return np.asarray(jax.jit(jax.vmap(area))(tr.A, tr.b, tr.mask))
+    return np.asarray(_areas(tr.A, tr.b, tr.mask))
 
 
 def _np(tree: Any) -> Any:
@@ -478,7 +458,7 @@ def run(
             )
             figs[f"animation {name}"] = path
     summary["figures"] = {k: str(v) for k, v in figs.items()}
-    _write_all({out / "summary.json": json.dumps(summary, indent=2)})
+    write_all({out / "summary.json": json.dumps(summary, indent=2)})
     return summary
 
 
@@ -514,5 +494,5 @@ def kv_sweep(
     png = out / "kv_sweep.png"
     viz.plot_kv_sweep(str(png), paths, zones, goal)
     res["figure"] = str(png)
-    _write_all({out / "kv_sweep.json": json.dumps(res, indent=2)})
+    write_all({out / "kv_sweep.json": json.dumps(res, indent=2)})
     return res

@@ -17,6 +17,7 @@ from ..barriers import Circle
 from ..dynamics import SingleIntegrator2D
 from ..nominal import GoToGoal
 from ..sim import Trajectory
+from ._results import write_all
 
 SCENARIO = Path(__file__).parent / "scenarios" / "three_circles.toml"
 
@@ -44,12 +45,6 @@ def simulate(sc: dict[str, Any]) -> Trajectory:
     ctrl, nominal = build(sc)
     x0 = jnp.asarray(sc["start"], dtype=float)
     return rollout(ctrl, nominal, x0, dt=sc["dt"], steps=sc["steps"], record_polytope=True)
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)  # whole or not at all
 
 
 def run(out: str | os.PathLike, scenario: str | os.PathLike = SCENARIO) -> dict[str, Any]:
@@ -103,5 +98,5 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike = SCENARIO) -> dict[
         "rollout_wall_s_incl_compile": wall,
         "figure": str(png),
     }
-    _write_json(out / "summary.json", summary)
+    write_all({out / "summary.json": json.dumps(summary, indent=2)})
     return summary
