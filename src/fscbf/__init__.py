@@ -14,13 +14,17 @@ from . import dynamics as dynamics
 from . import geometry as geometry
 from . import humans as humans
 from . import nominal as nominal
+from . import scene as scene
 from .barriers import HOCBF as HOCBF
-from .barriers import Env as Env
 from .constraints import feasible_polytope as feasible_polytope
 from .controllers import CBFQP as CBFQP
+from .controllers import CONTROLLERS as CONTROLLERS
 from .controllers import FSCBFQP as FSCBFQP
+from .controllers import AbstractFilter as AbstractFilter
 from .controllers import FilterResult as FilterResult
+from .controllers import FilterState as FilterState
 from .controllers import FSInfo as FSInfo
+from .controllers import StepStatus as StepStatus
 from .geometry import GeometryStatus as GeometryStatus
 from .geometry import chebyshev_ball as chebyshev_ball
 from .geometry import diagnose as diagnose
@@ -33,6 +37,9 @@ from .qp import QPResult as QPResult
 from .qp import QPStatus as QPStatus
 from .qp import cbf_qp as cbf_qp
 from .qp import solve_qp as solve_qp
+from .scene import Env as Env
+from .scene import Group as Group
+from .sim import Applied as Applied
 from .sim import Trajectory as Trajectory
 from .sim import rollout as rollout
 

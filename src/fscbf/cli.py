@@ -47,9 +47,11 @@ def _print_summary(title: str, summary: dict) -> None:
     table.add_column("controller")
     for col in ("run_time_s", "end", "final_distance_to_goal", "min_barrier_value"):
         table.add_column(col, justify="right")
+    from .controllers import CONTROLLERS
+
     for name, d in summary["controllers"].items():
         table.add_row(
-            name,
+            CONTROLLERS[name].label,
             *(
                 f"{d[c]:.4g}" if isinstance(d[c], float) else str(d[c])
                 for c in ("run_time_s", "end", "final_distance_to_goal", "min_barrier_value")
@@ -79,7 +81,7 @@ crowd_app = typer.Typer(
 )
 app.add_typer(crowd_app, name="crowd")
 
-Controllers = Annotated[str, typer.Option(help="'cbf', 'fs' or 'both'.")]
+Controllers = Annotated[str, typer.Option(help="'cbf-qp', 'fs-cbf-qp' or 'both'.")]
 Method = Annotated[
     str | None, typer.Option(help="FS volume estimator: ellipsoid, chebyshev, exact, smooth.")
 ]
@@ -109,10 +111,12 @@ def crowd_run(
     """One rollout per controller: paths, feasible polygons, volume, animation."""
     from .studies import crowd as study
 
-    kinds = {"both": ("cbf", "fs"), "cbf": ("cbf",), "fs": ("fs",)}
+    from .controllers import CONTROLLERS
+
+    kinds = {"both": tuple(CONTROLLERS), **{name: (name,) for name in CONTROLLERS}}
     if controller not in kinds:
         raise typer.BadParameter(
-            f"must be 'cbf', 'fs' or 'both'; got {controller!r}", param_hint="--controller"
+            f"must be one of {sorted(kinds)}; got {controller!r}", param_hint="--controller"
         )
     _x64(True)
     summary = study.run(

@@ -15,7 +15,7 @@ from typing import Any
 import jax.numpy as jnp
 from jax import Array
 
-from .barriers import HOCBF, hocbf_row
+from .barriers import HOCBF, hocbf_rows
 from .dynamics import AbstractDynamics
 from .polytope import Polytope, concatenate, input_polytope
 
@@ -25,15 +25,12 @@ __all__ = ["cbf_polytope", "feasible_polytope"]
 def cbf_polytope(
     dynamics: AbstractDynamics, cbfs: Sequence[HOCBF], t: Array, x: Array, env: Any = None
 ) -> Polytope:
-    """The CBF rows alone: `A: (K, m)`, `b: (K,)`, `mask: (K,)` for `K = len(cbfs)`."""
+    """The CBF rows alone, family after family: `A: (K, m)`, `b: (K,)`, `mask: (K,)` with
+    `K` the members of all `cbfs` together (each family's rows from one `vmap`)."""
     if len(cbfs) == 0:
         m = dynamics.m
         return Polytope(jnp.zeros((0, m), dtype=x.dtype), jnp.zeros((0,), dtype=x.dtype))
-    rows = [hocbf_row(c, dynamics, t, x, env) for c in cbfs]
-    A = jnp.stack([a for a, _ in rows])
-    b = jnp.stack([b for _, b in rows])
-    mask = jnp.stack([jnp.asarray(c.barrier.active(env), dtype=bool) for c in cbfs])
-    return Polytope(A, b, mask)
+    return concatenate(*(hocbf_rows(c, dynamics, t, x, env) for c in cbfs))
 
 
 def feasible_polytope(
@@ -44,7 +41,8 @@ def feasible_polytope(
     **Arguments:** `dynamics` (its `input_set` gives the bound rows), `cbfs`, time `t: ()`,
     state `x: (n,)`, scene `env`.
 
-    **Returns:** a :class:`~fscbf.Polytope` with `N = len(cbfs) + N_u` rows.
+    **Returns:** a :class:`~fscbf.Polytope` with `N = K + N_u` rows (`K` the members of
+    all `cbfs`).
     """
     x = jnp.asarray(x)
     if x.shape != (dynamics.n,):

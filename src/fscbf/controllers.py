@@ -2,14 +2,30 @@ r"""Safety filters over a robot and its HOCBFs: the CBF-QP (paper eq. (5)) and t
 FS-CBF-QP (paper eq. (12)) that also keeps the volume of the feasible polytope from
 collapsing.
 
-A controller is a pytree with `__call__(t, x, env, u_ref) -> FilterResult`; the
-simulation core needs nothing more from it.
+**The filter protocol.** Every filter is a pytree (an `equinox.Module`) with
+
+- `dynamics`: the robot model (the rollout integrates it);
+- `init(t, x, env) -> FilterState`: the state carried from step to step (as a diffrax
+  solver carries its `solver_state`);
+- `step(state, t, x, env, u_ref) -> (FilterResult, FilterState)`: one filtered step;
+- `__call__(t, x, env, u_ref) -> FilterResult`: the stateless convenience, a `step` from
+  a fresh `init`;
+- `barrier_values(t, x, env) -> (K,)` and `barrier_mask(env) -> (K,)`: the barriers at
+  any state (the rollout records them at the final state, where no step is taken);
+- `check(t, x, env)`: eager argument checks before a rollout.
+
+A :class:`FilterResult` has one shape for every filter: `qp` always describes the `N`
+rows of $U_c$ and `fs` is always present (NaN for the CBF-QP), so trajectories of
+different controllers stack, vmap and compare leaf by leaf. The filters are registered
+by name in :data:`CONTROLLERS` (`"cbf-qp"`, `"fs-cbf-qp"`), the one spelling used by the
+studies, the CLI and the figures.
 """
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -17,28 +33,63 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .barriers import HOCBF, barrier_values
+from .barriers import HOCBF, barrier_mask, barrier_values
 from .constraints import feasible_polytope
 from .dynamics import AbstractDynamics
 from .geometry import METHODS, GeometryStatus, chebyshev_ball, volume_result
 from .polytope import Polytope
-from .qp import QPResult, cbf_qp
+from .qp import QPResult, QPStatus, cbf_qp
 
-__all__ = ["CBFQP", "FSCBFQP", "FSInfo", "FilterResult"]
+__all__ = [
+    "CBFQP",
+    "CONTROLLERS",
+    "FSCBFQP",
+    "NOT_COMPUTED",
+    "AbstractFilter",
+    "FSInfo",
+    "FilterResult",
+    "FilterState",
+    "StepStatus",
+    "controller_class",
+]
+
+#: `FSInfo.volume_status` of a step that computed no volume (the CBF-QP)
+NOT_COMPUTED = -1
+
+
+class StepStatus(enum.IntEnum):
+    """Outcome of one filter step in a rollout (stored as `int32`). The first four are the
+    :class:`~fscbf.QPStatus` values of the step's QP; `NOT_RUN` marks the steps after a
+    rollout stopped."""
+
+    #: the QP solved; `u` satisfies every live row of `U_c`
+    SOLVED = int(QPStatus.SOLVED)
+    #: `U_c` is empty: the live rows admit no common `u` (`qp.conflict` names rows that prove it)
+    INFEASIBLE = int(QPStatus.INFEASIBLE)
+    #: the QP hit its iteration cap (degenerate cycling)
+    NOT_CONVERGED = int(QPStatus.NOT_CONVERGED)
+    #: NaN/inf in the state, a live row or `u_ref`: check the scene and the nominal controller
+    BAD_INPUT = int(QPStatus.BAD_INPUT)
+    #: not simulated: the rollout stopped at an earlier step (policy `"stop"`)
+    NOT_RUN = -1
 
 
 class FSInfo(eqx.Module):
-    r"""The feasible-space part of an FS-CBF-QP step (unbatched: every field `()`):
+    r"""The feasible-space part of a step (unbatched: every field `()`), NaN / `False` /
+    :data:`NOT_COMPUTED` for a filter without an FS row (the CBF-QP):
 
     - `volume`: $\mathcal V(t, x)$ by the controller's estimator;
     - `h_v`: the volume barrier $h_V$ (`V - epsilon` or `log(V / epsilon)`);
     - `dh_v`: $\dot h_V$ at the chosen `u` (>= `-alpha_v h_v + slack` when the row was live);
     - `slack`: the QP's $\delta$;
-    - `volume_status`: int32 :class:`~fscbf.GeometryStatus` of the estimate; when not
-      `OK` (or `V <= 0`, or a non-finite gradient) the FS row is left out of the QP and
-      the step is a plain CBF-QP;
+    - `volume_status`: int32 :class:`~fscbf.GeometryStatus` of the estimate; when not `OK`
+      (or `V <= 0`, or a non-finite gradient) the FS row is left out of the QP and the step
+      is a plain CBF-QP;
     - `fs_row`: bool, whether the FS row was in the QP;
-    - `margin`: the signed Chebyshev radius of `U_c` (< 0: empty; NaN when not computed).
+    - `fs_active`: bool, whether the FS row was active at the solution;
+    - `fs_multiplier`: its Lagrange multiplier (0 when inactive);
+    - `chebyshev_radius`: the signed Chebyshev radius of `U_c` (< 0: empty, by how much the
+      rows conflict, in units of `u`; NaN when not computed).
     """
 
     volume: Array
@@ -47,19 +98,49 @@ class FSInfo(eqx.Module):
     slack: Array
     volume_status: Array
     fs_row: Array
-    margin: Array
+    fs_active: Array
+    fs_multiplier: Array
+    chebyshev_radius: Array
+
+    @classmethod
+    def none(cls, dtype: Any) -> FSInfo:
+        """The record of a step without an FS row."""
+        nan = jnp.asarray(jnp.nan, dtype)
+        no = jnp.asarray(False)
+        return cls(
+            nan, nan, nan, nan, jnp.asarray(NOT_COMPUTED, jnp.int32), no, no, nan, nan
+        )
+
+
+class FilterState(eqx.Module):
+    """What a filter carries from one step to the next (unbatched shapes):
+
+    - `u: (m,)` the previous step's filtered control (zero before the first);
+    - `active: (N,)` bool, the previous QP's active rows of `U_c` (none before the first);
+    - `status: ()` int32, the previous step's :class:`StepStatus` (`NOT_RUN` before the first);
+    - `steps: ()` int32, steps taken.
+
+    The seam for warm starts: a later solver may start from `active` and `u`.
+    """
+
+    u: Array
+    active: Array
+    status: Array
+    steps: Array
 
 
 class FilterResult(eqx.Module):
-    """One safety-filter step. Unbatched shapes:
+    """One safety-filter step, the same shape for every filter. Unbatched shapes:
 
-    - `u: (m,)` the filtered control (meaningful when `status == QPStatus.SOLVED`);
+    - `u: (m,)` the filtered control (meaningful when `status == StepStatus.SOLVED`);
     - `u_ref: (m,)` the nominal control it was asked to track;
-    - `status: ()` int32 :class:`~fscbf.QPStatus`;
-    - `qp`: the full :class:`~fscbf.QPResult` (active set, multipliers, conflict rows);
-      for the FS-CBF-QP it is the QP in `(u, sqrt(M) delta)` whose last row is the FS row;
+    - `status: ()` int32 :class:`StepStatus`;
+    - `qp`: a :class:`~fscbf.QPResult` over the `N` rows of `U_c` (active set,
+      multipliers, conflict rows); for the FS-CBF-QP the lifted QP in `(u, delta)`
+      projected back (its FS row is described in `fs`);
     - `polytope`: the feasible polytope `U_c(t, x)`: `A: (N, m)`;
-    - `fs`: the :class:`FSInfo` of an FS-CBF-QP step, else `None`.
+    - `fs`: the :class:`FSInfo` (NaN for a filter without an FS row);
+    - `h: (K,)` the barrier values at `(t, x, env)`, `h_mask: (K,)` which are active.
     """
 
     u: Array
@@ -67,7 +148,27 @@ class FilterResult(eqx.Module):
     status: Array
     qp: QPResult
     polytope: Polytope
-    fs: FSInfo | None = None
+    fs: FSInfo
+    h: Array
+    h_mask: Array
+
+    @property
+    def num_rows(self) -> Array:
+        """Live rows of `U_c`: `()` int32."""
+        return jnp.sum(self.polytope.mask).astype(jnp.int32)
+
+    @property
+    def num_active(self) -> Array:
+        """Rows of `U_c` active at the solution: `()` int32."""
+        return jnp.sum(self.qp.active).astype(jnp.int32)
+
+    @property
+    def min_slack(self) -> Array:
+        """`min_i (b_i - a_i u)` over the live rows of `U_c`: `()` (>= 0 when `u` is
+        feasible, `inf` with no live row)."""
+        P = self.polytope
+        au = jnp.sum(P.A * self.u[None, :], axis=1)  # elementwise: no tiny dots on CPU
+        return jnp.min(jnp.where(P.mask, P.b - au, jnp.inf))
 
 
 def _checked(dynamics: Any, cbfs: Sequence[Any]) -> tuple[AbstractDynamics, tuple[HOCBF, ...]]:
@@ -75,6 +176,8 @@ def _checked(dynamics: Any, cbfs: Sequence[Any]) -> tuple[AbstractDynamics, tupl
         raise TypeError(
             f"`dynamics` must be a fscbf dynamics model; got {type(dynamics).__name__}."
         )
+    if isinstance(cbfs, HOCBF):
+        cbfs = (cbfs,)
     cbfs = tuple(cbfs)
     for k, c in enumerate(cbfs):
         if not isinstance(c, HOCBF):
@@ -83,22 +186,72 @@ def _checked(dynamics: Any, cbfs: Sequence[Any]) -> tuple[AbstractDynamics, tupl
 
 
 class AbstractFilter(eqx.Module):
-    """A safety filter over `dynamics` and its HOCBFs `cbfs`."""
+    """A safety filter over `dynamics` and its HOCBF families `cbfs`; see the module
+    docstring for the protocol. Subclasses implement `step`."""
 
     dynamics: eqx.AbstractVar[AbstractDynamics]
     cbfs: eqx.AbstractVar[tuple[HOCBF, ...]]
+    #: the registry name (`"cbf-qp"`, `"fs-cbf-qp"`) and the label of figures and tables
+    name: ClassVar[str]
+    label: ClassVar[str]
 
     def constraints(self, t: Array, x: Array, env: Any = None) -> Polytope:
         """The feasible polytope `U_c(t, x)`: `A: (K + N_u, m)`."""
         return feasible_polytope(self.dynamics, self.cbfs, t, x, env)
 
     def barrier_values(self, t: Array, x: Array, env: Any = None) -> Array:
-        """`h_i(t, x, env)`: `(K,)`."""
-        return barrier_values(self.cbfs, t, x, env)
+        """`h_k(t, x, env)` of every barrier member: `(K,)`."""
+        return barrier_values(self.cbfs, self.dynamics, t, x, env)
 
     def barrier_mask(self, env: Any = None) -> Array:
-        """Which barriers are active: `(K,)` bool."""
-        return jnp.stack([jnp.asarray(c.barrier.active(env), dtype=bool) for c in self.cbfs])
+        """Which barrier members are active: `(K,)` bool."""
+        return barrier_mask(self.cbfs, env)
+
+    def init(self, t: Array, x: Array, env: Any = None) -> FilterState:
+        """The state before the first step (no computing: shapes only)."""
+        x = jnp.asarray(x)
+        dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.result_type(float)
+        P = jax.eval_shape(self.constraints, jnp.asarray(t, dtype), x.astype(dtype), env)
+        return FilterState(
+            u=jnp.zeros(self.dynamics.m, dtype),
+            active=jnp.zeros(P.A.shape[0], dtype=bool),
+            status=jnp.asarray(StepStatus.NOT_RUN, jnp.int32),
+            steps=jnp.asarray(0, jnp.int32),
+        )
+
+    def step(
+        self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
+    ) -> tuple[FilterResult, FilterState]:
+        """One filtered step: `(FilterResult, next FilterState)`."""
+        res = self._solve(state, t, x, env, u_ref)
+        nxt = FilterState(
+            u=res.u, active=res.qp.active, status=res.status, steps=state.steps + 1
+        )
+        return res, nxt
+
+    def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:
+        """A stateless step: `step(init(t, x, env), ...)`'s result."""
+        return self.step(self.init(t, x, env), t, x, env, u_ref)[0]
+
+    def _solve(
+        self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
+    ) -> FilterResult:
+        raise NotImplementedError
+
+    def _result(
+        self, t: Array, x: Array, env: Any, u_ref: Array, qp: QPResult, P: Polytope, fs: FSInfo
+    ) -> FilterResult:
+        t = jnp.asarray(t, dtype=x.dtype)
+        return FilterResult(
+            u=qp.u,
+            u_ref=u_ref,
+            status=qp.status.astype(jnp.int32),
+            qp=qp,
+            polytope=P,
+            fs=fs,
+            h=self.barrier_values(t, x, env),
+            h_mask=self.barrier_mask(env),
+        )
 
     def check(self, t: float | Array, x: Array, env: Any = None) -> None:
         """Eager checks before a rollout: `x` finite and of shape `(n,)`, and each HOCBF's
@@ -122,19 +275,23 @@ class CBFQP(AbstractFilter):
     **Arguments:**
 
     - `dynamics`: the robot model; its `input_set` adds the bound rows.
-    - `cbfs`: the HOCBFs, one row each.
+    - `cbfs`: the HOCBF families, `K` rows each.
     """
 
     dynamics: AbstractDynamics
     cbfs: tuple[HOCBF, ...]
+    name: ClassVar[str] = "cbf-qp"
+    label: ClassVar[str] = "CBF-QP"
 
     def __init__(self, dynamics: AbstractDynamics, cbfs: Sequence[HOCBF]):
         self.dynamics, self.cbfs = _checked(dynamics, cbfs)
 
-    def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:
+    def _solve(
+        self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
+    ) -> FilterResult:
         P = self.constraints(t, x, env)
         res = cbf_qp(P, u_ref)
-        return FilterResult(u=res.u, u_ref=u_ref, status=res.status, qp=res, polytope=P)
+        return self._result(t, x, env, u_ref, res, P, FSInfo.none(P.A.dtype))
 
 
 EnvRate = Callable[[Array, Any, Array], Any]
@@ -159,21 +316,23 @@ class FSCBFQP(AbstractFilter):
     $\{V \ge \epsilon\}$; the paper's experiments take $\mathcal V_c = \mathcal V$, i.e.
     `epsilon=0`, and the two rows differ by $\alpha_V \epsilon$) or
     $h_V = \log(V / \epsilon)$ (`barrier="log"`, whose row is the linear one divided by
-    `V`). The time derivative is the chain rule through
-    everything `U_c` depends on,
+    `V`). The time derivative is the chain rule through everything `U_c` depends on,
 
     $$\dot V = \partial_t V + \nabla_x V \cdot (f(x) + g(x) u)
       + \langle \nabla_{\mathrm{env}} V, \dot{\mathrm{env}} \rangle,$$
 
     with $\nabla V$ from one reverse pass through the HOCBF rows and the estimator's own
     gradient (implicit differentiation for the ellipsoid, the optimal-basis system for the
-    Chebyshev LP, the analytic facet formula for `exact`), and
-    $\dot{\mathrm{env}}$ from `env_rate` (e.g. :meth:`fscbf.humans.Crowd.rate`: the humans'
-    velocities and social-force accelerations). Without `env_rate` the scene is taken as
-    frozen except for its explicit time dependence (constant-velocity agents).
+    Chebyshev LP, the analytic facet formula for `exact`), and $\dot{\mathrm{env}}$ from
+    `env_rate` (e.g. :meth:`fscbf.humans.Crowd.rate`: the humans' velocities and
+    social-force accelerations). Without `env_rate` the scene is taken as frozen except for
+    its explicit time dependence (constant-velocity agents).
 
     $\delta$ is free, so the FS row never makes the QP infeasible: the step is infeasible
-    exactly when the HOCBF rows and the input bounds are.
+    exactly when the HOCBF rows and the input bounds are. The QP is solved in
+    $z = (u, \sqrt M \delta)$, whose objective $\|z - (u_{ref}, 0)\|^2$ takes the QP's
+    identity path; its result is projected back onto the `N` rows of $U_c$
+    (`FilterResult.qp`) and the FS row (`FilterResult.fs`).
 
     **Arguments:**
 
@@ -186,9 +345,8 @@ class FSCBFQP(AbstractFilter):
     - `env_rate`: `env_rate(t, env, x) -> d env / dt`, a pytree like `env`.
     - `volume_options`: keyword options of the estimator (see :func:`fscbf.volume`); kept
       as static (hashable) configuration.
-    - The QP's `conflict` (in `FilterResult.qp`) names the rows of an infeasible step; the
-      FS row never appears there (its free slack cannot be part of a certificate).
-    - `margin`: also compute the signed Chebyshev radius each step (one LP; default True).
+    - `compute_radius`: also compute the signed Chebyshev radius of `U_c` each step (one
+      LP; `FSInfo.chebyshev_radius`, NaN when off; default True).
     """
 
     dynamics: AbstractDynamics
@@ -200,7 +358,9 @@ class FSCBFQP(AbstractFilter):
     method: str = eqx.field(static=True)
     barrier: str = eqx.field(static=True)
     volume_options: tuple[tuple[str, Any], ...] = eqx.field(static=True)
-    margin: bool = eqx.field(static=True)
+    compute_radius: bool = eqx.field(static=True)
+    name: ClassVar[str] = "fs-cbf-qp"
+    label: ClassVar[str] = "FS-CBF-QP"
 
     def __init__(
         self,
@@ -214,7 +374,7 @@ class FSCBFQP(AbstractFilter):
         barrier: str = "linear",
         env_rate: EnvRate | None = None,
         volume_options: dict[str, Any] | None = None,
-        margin: bool = True,
+        compute_radius: bool = True,
     ):
         self.dynamics, self.cbfs = _checked(dynamics, cbfs)
         if method == "monte_carlo":
@@ -243,7 +403,7 @@ class FSCBFQP(AbstractFilter):
         self.barrier = barrier
         self.env_rate = env_rate
         self.volume_options = tuple(sorted((volume_options or {}).items()))
-        self.margin = margin
+        self.compute_radius = compute_radius
 
     def _volume(self, t: Array, x: Array, env: Any) -> tuple[Array, tuple[Array, Polytope]]:
         P = self.constraints(t, x, env)
@@ -268,7 +428,9 @@ class FSCBFQP(AbstractFilter):
             drift = drift + _tree_dot(genv, self.env_rate(t, env, x))
         return V, status, drift, jnp.sum(gx[:, None] * self.dynamics.g(x), axis=0), P
 
-    def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:
+    def _solve(
+        self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
+    ) -> FilterResult:
         V, vstatus, drift, lgv, P = self.volume_rate(t, x, env)
         dtype = P.A.dtype
         N, m = P.A.shape
@@ -291,10 +453,17 @@ class FSCBFQP(AbstractFilter):
             jnp.concatenate([P.b, b_fs[None]]),
             jnp.concatenate([P.mask, ok[None]]),
         )
-        res = cbf_qp(Q, jnp.concatenate([jnp.asarray(u_ref, dtype), jnp.zeros(1, dtype)]))
-        u, delta = res.u[:m], res.u[m] / root_m
+        lifted = cbf_qp(Q, jnp.concatenate([jnp.asarray(u_ref, dtype), jnp.zeros(1, dtype)]))
+        u, delta = lifted.u[:m], lifted.u[m] / root_m
+        qp = QPResult(
+            u=u,
+            status=lifted.status,
+            active=lifted.active[:N],
+            multipliers=lifted.multipliers[:N],
+            conflict=lifted.conflict[:N],
+            iterations=lifted.iterations,
+        )
         nan = jnp.asarray(jnp.nan, dtype)
-        margin = chebyshev_ball(P).radius if self.margin else nan
         fs = FSInfo(
             volume=V,
             h_v=jnp.where(ok, h, nan),
@@ -302,6 +471,22 @@ class FSCBFQP(AbstractFilter):
             slack=jnp.where(ok, delta, 0.0),
             volume_status=vstatus.astype(jnp.int32),
             fs_row=ok,
-            margin=margin,
+            fs_active=lifted.active[N],
+            fs_multiplier=lifted.multipliers[N],
+            chebyshev_radius=chebyshev_ball(P).radius if self.compute_radius else nan,
         )
-        return FilterResult(u=u, u_ref=u_ref, status=res.status, qp=res, polytope=P, fs=fs)
+        return self._result(t, x, env, u_ref, qp, P, fs)
+
+
+#: the filters by registry name; the one spelling used by studies, CLI and figures
+CONTROLLERS: dict[str, type[AbstractFilter]] = {c.name: c for c in (CBFQP, FSCBFQP)}
+
+
+def controller_class(name: str) -> type[AbstractFilter]:
+    """The filter class registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`)."""
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}."
+        ) from None

@@ -31,6 +31,13 @@ __all__ = [
 ]
 
 
+def _clip(input_set: Box | Polytope, u: Array) -> Array:
+    """`u` clipped to a box input set (a general polytope input set is left as is)."""
+    if isinstance(input_set, Box):
+        return jnp.clip(u, input_set.lo.astype(u.dtype), input_set.hi.astype(u.dtype))
+    return u
+
+
 def _box(lo: tuple[float, ...], hi: tuple[float, ...]) -> Callable[[], Box]:
     return lambda: Box(jnp.asarray(lo), jnp.asarray(hi))
 
@@ -62,8 +69,19 @@ class AbstractDynamics(eqx.Module):
         return self.f(x) + jnp.sum(self.g(x) * u[None, :], axis=-1)
 
     def position(self, x: Array) -> Array:
-        """Planar position `(2,)` of the robot in state `x: (n,)`."""
-        return x[jnp.asarray(self.position_index)]
+        """Planar position `(2,)` of the robot in state `x: (n,)` (read by every distance
+        barrier)."""
+        i, j = self.position_index
+        # static slices, not a gather: small ops XLA fuses
+        return jnp.stack([x[i], x[j]])
+
+    def brake(self, x: Array, dt: Array) -> Array:
+        """The fallback command of a rollout's `"brake"` policy: `(m,)`.
+
+        Default: the input closest to zero inside the input box, which stops a robot whose
+        inputs are velocities (single integrator, unicycle). Models whose inputs are
+        accelerations override it to decelerate."""
+        return _clip(self.input_set, jnp.zeros(self.m, dtype=x.dtype))
 
     def __check_init__(self) -> None:
         dim = self.input_set.dim
@@ -100,6 +118,10 @@ class DoubleIntegrator2D(AbstractDynamics):
 
     def g(self, x: Array) -> Array:
         return jnp.concatenate([jnp.zeros((2, 2), dtype=x.dtype), jnp.eye(2, dtype=x.dtype)])
+
+    def brake(self, x: Array, dt: Array) -> Array:
+        """Decelerate: `a = -v / dt` (rest in one step), clipped to the input box."""
+        return _clip(self.input_set, -x[2:4] / dt)
 
 
 class Unicycle(AbstractDynamics):
@@ -165,6 +187,11 @@ class DynamicUnicycle(AbstractDynamics):
 
     def g(self, x: Array) -> Array:
         return jnp.array([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0]], dtype=x.dtype)
+
+    def brake(self, x: Array, dt: Array) -> Array:
+        """Decelerate without turning: `a = -v / dt` (rest in one step), `omega = 0`,
+        clipped to the input box."""
+        return _clip(self.input_set, jnp.stack([-x[3] / dt, jnp.zeros_like(x[3])]))
 
 
 class ControlAffine(AbstractDynamics):

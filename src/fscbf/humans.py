@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .barriers import Env
 from .dynamics import AbstractDynamics
+from .scene import Env, Group
 
 __all__ = ["Crowd", "SocialForce"]
 
@@ -131,8 +131,9 @@ class SocialForce(eqx.Module):
 class Crowd(eqx.Module):
     """`K` social-force humans around one robot, as the scene dynamics of a rollout.
 
-    The scene is a :class:`~fscbf.Env` (`positions, velocities: (K, 2)`); this module
-    holds what does not change: the model, the humans' `goals: (K, 2)` and
+    The humans are the group `group` (default `"humans"`) of the scene, a
+    :class:`~fscbf.Env` (`positions, velocities: (K, 2)`); other groups pass through
+    untouched. This module holds what does not change: the model, the humans' `goals: (K, 2)` and
     `desired_speed: (K,)`, the robot's `dynamics` and `robot_goal: (2,)` (the robot's
     desired direction, seen by the humans' potentials).
 
@@ -151,6 +152,7 @@ class Crowd(eqx.Module):
     desired_speed: Array
     dynamics: AbstractDynamics
     robot_goal: Array
+    group: str = eqx.field(static=True)
 
     def __init__(
         self,
@@ -159,6 +161,7 @@ class Crowd(eqx.Module):
         robot_goal: Array,
         desired_speed: float | Array = 1.0,
         model: SocialForce | None = None,
+        group: str = "humans",
     ):
         goals = jnp.asarray(goals, dtype=jnp.result_type(float))
         if goals.ndim != 2 or goals.shape[1] != 2:
@@ -175,9 +178,11 @@ class Crowd(eqx.Module):
         self.desired_speed = speed
         self.dynamics = dynamics
         self.robot_goal = robot_goal
+        self.group = group
 
-    def initial_env(self, positions: Array, t0: float = 0.0) -> Env:
-        """Humans at `positions: (K, 2)` walking at their desired speed towards their goals."""
+    def initial_env(self, positions: Array, t0: float = 0.0, speed: float | None = None) -> Env:
+        """A scene of one group, the humans at `positions: (K, 2)` walking towards their
+        goals at `speed` (m/s; default their desired speed; 0: at rest)."""
         positions = jnp.asarray(positions, dtype=self.goals.dtype)
         if positions.shape != self.goals.shape:
             raise ValueError(
@@ -185,14 +190,16 @@ class Crowd(eqx.Module):
                 f"{positions.shape}."
             )
         e, _ = _unit(self.goals - positions)
-        return Env(t0, positions, self.desired_speed[:, None] * e)
+        v = self.desired_speed if speed is None else jnp.full_like(self.desired_speed, speed)
+        return Env(t0, **{self.group: Group(positions, v[:, None] * e)})
 
     def _agents(self, env: Env, x: Array, u: Array | None) -> tuple[Array, Array, Array, Array]:
+        humans = env[self.group]
         p = self.dynamics.position(x)
         xdot = self.dynamics.f(x) if u is None else self.dynamics(x, u)
         v = jax.jvp(self.dynamics.position, (x,), (xdot,))[1]
-        pos = jnp.concatenate([env.positions, p[None]])
-        vel = jnp.concatenate([env.velocities, v[None]])
+        pos = jnp.concatenate([humans.positions, p[None]])
+        vel = jnp.concatenate([humans.velocities, v[None]])
         goals = jnp.concatenate([self.goals, self.robot_goal[None]])
         speed = jnp.concatenate([self.desired_speed, jnp.ones((1,), dtype=pos.dtype)])
         return pos, vel, goals, speed
@@ -205,11 +212,19 @@ class Crowd(eqx.Module):
     def step(self, t: Array, env: Env, x: Array, u: Array, dt: Array) -> Env:
         pos, vel, goals, speed = self._agents(env, x, u)
         p, v = self.model.step(pos, vel, goals, speed, dt)
-        return Env(env.time + dt, p[:-1], v[:-1], env.active)
+        humans = Group(p[:-1], v[:-1], env[self.group].active)
+        return env.replace(time=env.time + dt, **{self.group: humans})
 
     def rate(self, t: Array, env: Env, x: Array) -> Env:
+        """`d env / dt`: `time: 1`, the humans' `positions: velocities` and `velocities:
+        social force`; every other group's rate is zero (static or constant-velocity
+        points; their motion is in the barriers' explicit time dependence)."""
         acc = self.accelerations(env, x)
-        one = jnp.ones_like(env.time)
-        return eqx.tree_at(
-            lambda e: (e.time, e.positions, e.velocities), env, (one, env.velocities, acc)
-        )
+        humans = env[self.group]
+        zero = {
+            name: Group(jnp.zeros_like(g.positions), jnp.zeros_like(g.velocities), g.active)
+            for name, g in env.groups.items()
+            if name != self.group
+        }
+        rate = Group(humans.velocities, acc, humans.active)
+        return Env(jnp.ones_like(env.time), **zero, **{self.group: rate})

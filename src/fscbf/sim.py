@@ -3,19 +3,29 @@ r"""Closed-loop simulation: nominal controller -> safety filter -> dynamics, as 
 Each step at time $t_k = t_0 + k\,\Delta t$:
 
 1. `u_ref = nominal(t_k, x_k, env_k)`;
-2. `res = controller(t_k, x_k, env_k, u_ref)` (e.g. the CBF-QP);
-3. explicit Euler: $x_{k+1} = x_k + \Delta t\,(f(x_k) + g(x_k) u_k)$;
-4. `env_{k+1} = env_step(t_k, env_k, x_k, u_k, dt)` (humans move; default: unchanged).
+2. `res, state = controller.step(state, t_k, x_k, env_k, u_ref)` (the filter protocol of
+   :mod:`fscbf.controllers`; the filter state rides in the scan's carry);
+3. the command: `res.u` when the step solved, else the `on_infeasible` policy's;
+4. explicit Euler: $x_{k+1} = x_k + \Delta t\,(f(x_k) + g(x_k) u_k)$;
+5. `env_{k+1} = env_step(t_k, env_k, x_k, u_k, dt)` (humans move; default: unchanged).
 
-With `stop_on_infeasible=True` the rollout freezes at the first step whose filter does
-not return `SOLVED` (infeasible, not converged, bad input or a non-finite state): that
-step's status is recorded, the state is held, and later steps are marked not run
-(`status == NOT_RUN`). The paper's metric, the time at which the CBF-QP first fails,
-is :attr:`Trajectory.run_time`.
+Infeasible-step policies (a step whose filter does not return `SOLVED`):
+
+- `"stop"` (default): freeze at the first failed step: its status is recorded, the state
+  and scene are held, later steps read `StepStatus.NOT_RUN`;
+- `"brake"`: apply `dynamics.brake(x, dt)` (rest for velocity inputs, full deceleration
+  for acceleration inputs) and go on;
+- `"hold"`: re-apply the last applied command (the authors' prototype); before any
+  command was applied, brake.
+
+A non-finite state always stops the rollout (status `BAD_INPUT`). What was applied is
+recorded per step (`Trajectory.applied`, an :class:`Applied`). The paper's metric, the
+time at which the filter first fails, is :attr:`Trajectory.run_time`.
 """
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Callable
 from typing import Any
 
@@ -25,55 +35,74 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .qp import QPStatus
+from .controllers import FSInfo, StepStatus
 
-__all__ = ["NOT_RUN", "Trajectory", "rollout"]
+__all__ = ["POLICIES", "Applied", "Trajectory", "rollout"]
 
-#: status recorded for steps after the rollout stopped
-NOT_RUN = -1
+#: the infeasible-step policies of :func:`rollout`
+POLICIES = ("stop", "brake", "hold")
 
 EnvStep = Callable[[Array, Any, Array, Array, Array], Any]
 Nominal = Callable[[Array, Array, Any], Array]
 
 
+class Applied(enum.IntEnum):
+    """Which command moved the robot at a step (stored as `int32`)."""
+
+    #: the filter's `u` (the step solved)
+    FILTER = 0
+    #: the brake command (policy `"brake"`, or `"hold"` before any command)
+    BRAKE = 1
+    #: the last applied command again (policy `"hold"`)
+    HOLD = 2
+    #: nothing: the rollout was stopped (policy `"stop"`, or a non-finite state)
+    NONE = 3
+
+
 class Trajectory(eqx.Module):
-    """A recorded rollout of `T` steps (unbatched shapes; a vmapped rollout adds a leading axis).
+    """A recorded rollout of `T` steps (unbatched shapes; a vmapped rollout adds a leading
+    axis). Its leaves have the same shapes whichever filter ran, so trajectories of
+    different controllers stack and compare leaf by leaf.
 
     - `t: (T+1,)`, `x: (T+1, n)` times and states (held after a stop);
-    - `u: (T, m)`, `u_ref: (T, m)` filtered and nominal controls;
-    - `status: (T,)` int32 :class:`~fscbf.QPStatus` per step, `NOT_RUN` after a stop;
-    - `h: (T+1, K)` barrier values, `h_mask: (T+1, K)` which were active (all `False`
-      after a stop);
+    - `u: (T, m)` the filter's controls, `u_applied: (T, m)` the commands that moved the
+      robot (NaN where nothing was applied), `u_ref: (T, m)` the nominal controls;
+    - `status: (T,)` int32 :class:`~fscbf.StepStatus` per step (`NOT_RUN` after a stop);
+    - `applied: (T,)` int32 :class:`Applied` per step;
+    - `h: (T+1, K)` barrier values, `h_mask: (T+1, K)` which were active (all `False` after
+      a stop);
     - `num_rows: (T,)` live rows of the polytope, `num_active: (T,)` rows active in the QP;
-    - `margin: (T,)` `min_i (b_i - a_i u)` over live rows (>= 0 when `u` is feasible);
+    - `min_slack: (T,)` `min_i (b_i - a_i u)` over live rows (>= 0 when `u` is feasible);
+    - `fs`: the :class:`~fscbf.FSInfo` per step (every field `(T,)`; NaN for a filter
+      without an FS row and after a stop);
     - `A: (T, N, m)`, `b: (T, N)`, `mask: (T, N)` the polytopes, when recorded, else `None`;
     - `env`: the scene at every step (leaves stacked `(T+1, ...)`) when recorded, else `None`;
-    - `fs`: the FS-CBF-QP's :class:`~fscbf.FSInfo` per step (every field `(T,)`: volume,
-      `h_v`, slack, ...; NaN after a stop) when the controller returns one, else `None`;
     - `dt: ()` the step.
     """
 
     t: Array
     x: Array
     u: Array
+    u_applied: Array
     u_ref: Array
     status: Array
+    applied: Array
     h: Array
     h_mask: Array
     num_rows: Array
     num_active: Array
-    margin: Array
+    min_slack: Array
+    fs: FSInfo
     dt: Array
     A: Array | None = None
     b: Array | None = None
     mask: Array | None = None
-    fs: Any = None
     env: Any = None
 
     @property
     def solved(self) -> Array:
-        """`(T,)` bool, steps whose filter solved and were applied."""
-        return self.status == QPStatus.SOLVED
+        """`(T,)` bool, steps whose filter solved."""
+        return self.status == StepStatus.SOLVED
 
     @property
     def steps_run(self) -> Array:
@@ -82,17 +111,20 @@ class Trajectory(eqx.Module):
 
     @property
     def run_time(self) -> Array:
-        """`min(horizon, time of the first failed step)` (paper Table 1's T), seconds."""
+        """`steps_run * dt`: the time of the first failed step, or the simulated time when
+        none failed (paper Table 1's T, clipped to the horizon by the caller), seconds."""
         return self.steps_run * self.dt
 
 
-def _check_args(dt: Any, steps: Any) -> None:
+def _check_args(dt: Any, steps: Any, on_infeasible: Any) -> None:
     if not isinstance(steps, int | np.integer) or steps < 1:
         raise ValueError(f"`steps` must be a positive int; got {steps!r}.")
     if not isinstance(dt, jax.core.Tracer):
         dt_np = np.asarray(dt)
         if dt_np.shape != () or not np.isfinite(dt_np) or dt_np <= 0:
             raise ValueError(f"`dt` must be a positive finite scalar; got {dt!r}.")
+    if on_infeasible not in POLICIES:
+        raise ValueError(f"`on_infeasible` must be one of {POLICIES}; got {on_infeasible!r}.")
 
 
 def rollout(
@@ -105,7 +137,7 @@ def rollout(
     env: Any = None,
     env_step: EnvStep | None = None,
     t0: float | Array = 0.0,
-    stop_on_infeasible: bool = True,
+    on_infeasible: str = "stop",
     record_polytope: bool = False,
     record_env: bool = False,
 ) -> Trajectory:
@@ -113,20 +145,21 @@ def rollout(
 
     **Arguments:**
 
-    - `controller`: e.g. :class:`~fscbf.CBFQP`; `controller(t, x, env, u_ref)` returns a
-      :class:`~fscbf.FilterResult`. Its `dynamics` integrates the state.
+    - `controller`: a filter (:class:`~fscbf.CBFQP`, :class:`~fscbf.FSCBFQP`, or anything
+      with the filter protocol of :mod:`fscbf.controllers`). Its `dynamics` integrates the
+      state; its `init`/`step` state is carried through the scan.
     - `nominal`: `nominal(t, x, env) -> u_ref: (m,)`.
     - `x0: (n,)` initial state; `dt > 0` step (s); `steps` (static int).
     - `env`: the scene pytree (or `None`); `env_step(t, env, x, u, dt) -> env` advances it.
-    - `stop_on_infeasible`: freeze at the first failed step (default), else apply `u` anyway.
+    - `on_infeasible`: `"stop"` (default), `"brake"` or `"hold"` (module docstring).
     - `record_polytope`: also return every step's `A, b, mask` (memory `T * N * m`).
     - `record_env`: also return the scene at every step (e.g. the humans' positions).
 
     **Returns:** a :class:`Trajectory`. jit-compiled; `jax.vmap` it over `x0`, gains, ...
-    for sweeps. Eager inputs are checked first (`dt`, `steps`, `x0` shape and finiteness,
-    each HOCBF's relative degree).
+    for sweeps. Eager inputs are checked first (`dt`, `steps`, `on_infeasible`, `x0` shape
+    and finiteness, each HOCBF's relative degree).
     """
-    _check_args(dt, steps)
+    _check_args(dt, steps, on_infeasible)
     x0 = jnp.asarray(x0)
     if not isinstance(x0, jax.core.Tracer) and not _has_tracer(env):
         controller.check(t0, x0, env)
@@ -139,7 +172,7 @@ def rollout(
         env_step,
         t0,
         steps,
-        stop_on_infeasible,
+        on_infeasible,
         record_polytope,
         record_env,
     )
@@ -147,6 +180,14 @@ def rollout(
 
 def _has_tracer(tree: Any) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
+
+
+def _nan_unless(flag: Array, tree: Any) -> Any:
+    """Floating leaves of `tree` where `flag`, else NaN (integer and bool leaves kept)."""
+    return jax.tree_util.tree_map(
+        lambda v: jnp.where(flag, v, jnp.nan) if jnp.issubdtype(v.dtype, jnp.floating) else v,
+        tree,
+    )
 
 
 @eqx.filter_jit
@@ -159,7 +200,7 @@ def _rollout(
     env_step: EnvStep | None,
     t0: Any,
     steps: int,
-    stop_on_infeasible: bool,
+    on_infeasible: str,
     record_polytope: bool,
     record_env: bool,
 ) -> Trajectory:
@@ -168,50 +209,72 @@ def _rollout(
     x0 = x0.astype(dtype)
     dt = jnp.asarray(dt, dtype=dtype)
     t0 = jnp.asarray(t0, dtype=dtype)
+    stop = on_infeasible == "stop"
 
     def step(carry: tuple, k: Array) -> tuple[tuple, dict]:
-        x, env_k, running = carry
+        x, env_k, state, u_last, has_last, running = carry
         t = t0 + k * dt
         u_ref = nominal(t, x, env_k)
-        res = controller(t, x, env_k, u_ref)
+        res, state_next = controller.step(state, t, x, env_k, u_ref)
         finite = jnp.all(jnp.isfinite(x))
-        status = jnp.where(finite, res.status, QPStatus.BAD_INPUT).astype(jnp.int32)
-        ok = status == QPStatus.SOLVED
-        apply = running & (ok | (not stop_on_infeasible))
-        x_next = jnp.where(apply, x + dt * dyn(x, res.u), x)
-        env_next = env_k if env_step is None else env_step(t, env_k, x, res.u, dt)
-        env_next = jax.tree_util.tree_map(lambda a, b: jnp.where(apply, a, b), env_next, env_k)
-        P = res.polytope
-        resid = jnp.where(P.mask, P.b - P.A @ res.u, jnp.inf)
+        status = jnp.where(finite, res.status, StepStatus.BAD_INPUT).astype(jnp.int32)
+        ok = status == StepStatus.SOLVED
+        if stop:
+            move, u_cmd, how = running & ok, res.u, jnp.asarray(Applied.FILTER)
+        else:
+            brake = dyn.brake(x, dt).astype(dtype)
+            hold = on_infeasible == "hold"
+            fallback = jnp.where(has_last, u_last, brake) if hold else brake
+            why = jnp.where(has_last, Applied.HOLD, Applied.BRAKE) if hold else Applied.BRAKE
+            move = running & finite
+            u_cmd = jnp.where(ok, res.u, fallback)
+            how = jnp.where(ok, Applied.FILTER, why)
+        x_next = jnp.where(move, x + dt * dyn(x, u_cmd), x)
+        env_next = env_k if env_step is None else env_step(t, env_k, x, u_cmd, dt)
+        env_next = jax.tree_util.tree_map(lambda a, b: jnp.where(move, a, b), env_next, env_k)
         rec = {
             "u": res.u,
+            "u_applied": jnp.where(move, u_cmd, jnp.nan),
             "u_ref": u_ref,
-            "status": jnp.where(running, status, NOT_RUN).astype(jnp.int32),
-            "h": controller.barrier_values(t, x, env_k),
+            "status": jnp.where(running, status, StepStatus.NOT_RUN).astype(jnp.int32),
+            "applied": jnp.where(move, how, Applied.NONE).astype(jnp.int32),
+            "h": res.h,
             # after a stop the held state meets a scene extrapolated in time: not recorded
-            "h_mask": controller.barrier_mask(env_k) & running,
-            "num_rows": jnp.sum(P.mask).astype(jnp.int32),
-            "num_active": jnp.sum(res.qp.active).astype(jnp.int32),
-            "margin": jnp.min(resid),
+            "h_mask": res.h_mask & running,
+            "num_rows": res.num_rows,
+            "num_active": res.num_active,
+            "min_slack": res.min_slack,
+            # like h: after a stop the held state meets an extrapolated scene -> NaN
+            "fs": _nan_unless(running, res.fs),
             "x_next": x_next,
         }
         if record_polytope:
+            P = res.polytope
             rec.update(A=P.A, b=P.b, mask=P.mask)
-        if res.fs is not None:
-            # like h: after a stop the held state meets an extrapolated scene -> NaN
-            rec["fs"] = jax.tree_util.tree_map(
-                lambda v: (
-                    jnp.where(running, v, jnp.nan) if jnp.issubdtype(v.dtype, jnp.floating) else v
-                ),
-                res.fs,
-            )
         if record_env:
             rec["env"] = env_k
-        running_next = running & (ok | (not stop_on_infeasible))
-        return (x_next, env_next, running_next), rec
+        # the state is always threaded: a fallback step is still a step of the filter
+        carry_next = (
+            x_next,
+            env_next,
+            state_next,
+            jnp.where(move, u_cmd, u_last),
+            has_last | move,
+            running & (ok if stop else finite),
+        )
+        return carry_next, rec
 
-    (x_T, env_T, running_T), rec = jax.lax.scan(
-        step, (x0, env, jnp.asarray(True)), jnp.arange(steps, dtype=dtype)
+    state0 = controller.init(t0, x0, env)
+    carry0 = (
+        x0,
+        env,
+        state0,
+        jnp.zeros(dyn.m, dtype),
+        jnp.asarray(False),
+        jnp.asarray(True),
+    )
+    (x_T, env_T, _, _, _, running_T), rec = jax.lax.scan(
+        step, carry0, jnp.arange(steps, dtype=dtype)
     )
     t_T = t0 + steps * dt
     xs = jnp.concatenate([x0[None], rec["x_next"]])
@@ -221,18 +284,20 @@ def _rollout(
         t=t0 + dt * jnp.arange(steps + 1, dtype=dtype),
         x=xs,
         u=rec["u"],
+        u_applied=rec["u_applied"],
         u_ref=rec["u_ref"],
         status=rec["status"],
+        applied=rec["applied"],
         h=jnp.concatenate([rec["h"], h_T]),
         h_mask=jnp.concatenate([rec["h_mask"], hm_T]),
         num_rows=rec["num_rows"],
         num_active=rec["num_active"],
-        margin=rec["margin"],
+        min_slack=rec["min_slack"],
+        fs=rec["fs"],
         dt=dt,
         A=rec.get("A"),
         b=rec.get("b"),
         mask=rec.get("mask"),
-        fs=rec.get("fs"),
         env=None
         if not record_env
         else jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), rec["env"], env_T),

@@ -140,7 +140,15 @@ def plot_trajectory_figure(
     plt.close(fig)
 
 
-_COLORS = {"CBF-QP": "tab:red", "FS-CBF-QP": "tab:blue"}
+#: line colours by controller registry name (fscbf.CONTROLLERS)
+_COLORS = {"cbf-qp": "tab:red", "fs-cbf-qp": "tab:blue"}
+
+
+def _label(name: str) -> str:
+    """The display label of a controller registry name (`"cbf-qp"` -> `"CBF-QP"`)."""
+    from .controllers import CONTROLLERS
+
+    return CONTROLLERS[name].label if name in CONTROLLERS else name
 
 
 def _draw_zones(ax: Any, zones: Sequence[tuple[Sequence[float], float]]) -> None:
@@ -177,8 +185,8 @@ def plot_crowd_paths(
     goal: Sequence[float],
     title: str = "",
 ) -> None:
-    """Robot paths of several controllers (`{name: Trajectory}` with `env` recorded) with the
-    humans' paths, prohibited zones and goal (paper Fig. 5 a-b). A cross marks where a
+    """Robot paths of several controllers (`{registry name: Trajectory}` with `env`
+    recorded, the humans in its group `"humans"`) with the humans' paths, prohibited zones and goal (paper Fig. 5 a-b). A cross marks where a
     controller became infeasible."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
@@ -188,13 +196,18 @@ def plot_crowd_paths(
         x = np.asarray(tr.x)[: k + 1]
         col = _COLORS.get(name, f"C{i}")
         ax.plot(
-            x[:, 0], x[:, 1], "-", color=col, lw=1.8, label=f"{name} ({k * float(tr.dt):.2f} s)"
+            x[:, 0],
+            x[:, 1],
+            "-",
+            color=col,
+            lw=1.8,
+            label=f"{_label(name)} ({k * float(tr.dt):.2f} s)",
         )
         if k < len(tr.status):
             ax.plot(*x[-1, :2], "x", color=col, ms=10, mew=2)
     longest = max(trajs.values(), key=_steps_run)
     if longest.env is not None:
-        hp = np.asarray(longest.env.positions)[: _steps_run(longest) + 1]
+        hp = np.asarray(longest.env["humans"].positions)[: _steps_run(longest) + 1]
         for j in range(hp.shape[1]):
             ax.plot(hp[:, j, 0], hp[:, j, 1], "-", color="tab:green", alpha=0.5, lw=1)
             ax.plot(*hp[0, j], "o", color="tab:green", ms=4)
@@ -215,7 +228,7 @@ def plot_kv_sweep(
     zones: Sequence[tuple[Sequence[float], float]],
     goal: Sequence[float],
 ) -> None:
-    """One panel per controller (`{controller: {label: Trajectory}}`), one path per gain
+    """One panel per controller (`{registry name: {label: Trajectory}}`), one path per gain
     (paper Fig. 5 a-b)."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 4.2), squeeze=False)
@@ -231,7 +244,7 @@ def plot_kv_sweep(
                 ax.plot(*x[-1, :2], "x", color=f"C{i}", ms=9, mew=2)
         ax.plot(*goal, "*", color="gold", mec="k", ms=14)
         ax.set_aspect("equal")
-        ax.set_title(ctrl)
+        ax.set_title(_label(ctrl))
         ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path, dpi=120)
@@ -259,7 +272,7 @@ def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) 
                     va="center",
                     color="tab:red",
                 )
-                ax.set_title(f"{name}, t = {k * float(tr.dt):.2f} s", fontsize=8)
+                ax.set_title(f"{_label(name)}, t = {k * float(tr.dt):.2f} s", fontsize=8)
                 ax.set_axis_off()
                 continue
             plot_feasible_polygon(
@@ -269,7 +282,7 @@ def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) 
                 tr.mask[k],
                 tr.u_ref[k],
                 tr.u[k],
-                title=f"{name}, t = {k * float(tr.dt):.2f} s",
+                title=f"{_label(name)}, t = {k * float(tr.dt):.2f} s",
             )
             ax.set_xlabel("a", fontsize=8)
             ax.set_ylabel(r"$\omega$", fontsize=8)
@@ -279,12 +292,19 @@ def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) 
     plt.close(fig)
 
 
-def plot_volume_series(path: str, series: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
-    """Volume of `U_c` over time: `{label: (t, V)}`."""
+def plot_volume_series(
+    path: str, series: Sequence[tuple[str, str, np.ndarray, np.ndarray]]
+) -> None:
+    """Volume of `U_c` over time: `[(controller registry name, quantity, t, V), ...]` with
+    `quantity` `"exact"` (solid) or an estimator's name (dashed), one colour per
+    controller."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 3.5))
-    for i, (label, (t, v)) in enumerate(series.items()):
-        ax.plot(t, v, "-" if "exact" in label else "--", color=f"C{i}", label=label)
+    for name, quantity, t, v in series:
+        style = "-" if quantity == "exact" else "--"
+        col = _COLORS.get(name, "C0")
+        label = f"{_label(name)}: {'exact area' if quantity == 'exact' else quantity}"
+        ax.plot(t, v, style, color=col, label=label)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("volume of $U_c$")
     ax.set_yscale("symlog", linthresh=1e-2)
@@ -317,7 +337,7 @@ def animate_crowd(
     if frames[-1] != last:
         frames.append(last)
     x = np.asarray(tr.x)
-    hp = np.asarray(tr.env.positions)
+    hp = np.asarray(tr.env["humans"].positions)
     fig, (ax, axu) = plt.subplots(1, 2, figsize=(9, 4))
     lo = np.minimum(np.minimum(x[:, :2].min(0), hp.reshape(-1, 2).min(0)), goal) - 0.7
     hi = np.maximum(np.maximum(x[:, :2].max(0), hp.reshape(-1, 2).max(0)), goal) + 0.7

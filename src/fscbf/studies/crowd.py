@@ -25,12 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import CBFQP, FSCBFQP, HOCBF, Box, Polytope, QPStatus, rollout, volume
-from ..barriers import Circle, Env, EnvCircle
+from .. import CBFQP, FSCBFQP, HOCBF, Box, Polytope, StepStatus, rollout, volume
+from ..barriers import Circle, GroupCircle
+from ..controllers import CONTROLLERS, controller_class
 from ..dynamics import DynamicUnicycle
 from ..humans import Crowd, SocialForce
 from ..nominal import UnicycleToGoal
-from ..sim import NOT_RUN, Trajectory
+from ..scene import Env
+from ..sim import Trajectory
 from ._results import write_all
 
 SCENARIO = Path(__file__).parent / "scenarios" / "crowd.toml"
@@ -69,12 +71,15 @@ def load_scenario(path: str | os.PathLike = SCENARIO) -> dict[str, Any]:
 
 
 def build(sc: dict[str, Any]) -> Scene:
-    """Robot, HOCBFs (4 zones then 5 humans), crowd, initial scene and nominal controller."""
+    """Robot, HOCBF families (the zones, then the humans of the scene's group `"humans"`),
+    crowd, initial scene and nominal controller."""
     dyn = DynamicUnicycle(input_set=Box(jnp.asarray(sc["input_lo"]), jnp.asarray(sc["input_hi"])))
     alphas = tuple(sc["alphas"])
     obs, hum = sc["obstacles"], sc["humans"]
-    cbfs = [HOCBF(Circle(jnp.asarray(c), obs["safe_distance"]), alphas) for c in obs["centers"]]
-    cbfs += [HOCBF(EnvCircle(k, hum["safe_distance"]), alphas) for k in range(len(hum["start"]))]
+    cbfs = [
+        HOCBF(Circle(jnp.asarray(obs["centers"]), obs["safe_distance"]), alphas),
+        HOCBF(GroupCircle("humans", hum["safe_distance"]), alphas),
+    ]
     goal = jnp.asarray(sc["goal"], dtype=float)
     crowd = Crowd(
         jnp.asarray(hum["goals"]),
@@ -83,9 +88,7 @@ def build(sc: dict[str, Any]) -> Scene:
         desired_speed=hum["desired_speed"],
         model=SocialForce(**sc["social_force"]),
     )
-    env = crowd.initial_env(jnp.asarray(hum["start"]))  # walking at the desired speed
-    scale = hum["initial_speed"] / hum["desired_speed"]
-    env = eqx.tree_at(lambda e: e.velocities, env, env.velocities * scale)
+    env = crowd.initial_env(jnp.asarray(hum["start"]), speed=hum["initial_speed"])
     nom = sc["nominal"]
     nominal = UnicycleToGoal(goal, nom["k_omega"], nom["k_x"], nom["k_v"])
     return Scene(dyn, tuple(cbfs), crowd, env, jnp.asarray(sc["start"], dtype=float), nominal, sc)
@@ -93,19 +96,17 @@ def build(sc: dict[str, Any]) -> Scene:
 
 def controller(
     scene: Scene,
-    kind: str,
+    name: str,
     *,
     alpha_v: float | None = None,
     method: str | None = None,
-    margin: bool = True,
+    compute_radius: bool = True,
 ) -> CBFQP | FSCBFQP:
-    """`kind="cbf"`: the CBF-QP; `kind="fs"`: the FS-CBF-QP with the scenario's `[fs]`
-    settings (`alpha_v`, `method` override them). `alpha_v` is stored as an array so that
-    one compiled rollout serves every value."""
-    if kind == "cbf":
+    """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`) over the scene; the
+    FS-CBF-QP with the scenario's `[fs]` settings (`alpha_v`, `method` override them).
+    `alpha_v` is stored as an array so that one compiled rollout serves every value."""
+    if controller_class(name) is CBFQP:
         return CBFQP(scene.dynamics, scene.cbfs)
-    if kind != "fs":
-        raise ValueError(f"controller `kind` must be 'cbf' or 'fs'; got {kind!r}.")
     fs = scene.sc["fs"]
     return FSCBFQP(
         scene.dynamics,
@@ -116,7 +117,7 @@ def controller(
         penalty=jnp.asarray(fs["penalty"], dtype=float),
         barrier=fs["barrier"],
         env_rate=scene.crowd.rate,
-        margin=margin,
+        compute_radius=compute_radius,
     )
 
 
@@ -184,7 +185,7 @@ def _batch(
         nom = eqx.tree_at(lambda n: (n.k_x, n.k_v), nominal, (s[3], s[4]))
         tr = rollout(ctrl, nom, x0, dt=dt, steps=steps, env=env, env_step=crowd.step)
         k = tr.steps_run
-        end = jnp.where(k < steps, tr.status[jnp.minimum(k, steps - 1)], NOT_RUN)
+        end = jnp.where(k < steps, tr.status[jnp.minimum(k, steps - 1)], StepStatus.NOT_RUN)
         return jnp.minimum(tr.run_time, horizon), end, jnp.min(jnp.where(tr.h_mask, tr.h, jnp.inf))
 
     return jax.vmap(one)(samples)
@@ -194,7 +195,7 @@ def run_times(
     scene: Scene, ctrl: Any, samples: np.ndarray, dt: float | None = None
 ) -> dict[str, np.ndarray]:
     """Run every sample `(S, 5)` (`PARAMS`) as one vmapped batch. Returns `T: (S,)` (s),
-    `end: (S,)` the status of the first failed step (`NOT_RUN` if none) and `min_h: (S,)`
+    `end: (S,)` the status of the first failed step (`StepStatus.NOT_RUN` if none) and `min_h: (S,)`
     the smallest barrier value met."""
     dt = scene.sc["dt"] if dt is None else dt
     T, end, min_h = _batch(
@@ -212,7 +213,7 @@ def run_times(
 
 
 def _end_name(code: int) -> str:
-    return "horizon" if code == NOT_RUN else QPStatus(code).name
+    return "horizon" if code == StepStatus.NOT_RUN else StepStatus(code).name
 
 
 def _stats(T: np.ndarray) -> dict[str, float | int]:
@@ -264,7 +265,7 @@ def table1(
     dt = sc["dt"] if dt is None else float(dt)
     scene = build(sc)
     method = method or sc["fs"]["method"]
-    cbf = controller(scene, "cbf")
+    cbf = controller(scene, "cbf-qp")
     alphas = sc["table1"]["alpha_v"]
     res: dict[str, Any] = {
         "seed": seed,
@@ -280,7 +281,7 @@ def table1(
         draws = sample(spec["ranges"], samples, seed, spec["scene"])
         runs = {"cbf_qp": run_times(scene, cbf, draws, dt)}
         for a in alphas:
-            fs = controller(scene, "fs", alpha_v=a, method=method, margin=False)
+            fs = controller(scene, "fs-cbf-qp", alpha_v=a, method=method, compute_radius=False)
             runs[f"fs_cbf_qp/{a}"] = run_times(scene, fs, draws, dt)
         res["scenes"].append(
             {
@@ -347,20 +348,20 @@ def _describe(tr: Trajectory, goal: np.ndarray, horizon: float) -> dict[str, Any
     k = int(tr.steps_run)
     out = {
         "run_time_s": min(float(tr.run_time), horizon),
-        "end": "horizon" if k == len(status) else QPStatus(int(status[k])).name,
+        "end": "horizon" if k == len(status) else StepStatus(int(status[k])).name,
         "final_distance_to_goal": float(np.linalg.norm(np.asarray(tr.x)[k, :2] - goal)),
         "min_barrier_value": float(np.min(np.where(tr.h_mask, tr.h, np.inf)[: k + 1])),
     }
-    if tr.fs is not None:
-        vol = np.asarray(tr.fs.volume)[:k]
-        out["min_volume"] = float(vol.min()) if k else float("nan")
+    vol = np.asarray(tr.fs.volume)[:k]
+    if k and np.any(np.isfinite(vol)):  # a filter with an FS row
+        out["min_volume"] = float(np.nanmin(vol))
     return out
 
 
 def run(
     out: str | os.PathLike,
     *,
-    controllers: Sequence[str] = ("cbf", "fs"),
+    controllers: Sequence[str] = ("cbf-qp", "fs-cbf-qp"),
     k_v: float | None = None,
     k_x: float | None = None,
     method: str | None = None,
@@ -413,15 +414,14 @@ def run(
             "controllers": {},
         },
     )
-    for kind in controllers:
-        ctrl = controller(scene, kind, alpha_v=alpha_v, method=method)
+    for name in controllers:
+        ctrl = controller(scene, name, alpha_v=alpha_v, method=method)
         t0 = time.perf_counter()
         tr = simulate(scene, ctrl, dt=dt, x0=x0, k_x=kx, k_v=kv)
         tr.x.block_until_ready()
-        name = "CBF-QP" if kind == "cbf" else "FS-CBF-QP"
         d = _describe(tr, goal, sc["horizon"])
         d["wall_s_incl_compile"] = time.perf_counter() - t0
-        if kind == "fs":
+        if isinstance(ctrl, FSCBFQP):
             d.update(method=ctrl.method, alpha_v=float(ctrl.alpha_v))
         summary["controllers"][name] = d
         trajs[name] = _np(tr)
@@ -439,24 +439,23 @@ def run(
         title=f"k_v = {float(kv):.2f}, k_x = {float(kx):.2f}",
     )
     viz.plot_polygon_grid(str(figs["polygons"]), trajs, times or sc["snapshot_times"])
-    series = {}
+    series = []
     for name, tr in trajs.items():
         k = int(tr.steps_run)
         t = np.asarray(tr.t)[:k]
-        series[f"{name}: exact area"] = (t, _exact_area(tr)[:k])
-        if tr.fs is not None:
-            series[f"{name}: {method or sc['fs']['method']} estimate"] = (
-                t,
-                np.asarray(tr.fs.volume)[:k],
-            )
+        series.append((name, "exact", t, _exact_area(tr)[:k]))
+        if CONTROLLERS[name] is FSCBFQP:
+            est = f"{method or sc['fs']['method']} estimate"
+            series.append((name, est, t, np.asarray(tr.fs.volume)[:k]))
     viz.plot_volume_series(str(figs["volume"]), series)
     if animate:
         for name, tr in trajs.items():
-            path = out / f"crowd_{'cbf' if name == 'CBF-QP' else 'fs'}.gif"
+            path = out / f"crowd_{name}.gif"
+            label = CONTROLLERS[name].label
             viz.animate_crowd(
-                str(path), tr, zones, goal, title=name, safe_distance=sc["humans"]["safe_distance"]
+                str(path), tr, zones, goal, title=label, safe_distance=sc["humans"]["safe_distance"]
             )
-            figs[f"animation {name}"] = path
+            figs[f"animation {label}"] = path
     summary["figures"] = {k: str(v) for k, v in figs.items()}
     write_all({out / "summary.json": json.dumps(summary, indent=2)})
     return summary
@@ -479,9 +478,9 @@ def kv_sweep(
     scene = build(sc)
     goal = np.asarray(sc["goal"], float)
     res: dict[str, Any] = {"dt": dt, "k_v": list(k_vs), "runs": []}
-    paths: dict[str, dict[str, Any]] = {"CBF-QP": {}, "FS-CBF-QP": {}}
-    for kind, name in (("cbf", "CBF-QP"), ("fs", "FS-CBF-QP")):
-        ctrl = controller(scene, kind, method=method, margin=False)
+    paths: dict[str, dict[str, Any]] = {"cbf-qp": {}, "fs-cbf-qp": {}}
+    for name in paths:
+        ctrl = controller(scene, name, method=method, compute_radius=False)
         for kv in k_vs:
             tr = _np(simulate(scene, ctrl, dt=dt, k_v=kv))
             paths[name][f"k_v = {kv:g}"] = tr

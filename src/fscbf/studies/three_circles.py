@@ -12,7 +12,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from .. import CBFQP, HOCBF, Box, QPStatus, rollout
+from .. import CBFQP, HOCBF, Box, StepStatus, rollout
 from ..barriers import Circle
 from ..dynamics import SingleIntegrator2D
 from ..nominal import GoToGoal
@@ -33,12 +33,12 @@ def build(sc: dict[str, Any]) -> tuple[CBFQP, GoToGoal]:
     """The CBF-QP filter and nominal controller of a scenario."""
     box = Box(jnp.asarray(sc["input_lo"]), jnp.asarray(sc["input_hi"]))
     dyn = SingleIntegrator2D(input_set=box)
-    cbfs = [
-        HOCBF(Circle(jnp.asarray(o["center"]), o["radius"]), (sc["alpha"],))
-        for o in sc["obstacles"]
-    ]
+    obstacles = sc["obstacles"]
+    discs = Circle(
+        jnp.asarray([o["center"] for o in obstacles]), jnp.asarray([o["radius"] for o in obstacles])
+    )
     nominal = GoToGoal(jnp.asarray(sc["goal"]), sc["nominal_gain"], sc["nominal_max_speed"])
-    return CBFQP(dyn, cbfs), nominal
+    return CBFQP(dyn, [HOCBF(discs, (sc["alpha"],))]), nominal
 
 
 def simulate(sc: dict[str, Any]) -> Trajectory:
@@ -84,14 +84,14 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike = SCENARIO) -> dict[
         snaps,
         title="CBF-QP: single integrator, three circles",
     )
-    solved = status == QPStatus.SOLVED
+    solved = status == StepStatus.SOLVED
     summary = {
         "scenario": sc["name"],
         "steps": sc["steps"],
         "dt": sc["dt"],
         "steps_solved": int(solved.sum()),
         "run_time_s": float(traj.run_time),
-        "first_failure_status": None if solved.all() else QPStatus(int(status[~solved][0])).name,
+        "first_failure_status": None if solved.all() else StepStatus(int(status[~solved][0])).name,
         "final_distance_to_goal": float(np.linalg.norm(x[-1, :2] - np.asarray(sc["goal"]))),
         "min_barrier_value": float(h.min()),
         "max_active_rows": int(np.asarray(traj.num_active).max()),

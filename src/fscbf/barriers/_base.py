@@ -1,0 +1,77 @@
+r"""Barrier families: `K` barriers of one shape, evaluated by one `vmap`.
+
+A barrier is a family of `K >= 1` functions $h_k(t, x, \mathrm{env})$ whose
+0-superlevel sets are safe (paper eq. (2)). A family holds (or reads from the scene) one
+parameter set per member, `theta_k` (a disc's centre and radius, a human's position and
+velocity), and evaluates one member as `value(theta_k, t, x, env, dynamics)`. Everything
+downstream (values, active masks, the HOCBF rows) is a `jax.vmap` over the members, so a
+scene with 72 humans traces and compiles like a scene with one.
+
+Write your own shape by subclassing :class:`AbstractBarrier` (three methods), or wrap a
+plain function `h(t, x, env) -> ()` as a one-member :class:`Barrier`.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..dynamics import AbstractDynamics
+
+__all__ = ["AbstractBarrier", "Barrier"]
+
+
+class AbstractBarrier(eqx.Module):
+    """`K` barriers of one shape. Subclasses give:
+
+    - `members(env) -> theta`: a pytree whose leaves have a leading axis `K`, one slice per
+      member (e.g. `(K, 2)` centres and `(K,)` radii, or a scene group's positions);
+    - `value(theta_k, t, x, env, dynamics) -> ()`: member `k`'s `h` at time `t: ()`, state
+      `x: (n,)` (read the robot's position as `dynamics.position(x)`);
+    - `active(env) -> (K,)` bool: which members' rows take part (default all).
+    """
+
+    @abc.abstractmethod
+    def members(self, env: Any) -> Any: ...
+
+    @abc.abstractmethod
+    def value(
+        self, theta: Any, t: Array, x: Array, env: Any, dynamics: AbstractDynamics
+    ) -> Array: ...
+
+    def active(self, env: Any) -> Array:
+        """Which members take part: `(K,)` bool; default all."""
+        return jnp.ones(self.size(env), dtype=bool)
+
+    def size(self, env: Any) -> int:
+        """`K`, the number of members (static: it is an array shape)."""
+        leaves = jax.tree_util.tree_leaves(jax.eval_shape(self.members, env))
+        if not leaves:
+            raise TypeError(f"{type(self).__name__}.members(env) returned no arrays.")
+        return leaves[0].shape[0]
+
+    def values(self, dynamics: AbstractDynamics, t: Array, x: Array, env: Any) -> Array:
+        """`h_k(t, x, env)` for every member: `(K,)`."""
+        t = jnp.asarray(t, dtype=x.dtype)
+        theta = self.members(env)
+        if self.size(env) == 0:
+            return jnp.zeros((0,), dtype=x.dtype)
+        return jax.vmap(lambda th: self.value(th, t, x, env, dynamics))(theta)
+
+
+class Barrier(AbstractBarrier):
+    """Wrap a user function `fn(t, x, env) -> scalar` as a one-member barrier."""
+
+    fn: Callable[[Array, Array, Any], Array] = eqx.field(static=True)
+
+    def members(self, env: Any) -> Array:
+        return jnp.zeros((1,))
+
+    def value(self, theta: Any, t: Array, x: Array, env: Any, dynamics: AbstractDynamics) -> Array:
+        return self.fn(t, x, env)

@@ -1,0 +1,302 @@
+r"""Higher-order CBF rows of a barrier family (paper Definition 1, eqs. (5), (8)).
+
+For relative degree $r$ the HOCBF chain of member $k$ is
+
+$$\psi_0 = h_k,\qquad \psi_j = \dot\psi_{j-1} + \alpha_j(\psi_{j-1}),\quad j = 1..r-1,$$
+
+and the condition $\dot\psi_{r-1} + \alpha_r(\psi_{r-1}) \ge 0$ is affine in `u`:
+
+$$-L_g\psi_{r-1}(x)\, u \;\le\; \partial_t\psi_{r-1} + L_f\psi_{r-1}(x) + \alpha_r(\psi_{r-1}),$$
+
+one row `a(x) u <= b(x)` of the feasible polytope. The drift derivative of each
+$\psi_j$ (for $j < r-1$, where $L_g\psi_j \equiv 0$) is $\partial_t\psi_j + L_f\psi_j$.
+All derivatives are forward-mode automatic differentiation; a moving obstacle's motion
+enters through $\partial_t$. The `K` members of a family share one trace: their rows come
+from one `jax.vmap` over the members' parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ..dynamics import AbstractDynamics
+from ..polytope import Polytope
+from ._base import AbstractBarrier, Barrier
+from ._class_k import AbstractClassK, Linear, as_class_k
+
+__all__ = [
+    "HOCBF",
+    "barrier_mask",
+    "barrier_values",
+    "hocbf_rows",
+    "lie_derivatives",
+    "relative_degree",
+]
+
+PsiFn = Callable[[Array, Array], Array]
+
+
+def _as_barrier(barrier: Any) -> AbstractBarrier:
+    if isinstance(barrier, AbstractBarrier):
+        return barrier
+    if not callable(barrier):
+        raise TypeError(f"`barrier` must be callable h(t, x, env) or a barrier; got {barrier!r}.")
+    return Barrier(barrier)
+
+
+def _check_scalar(barrier: AbstractBarrier, dyn: AbstractDynamics, t: Any, x: Any, env: Any):
+    theta = jax.eval_shape(barrier.members, env)
+    first = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), theta)
+    out = jax.eval_shape(lambda th: barrier.value(th, t, x, env, dyn), first)
+    if out.shape != ():
+        raise TypeError(
+            f"barrier {type(barrier).__name__} must return a scalar h(t, x, env) per member; "
+            f"got shape {out.shape}."
+        )
+
+
+def _drift_derivative(psi: PsiFn, dynamics: AbstractDynamics, t: Array, x: Array) -> Array:
+    """`d psi/dt + L_f psi(x)`, by one forward-mode pass."""
+    return jax.jvp(psi, (t, x), (jnp.ones_like(t), dynamics.f(x)))[1]
+
+
+def _psi_chain(h: PsiFn, alphas: Sequence[AbstractClassK], dynamics: AbstractDynamics):
+    """`[psi_0, ..., psi_{len(alphas)}]` with `psi_j = psi_{j-1}' + alpha_j(psi_{j-1})`."""
+    chain: list[PsiFn] = [h]
+    for alpha in alphas:
+        prev = chain[-1]
+
+        def psi(t: Array, x: Array, prev: PsiFn = prev, alpha: AbstractClassK = alpha) -> Array:
+            return _drift_derivative(prev, dynamics, t, x) + alpha(prev(t, x))
+
+        chain.append(psi)
+    return chain
+
+
+def lie_derivatives(
+    psi: PsiFn, dynamics: AbstractDynamics, t: Array, x: Array
+) -> tuple[Array, Array, Array]:
+    r"""Value and Lie derivatives of `psi(t, x)`.
+
+    **Returns:** `(psi, dpsi, Lg_psi)` with `psi: ()`, `dpsi = \partial_t psi + L_f psi: ()`
+    and `Lg_psi: (m,)`, all from one batched forward-mode pass over `m + 1` tangents.
+    """
+    g = dynamics.g(x)
+    m = g.shape[1]
+    dts = jnp.zeros(m + 1, dtype=x.dtype).at[0].set(1.0)
+    dxs = jnp.concatenate([dynamics.f(x)[None], g.T])
+
+    def along(dt: Array, dx: Array) -> tuple[Array, Array]:
+        return jax.jvp(psi, (t, x), (dt, dx))
+
+    vals, ders = jax.vmap(along)(dts, dxs)
+    return vals[0], ders[0], ders[1:]
+
+
+class HOCBF(eqx.Module):
+    r"""A barrier family with its class-K functions: `K` rows of the feasible polytope.
+
+    **Arguments:**
+
+    - `barrier`: an :class:`~fscbf.barriers.AbstractBarrier` (e.g. `Circle`, `GroupCircle`),
+      or a callable `h(t, x, env) -> scalar` (one member).
+    - `alphas`: one extended class-K function per order, `len(alphas) = r`, the relative
+      degree, shared by every member. A number means the linear function `gain * h`; a
+      callable is used as is. `HOCBF(h, (2.0, 6.0))` is the paper's $\alpha_1(h) = 2h$,
+      $\alpha_2(h) = 6h$.
+
+    Use :meth:`HOCBF.detect` to take `r` from the dynamics, and :meth:`check` to verify a
+    given `r` before a rollout.
+    """
+
+    barrier: AbstractBarrier
+    alphas: tuple[AbstractClassK, ...]
+
+    def __init__(self, barrier: AbstractBarrier | Callable, alphas: Sequence[Any] | float):
+        barrier = _as_barrier(barrier)
+        if not isinstance(alphas, Sequence):
+            alphas = (alphas,)
+        if len(alphas) < 1:
+            raise ValueError("`alphas` must hold at least one class-K function (degree >= 1).")
+        self.barrier = barrier
+        self.alphas = tuple(as_class_k(a, k) for k, a in enumerate(alphas))
+
+    @property
+    def degree(self) -> int:
+        """The relative degree `r` this HOCBF is built for."""
+        return len(self.alphas)
+
+    @classmethod
+    def detect(
+        cls,
+        barrier: AbstractBarrier | Callable,
+        dynamics: AbstractDynamics,
+        t: float | Array,
+        x: Array,
+        env: Any = None,
+        alpha: Any = 1.0,
+        **kwargs: Any,
+    ) -> HOCBF:
+        """An HOCBF whose degree is :func:`relative_degree` at `(t, x, env)`, each order
+        using the class-K function `alpha`."""
+        barrier = _as_barrier(barrier)
+        r = relative_degree(barrier, dynamics, t, x, env, **kwargs)
+        return cls(barrier, (alpha,) * r)
+
+    def rows(self, dynamics: AbstractDynamics, t: Array, x: Array, env: Any) -> Polytope:
+        """The `K` rows `a_k u <= b_k` as a :class:`~fscbf.Polytope` (`A: (K, m)`, masked by
+        the members' `active`); see :func:`hocbf_rows`."""
+        return hocbf_rows(self, dynamics, t, x, env)
+
+    def check(
+        self,
+        dynamics: AbstractDynamics,
+        t: float | Array,
+        x: Array,
+        env: Any = None,
+        **kwargs: Any,
+    ) -> None:
+        """Raise `ValueError` unless every member has relative degree `self.degree` for
+        `dynamics` near `x` (see :func:`relative_degree` for the probe)."""
+        name, dyn = type(self.barrier).__name__, type(dynamics).__name__
+        try:
+            r = relative_degree(
+                self.barrier, dynamics, t, x, env, max_degree=self.degree + 2, **kwargs
+            )
+        except ValueError as err:
+            raise ValueError(
+                f"{err} The HOCBF of degree {self.degree} (len(`alphas`)) of {name} for {dyn} "
+                f"would give a row with no input in it."
+            ) from err
+        if r != self.degree:
+            raise ValueError(
+                f"{name} has relative degree {r} for {dyn}, but the HOCBF was built with "
+                f"{self.degree} class-K functions (`alphas`); pass {r} of them, "
+                f"or use HOCBF.detect(...)."
+            )
+
+
+def hocbf_rows(
+    cbf: HOCBF, dynamics: AbstractDynamics, t: Array, x: Array, env: Any
+) -> Polytope:
+    r"""The HOCBF conditions $\dot\psi_{r-1} + \alpha_r(\psi_{r-1}) \ge 0$ of every member
+    as `a_k u <= b_k`.
+
+    **Arguments:** `cbf`, `dynamics`, time `t: ()`, state `x: (n,)`, scene `env`.
+
+    **Returns:** a :class:`~fscbf.Polytope` with `A: (K, m)` $= -L_g\psi_{r-1}(x)$,
+    `b: (K,)` $= \partial_t\psi_{r-1} + L_f\psi_{r-1}(x) + \alpha_r(\psi_{r-1})$ and
+    `mask: (K,)` the members' `active`.
+    """
+    t = jnp.asarray(t, dtype=x.dtype)
+    bar = cbf.barrier
+    _check_scalar(bar, dynamics, t, x, env)
+    K = bar.size(env)
+    mask = jnp.asarray(bar.active(env), dtype=bool)
+    if mask.shape != (K,):
+        raise ValueError(
+            f"{type(bar).__name__}.active(env) must have shape ({K},); got {mask.shape}."
+        )
+    if K == 0:
+        z = jnp.zeros((0, dynamics.m), dtype=x.dtype)
+        return Polytope(z, jnp.zeros((0,), dtype=x.dtype), mask)
+
+    def one(theta: Any) -> tuple[Array, Array]:
+        h = lambda t, x: bar.value(theta, t, x, env, dynamics)  # noqa: E731
+        chain = _psi_chain(h, cbf.alphas[:-1], dynamics)
+        psi, dpsi, lg = lie_derivatives(chain[-1], dynamics, t, x)
+        return -lg, dpsi + cbf.alphas[-1](psi)
+
+    A, b = jax.vmap(one)(bar.members(env))
+    return Polytope(A, b, mask)
+
+
+def barrier_values(
+    cbfs: Sequence[HOCBF], dynamics: AbstractDynamics, t: Array, x: Array, env: Any
+) -> Array:
+    """`h_k(t, x, env)` of every member of every HOCBF, in row order: `(K,)`."""
+    vals = [c.barrier.values(dynamics, t, x, env) for c in cbfs]
+    return jnp.concatenate(vals) if vals else jnp.zeros((0,), dtype=x.dtype)
+
+
+def barrier_mask(cbfs: Sequence[HOCBF], env: Any) -> Array:
+    """Which members are active, in row order: `(K,)` bool."""
+    masks = [jnp.asarray(c.barrier.active(env), dtype=bool) for c in cbfs]
+    return jnp.concatenate(masks) if masks else jnp.zeros((0,), dtype=bool)
+
+
+def relative_degree(
+    barrier: AbstractBarrier | Callable,
+    dynamics: AbstractDynamics,
+    t: float | Array,
+    x: Array,
+    env: Any = None,
+    *,
+    max_degree: int = 4,
+    samples: int = 8,
+    scale: float = 1.0,
+    seed: int = 0,
+    rtol: float = 1e-9,
+) -> int:
+    r"""The relative degree of a barrier family for `dynamics`: the least `r` with
+    $L_g\psi_{r-1} \not\equiv 0$, the same for every member.
+
+    "Identically zero" is decided on a probe: `x` and `samples` states drawn around it
+    (`x + scale * N(0, I)`, from `jax.random.key(seed)`), since $L_g\psi$ may vanish at
+    single states (a unicycle heading straight at an obstacle) without being zero. Runs
+    eagerly; call it outside `jit`.
+
+    Raises `ValueError` naming the barrier when $L_g\psi_j$ is zero on the whole probe for
+    every `j < max_degree`, or naming the members whose degrees differ.
+    """
+    barrier = _as_barrier(barrier)
+    x = jnp.asarray(x, dtype=jnp.result_type(float))
+    if x.shape != (dynamics.n,):
+        raise ValueError(f"`x` must have shape ({dynamics.n},) for the dynamics; got {x.shape}.")
+    t = jnp.asarray(t, dtype=x.dtype)
+    _check_scalar(barrier, dynamics, t, x, env)
+    K = barrier.size(env)
+    if K == 0:
+        raise ValueError(
+            f"barrier {type(barrier).__name__} has no members in this scene, so it has no "
+            f"relative degree to find; probe it with a scene that holds at least one."
+        )
+    noise = jax.random.normal(jax.random.key(seed), (samples, x.shape[0]), dtype=x.dtype)
+    xs = jnp.concatenate([x[None], x[None] + scale * noise])
+    theta = barrier.members(env)
+    degree = np.zeros(K, dtype=int)  # 0: not found yet
+    for j in range(max_degree):
+
+        def lg(th: Any, xi: Array, j: int = j) -> tuple[Array, Array]:
+            h = lambda t, x: barrier.value(th, t, x, env, dynamics)  # noqa: E731
+            psi = _psi_chain(h, (Linear(1.0),) * j, dynamics)[-1]
+            _, dpsi, lg_ = lie_derivatives(psi, dynamics, t, xi)
+            return jnp.abs(dpsi), jnp.max(jnp.abs(lg_))
+
+        drift, gmag = jax.vmap(lambda th: jax.vmap(lambda xi: lg(th, xi))(xs))(theta)
+        moved = np.any(np.asarray(gmag) > rtol * (1.0 + np.asarray(drift)), axis=1)
+        degree = np.where((degree == 0) & moved, j + 1, degree)
+        if np.all(degree > 0):
+            break
+    if np.all(degree == 0):
+        raise ValueError(
+            f"L_g psi_k of barrier {type(barrier).__name__} is identically zero for "
+            f"{type(dynamics).__name__} for every order k < {max_degree} near "
+            f"x={np.asarray(x)}: the input cannot act on this barrier up to relative degree "
+            f"{max_degree}. Check which state components the barrier reads (the dynamics' "
+            f"`position_index`), or raise `max_degree`."
+        )
+    if np.any(degree != degree[0]):
+        raise ValueError(
+            f"the members of barrier {type(barrier).__name__} have different relative degrees "
+            f"for {type(dynamics).__name__} ({degree.tolist()}; 0 = none below {max_degree}): "
+            f"split them into families of one degree each."
+        )
+    return int(degree[0])
