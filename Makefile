@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_qp.py
 	$(BIN)/python benchmarks/bench_geometry.py
 	$(BIN)/python benchmarks/bench_fs.py
+	$(BIN)/python benchmarks/bench_compile.py --json results/bench/compile.json
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 
 from fscbf import Env, Group, StepStatus
+from fscbf.sim import sweep
 from fscbf.studies import crowd
 
 GOLDEN = np.load(Path(__file__).parent / "data" / "crowd_golden.npz")
-SETUP = crowd.build(crowd.load_scenario())
+SETUP = crowd.build()
 
 
 def _env(i: int) -> Env:
@@ -91,14 +92,16 @@ def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: flo
 
 
 @pytest.mark.parametrize("scene", [1, 2, 3])
-def test_table1_batches_match_the_recorded_run_times(scene: int) -> None:
+def test_table1_sweeps_match_the_recorded_run_times(scene: int) -> None:
     draws = GOLDEN[f"table1_s{scene}_draws"]
-    specs = {s["scene"]: s for s in SETUP.sc["table1"]["scenes"]}
-    np.testing.assert_array_equal(crowd.sample(specs[scene]["ranges"], 4, 0, scene), draws)
-    cbf = crowd.run_times(SETUP, crowd.controller(SETUP, "cbf-qp"), draws, 0.03)
-    np.testing.assert_allclose(cbf["T"], GOLDEN[f"table1_s{scene}_cbf_T"], atol=1e-12)
-    np.testing.assert_allclose(cbf["min_h"], GOLDEN[f"table1_s{scene}_cbf_minh"], atol=1e-10)
+    spec = {s.scene: s for s in SETUP.sc.table1.scenes}[scene]
+    table = crowd.table1_draws(spec, 4, 0)
+    np.testing.assert_array_equal(table.values, draws)
+    batch = crowd._batch(SETUP, crowd.controller(SETUP, "cbf-qp"), 0.03)
+    cbf = sweep(crowd._one_run, batch, table, horizon=SETUP.sc.horizon)
+    np.testing.assert_allclose(cbf.T, GOLDEN[f"table1_s{scene}_cbf_T"], atol=1e-12)
+    np.testing.assert_allclose(cbf.metrics["min_h"], GOLDEN[f"table1_s{scene}_cbf_minh"], atol=1e-10)
     fs = crowd.controller(SETUP, "fs-cbf-qp", alpha_v=0.8, compute_radius=False)
-    out = crowd.run_times(SETUP, fs, draws, 0.03)
-    np.testing.assert_allclose(out["T"], GOLDEN[f"table1_s{scene}_fs0.8_T"], atol=1e-12)
-    np.testing.assert_allclose(out["min_h"], GOLDEN[f"table1_s{scene}_fs0.8_minh"], atol=1e-7)
+    out = sweep(crowd._one_run, crowd._batch(SETUP, fs, 0.03), table, horizon=7.0, chunk=3)
+    np.testing.assert_allclose(out.T, GOLDEN[f"table1_s{scene}_fs0.8_T"], atol=1e-12)
+    np.testing.assert_allclose(out.metrics["min_h"], GOLDEN[f"table1_s{scene}_fs0.8_minh"], atol=1e-7)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
+
+from .studies import CrowdScenario, ThreeCirclesScenario
 
 app = typer.Typer(
     help="fscbf: feasible-space control barrier functions. Case studies, demo and benchmarks.",
@@ -40,6 +42,16 @@ def _x64(enable: bool) -> None:
     import jax
 
     jax.config.update("jax_enable_x64", enable)
+
+
+def _scenario(schema: type, path: Path | None) -> Any:
+    """The scenario, or a usage error naming the file, key and problem."""
+    from .studies import ScenarioError
+
+    try:
+        return schema.load(path)
+    except ScenarioError as err:
+        raise typer.BadParameter(str(err), param_hint="--scenario") from None
 
 
 def _print_summary(title: str, summary: dict) -> None:
@@ -118,6 +130,7 @@ def crowd_run(
         raise typer.BadParameter(
             f"must be one of {sorted(kinds)}; got {controller!r}", param_hint="--controller"
         )
+    _scenario(CrowdScenario, scenario)
     _x64(True)
     summary = study.run(
         out,
@@ -131,7 +144,7 @@ def crowd_run(
         seed=seed,
         animate=animate,
         times=time,
-        scenario=scenario or study.SCENARIO,
+        scenario=scenario,
     )
     _print_summary("crowd run", summary)
 
@@ -153,8 +166,8 @@ def crowd_table1(
 
     _x64(True)
     with Progress(console=console) as bar:
-        sc = study.load_scenario(scenario or study.SCENARIO)
-        task = bar.add_task("Table 1", total=len(sc["table1"]["scenes"]))
+        sc = _scenario(CrowdScenario, scenario)
+        task = bar.add_task("Table 1", total=len(sc.table1.scenes))
 
         def tick(msg: str) -> None:
             bar.update(task, description=f"Table 1: {msg}", advance=1)
@@ -165,10 +178,10 @@ def crowd_table1(
             seed=seed,
             dt=dt,
             method=method,
-            scenario=scenario or study.SCENARIO,
+            scenario=scenario,
             progress=tick,
         )
-        bar.update(task, completed=len(sc["table1"]["scenes"]))
+        bar.update(task, completed=len(sc.table1.scenes))
     console.print((out / "table1.md").read_text())
     console.print(
         f"wrote {out / 'table1.json'}, {out / 'table1.md'}, {out / 'samples.csv'} "
@@ -187,13 +200,14 @@ def crowd_kv_sweep(
     """Fig. 5 a-b: both controllers for k_v in {1, 1.5, 2.5} (or the given ones)."""
     from .studies import crowd as study
 
+    _scenario(CrowdScenario, scenario)
     _x64(True)
     res = study.kv_sweep(
         out,
         k_vs=tuple(k_v or (1.0, 1.5, 2.5)),
         method=method,
         dt=dt,
-        scenario=scenario or study.SCENARIO,
+        scenario=scenario,
     )
     table = Table(title="k_v sweep")
     for col in ("controller", "k_v", "run_time_s", "end"):
@@ -215,7 +229,8 @@ def three_circles_cmd(
     figure and a summary."""
     from .studies import three_circles
 
-    summary = three_circles.run(out, scenario or three_circles.SCENARIO)
+    _scenario(ThreeCirclesScenario, scenario)
+    summary = three_circles.run(out, scenario)
     table = Table(title="fscbf demo: CBF-QP, three circles")
     table.add_column("quantity")
     table.add_column("value", justify="right")

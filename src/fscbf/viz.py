@@ -224,23 +224,20 @@ def plot_crowd_paths(
 
 def plot_kv_sweep(
     path: str,
-    runs: dict[str, dict[str, Any]],
+    runs: dict[str, dict[str, tuple[np.ndarray, float, str]]],
     zones: Sequence[tuple[Sequence[float], float]],
     goal: Sequence[float],
 ) -> None:
-    """One panel per controller (`{registry name: {label: Trajectory}}`), one path per gain
-    (paper Fig. 5 a-b)."""
+    """One panel per controller (`{registry name: {label: (path (k+1, n), T, end)}}`), one
+    path per gain (paper Fig. 5 a-b); a cross marks where a run became infeasible."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 4.2), squeeze=False)
     for ax, (ctrl, by_gain) in zip(axes[0], runs.items(), strict=True):
         _draw_zones(ax, zones)
-        for i, (label, tr) in enumerate(by_gain.items()):
-            k = _steps_run(tr)
-            x = np.asarray(tr.x)[: k + 1]
-            ax.plot(
-                x[:, 0], x[:, 1], "-", color=f"C{i}", label=f"{label}: {k * float(tr.dt):.2f} s"
-            )
-            if k < len(tr.status):
+        for i, (label, (x, T, end)) in enumerate(by_gain.items()):
+            x = np.asarray(x)
+            ax.plot(x[:, 0], x[:, 1], "-", color=f"C{i}", label=f"{label}: {T:.2f} s")
+            if end != "horizon":
                 ax.plot(*x[-1, :2], "x", color=f"C{i}", ms=9, mew=2)
         ax.plot(*goal, "*", color="gold", mec="k", ms=14)
         ax.set_aspect("equal")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -18,41 +17,35 @@ from ..dynamics import SingleIntegrator2D
 from ..nominal import GoToGoal
 from ..sim import Trajectory
 from ._results import write_all
+from ._scenario import ThreeCirclesScenario
 
-SCENARIO = Path(__file__).parent / "scenarios" / "three_circles.toml"
-
-__all__ = ["SCENARIO", "build", "load_scenario", "run"]
-
-
-def load_scenario(path: str | os.PathLike = SCENARIO) -> dict[str, Any]:
-    with open(path, "rb") as f:
-        return tomllib.load(f)
+__all__ = ["build", "run", "simulate"]
 
 
-def build(sc: dict[str, Any]) -> tuple[CBFQP, GoToGoal]:
+def build(sc: ThreeCirclesScenario) -> tuple[CBFQP, GoToGoal]:
     """The CBF-QP filter and nominal controller of a scenario."""
-    box = Box(jnp.asarray(sc["input_lo"]), jnp.asarray(sc["input_hi"]))
+    box = Box(jnp.asarray(sc.input_lo), jnp.asarray(sc.input_hi))
     dyn = SingleIntegrator2D(input_set=box)
-    obstacles = sc["obstacles"]
+    obstacles = sc.obstacles
     discs = Circle(
-        jnp.asarray([o["center"] for o in obstacles]), jnp.asarray([o["radius"] for o in obstacles])
+        jnp.asarray([o.center for o in obstacles]), jnp.asarray([o.radius for o in obstacles])
     )
-    nominal = GoToGoal(jnp.asarray(sc["goal"]), sc["nominal_gain"], sc["nominal_max_speed"])
-    return CBFQP(dyn, [HOCBF(discs, (sc["alpha"],))]), nominal
+    nominal = GoToGoal(jnp.asarray(sc.goal), sc.nominal_gain, sc.nominal_max_speed)
+    return CBFQP(dyn, [HOCBF(discs, (sc.alpha,))]), nominal
 
 
-def simulate(sc: dict[str, Any]) -> Trajectory:
+def simulate(sc: ThreeCirclesScenario) -> Trajectory:
     ctrl, nominal = build(sc)
-    x0 = jnp.asarray(sc["start"], dtype=float)
-    return rollout(ctrl, nominal, x0, dt=sc["dt"], steps=sc["steps"], record_polytope=True)
+    x0 = jnp.asarray(sc.start, dtype=float)
+    return rollout(ctrl, nominal, x0, dt=sc.dt, steps=sc.steps, record_polytope=True)
 
 
-def run(out: str | os.PathLike, scenario: str | os.PathLike = SCENARIO) -> dict[str, Any]:
-    """Run the scenario, write `trajectory.png` and `summary.json` under `out`, return the
-    summary."""
+def run(out: str | os.PathLike, scenario: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Run the scenario (default the built-in one), write `trajectory.png` and
+    `summary.json` under `out`, return the summary."""
     from ..viz import plot_trajectory_figure
 
-    sc = load_scenario(scenario)
+    sc = ThreeCirclesScenario.load(scenario)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -62,11 +55,11 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike = SCENARIO) -> dict[
     x, status = np.asarray(traj.x), np.asarray(traj.status)
     h = np.asarray(traj.h)
     snaps = []
-    for ts in sc["snapshot_times"]:
-        k = min(round(ts / sc["dt"]), sc["steps"] - 1)
+    for ts in sc.snapshot_times:
+        k = min(round(ts / sc.dt), sc.steps - 1)
         snaps.append(
             {
-                "t": k * sc["dt"],
+                "t": k * sc.dt,
                 "xy": x[k, :2],
                 "A": np.asarray(traj.A[k]),
                 "b": np.asarray(traj.b[k]),
@@ -79,20 +72,20 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike = SCENARIO) -> dict[
     plot_trajectory_figure(
         str(png),
         x,
-        [(o["center"], o["radius"]) for o in sc["obstacles"]],
-        sc["goal"],
+        [(o.center, o.radius) for o in sc.obstacles],
+        sc.goal,
         snaps,
         title="CBF-QP: single integrator, three circles",
     )
     solved = status == StepStatus.SOLVED
     summary = {
-        "scenario": sc["name"],
-        "steps": sc["steps"],
-        "dt": sc["dt"],
+        "scenario": sc.name,
+        "steps": sc.steps,
+        "dt": sc.dt,
         "steps_solved": int(solved.sum()),
         "run_time_s": float(traj.run_time),
         "first_failure_status": None if solved.all() else StepStatus(int(status[~solved][0])).name,
-        "final_distance_to_goal": float(np.linalg.norm(x[-1, :2] - np.asarray(sc["goal"]))),
+        "final_distance_to_goal": float(np.linalg.norm(x[-1, :2] - np.asarray(sc.goal))),
         "min_barrier_value": float(h.min()),
         "max_active_rows": int(np.asarray(traj.num_active).max()),
         "rollout_wall_s_incl_compile": wall,

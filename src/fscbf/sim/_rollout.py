@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .controllers import FSInfo, StepStatus
+from ..controllers import FSInfo, StepStatus
 
 __all__ = ["POLICIES", "Applied", "Trajectory", "rollout"]
 

@@ -1,0 +1,11 @@
+"""Simulation: closed-loop rollouts (a `lax.scan` carrying the filter state, with
+infeasible-step policies) and sweeps (seeded parameter tables -> chunked vmapped batches of
+rollouts -> typed results)."""
+
+from ._rollout import POLICIES as POLICIES
+from ._rollout import Applied as Applied
+from ._rollout import Trajectory as Trajectory
+from ._rollout import rollout as rollout
+from ._sweep import ParameterTable as ParameterTable
+from ._sweep import SweepResult as SweepResult
+from ._sweep import sweep as sweep

@@ -1,0 +1,599 @@
+"""Typed, validated scenario files: one loader for every study.
+
+A scenario schema is a frozen dataclass whose type hints say what the TOML must hold:
+nested sections are nested dataclasses, ``[[arrays of tables]]`` are tuples of dataclasses,
+arrays are tuples. :func:`load` reads a file and :func:`parse` an in-memory table into such a
+schema; anything that does not fit (a missing or unknown key, a wrong type or length, a bad
+value) is a :class:`ScenarioError` naming the file, the full key path (``fs.alpha_v``,
+``table1.scenes[1].ranges.k_v``; array indices count from 0) and what was expected vs what
+came.
+
+Supported field types: ``float`` (an integer is accepted and converted; a boolean never is),
+``int``, ``str``, ``bool``, ``tuple[X, ...]``, fixed-length tuples such as
+``tuple[float, float]``, ``dict[str, X]``, nested dataclasses and ``X | None``. A field with
+a default is optional.
+
+Value checks beyond the type live in a :class:`Section`'s :meth:`~Section.validate`, which
+yields ``(key relative to the section, message)`` problems; the section runs it on
+construction (so ``dataclasses.replace`` is checked too) and the loader prefixes the
+section's path. :func:`positive`, :func:`increasing` and :func:`one_of` cover the common
+cases.
+
+The schemas of the studies: :class:`CrowdScenario` (``scenarios/crowd.toml``) and
+:class:`ThreeCirclesScenario` (``scenarios/three_circles.toml``); each has
+``Schema.load(path=None)`` reading its built-in file by default (``Schema.DEFAULT``).
+"""
+
+import dataclasses
+import difflib
+import functools
+import math
+import os
+import re
+import tomllib
+import types
+import typing
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any, ClassVar, Self, TypeVar
+
+__all__ = [
+    "CircleObstacle",
+    "CrowdScenario",
+    "FSParams",
+    "Humans",
+    "NominalGains",
+    "Obstacles",
+    "PaperTimes",
+    "Problem",
+    "Scenario",
+    "ScenarioError",
+    "Section",
+    "SocialForceParams",
+    "Table1",
+    "Table1Scene",
+    "ThreeCirclesScenario",
+    "increasing",
+    "load",
+    "one_of",
+    "parse",
+    "positive",
+    "problem",
+]
+
+T = TypeVar("T")
+
+#: ``(key relative to its section, what was expected vs what came)``
+Problem = tuple[str, str]
+
+_SCENARIOS = Path(__file__).parent / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be read or does not fit its schema.
+
+    `source` is the file (or ``<...>`` for in-memory data), `key` the full key path (empty
+    for a file-level problem such as a TOML syntax error) and `problem` what is wrong."""
+
+    def __init__(self, source: str, key: str, problem: str) -> None:
+        # all three as args, so the exception pickles and compares like the builtins
+        super().__init__(source, key, problem)
+        self.source, self.key, self.problem = source, key, problem
+
+    def __str__(self) -> str:
+        where = f"{self.source}: {self.key}" if self.key else self.source
+        return f"{where}: {self.problem}"
+
+
+# ---------------------------------------------------------------- loading
+
+
+def load(path: str | os.PathLike[str], schema: type[T]) -> T:
+    """Read the TOML file `path` into the dataclass `schema`; raise :class:`ScenarioError`
+    (naming the file and the key) if it cannot be read or does not fit."""
+    source = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as e:
+        raise ScenarioError(source, "", f"cannot read the file: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(source, "", f"invalid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError(source, "", f"invalid TOML: not UTF-8 ({e.reason})") from None
+    return parse(data, schema, source)
+
+
+def parse(data: Mapping[str, Any], schema: type[T], source: str = "<data>") -> T:
+    """Convert the table `data` (as from :func:`tomllib.load`) into the dataclass `schema`;
+    `source` names the data in error messages."""
+    if not (isinstance(schema, type) and dataclasses.is_dataclass(schema)):
+        raise TypeError(f"`schema` must be a dataclass type; got {schema!r}.")
+    return typing.cast(T, _convert(data, schema, "", source))
+
+
+def _convert(value: Any, tp: Any, path: str, source: str) -> Any:
+    """`value` as the type hint `tp`, or a ScenarioError at `path`."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (types.UnionType, typing.Union):
+        return _convert(value, _optional(tp), path, source) if value is not None else None
+    if tp is bool or tp is str:
+        if not isinstance(value, tp):
+            _mismatch(value, tp, path, source)
+        return value
+    if tp is int:
+        # bool is an int subclass, but `true` is never a count
+        if not isinstance(value, int) or isinstance(value, bool):
+            _mismatch(value, tp, path, source)
+        return value
+    if tp is float:
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            _mismatch(value, tp, path, source)
+        return float(value)
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            _mismatch(value, tp, path, source)
+        return _table(value, tp, path, source)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            _mismatch(value, tp, path, source)
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = (args[0],) * len(value)
+        elif len(value) != len(args):
+            _mismatch(value, tp, path, source)
+        else:
+            items = args
+        return tuple(
+            _convert(v, t, f"{path}[{i}]", source)
+            for i, (v, t) in enumerate(zip(value, items, strict=True))
+        )
+    if origin is dict and args and args[0] is str:
+        if not isinstance(value, Mapping):
+            _mismatch(value, tp, path, source)
+        return {k: _convert(v, args[1], _join(path, _key(k)), source) for k, v in value.items()}
+    # a schema bug, not a scenario one
+    raise TypeError(f"unsupported scenario field type {tp!r} (at `{path or '<root>'}`).")
+
+
+def _table(value: Mapping[str, Any], schema: type, path: str, source: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(schema) if f.init}
+    hints = _hints(schema)
+    # unknown keys first: a typo'd key would otherwise surface as a "missing" one
+    for key in value:
+        if key not in fields:
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f"did you mean '{close[0]}'? " if close else ""
+            raise ScenarioError(
+                source,
+                _join(path, _key(key)),
+                f"unknown key; {hint}expected one of: {', '.join(sorted(fields))}",
+            )
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = _join(path, name)
+        if name in value:
+            kwargs[name] = _convert(value[name], hints[name], key, source)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ScenarioError(
+                source, key, f"missing required key; expected {_expect(hints[name])}"
+            )
+    try:
+        return schema(**kwargs)
+    except ScenarioError as e:
+        # raised by this section's own checks, with a key relative to it
+        raise ScenarioError(source, _join(path, e.key), e.problem) from None
+
+
+@functools.cache
+def _hints(schema: type) -> dict[str, Any]:
+    return typing.get_type_hints(schema)
+
+
+def _optional(tp: Any) -> Any:
+    """`X` of `X | None`; other unions are not supported."""
+    args = typing.get_args(tp)
+    inner = [a for a in args if a is not type(None)]
+    if len(args) != 2 or len(inner) != 1:
+        raise TypeError(f"unsupported scenario field type {tp!r}: only `X | None` unions.")
+    return inner[0]
+
+
+def _mismatch(value: Any, tp: Any, path: str, source: str) -> typing.NoReturn:
+    raise ScenarioError(source, path, f"expected {_expect(tp)}, got {_kind(value)} {_show(value)}")
+
+
+_NAMES: dict[Any, tuple[str, str]] = {
+    bool: ("a boolean", "booleans"),
+    int: ("an integer", "integers"),
+    float: ("a number", "numbers"),
+    str: ("a string", "strings"),
+}
+
+
+def _expect(tp: Any, plural: bool = False) -> str:
+    """What a TOML value of type `tp` looks like, in words."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (types.UnionType, typing.Union):
+        return _expect(_optional(tp), plural)
+    if tp in _NAMES:
+        return _NAMES[tp][plural]
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        return "tables" if plural else "a table"
+    if origin is dict:
+        inner = f"of {_expect(args[1], True)}"
+        return f"tables {inner}" if plural else f"a table {inner}"
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            inner = _expect(args[0], True)
+        elif len(args) >= 2 and len(set(args)) == 1:
+            inner = f"{len(args)} {_expect(args[0], True)}"
+        else:
+            inner = f"{len(args)} items ({', '.join(_expect(a) for a in args)})"
+        return f"arrays of {inner}" if plural else f"an array of {inner}"
+    return repr(tp)
+
+
+def _kind(value: Any) -> str:
+    """The TOML kind of `value`, with its article."""
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a float"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list | tuple):
+        return f"an array of length {len(value)}"
+    if isinstance(value, Mapping):
+        return "a table"
+    return f"a {type(value).__name__}"  # dates and times
+
+
+def _show(value: Any, limit: int = 60) -> str:
+    """`value` as TOML would write it, shortened."""
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, list | tuple):
+        text = "[" + ", ".join(_show(v, limit) for v in value) + "]"
+    elif isinstance(value, Mapping):
+        text = "{" + ", ".join(f"{_key(k)} = {_show(v, limit)}" for k, v in value.items()) + "}"
+    else:
+        text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _key(name: str) -> str:
+    """A TOML key as written in a dotted path (quoted unless bare)."""
+    return name if re.fullmatch(r"[A-Za-z0-9_-]+", name) else '"' + name.replace('"', '\\"') + '"'
+
+
+def _join(path: str, key: str) -> str:
+    if not path or not key:
+        return path or key
+    return path + key if key.startswith("[") else f"{path}.{key}"
+
+
+# ---------------------------------------------------------------- value checks
+
+
+class Section:
+    """Base of a schema section: runs :meth:`validate` on construction and raises the first
+    problem as a :class:`ScenarioError` (the loader prefixes the file and the section's
+    path; constructed in code, the source is ``<ClassName>``)."""
+
+    def __post_init__(self) -> None:
+        for key, message in self.validate():
+            raise ScenarioError(f"<{type(self).__name__}>", key, message)
+
+    def validate(self) -> Iterable[Problem]:
+        """Problems beyond the types: ``(key relative to this section, message)``."""
+        return ()
+
+
+def problem(key: str, expected: str, got: Any) -> Problem:
+    """The problem ``key: expected <expected>, got <got>``."""
+    return key, f"expected {expected}, got {_show(got)}"
+
+
+def _elements(section: Any, name: str) -> Iterator[tuple[str, Any]]:
+    """`(key, value)` of a scalar field, or of each element of a tuple field."""
+    value = getattr(section, name)
+    if isinstance(value, tuple):
+        yield from ((f"{name}[{i}]", v) for i, v in enumerate(value))
+    else:
+        yield name, value
+
+
+def positive(section: Any, *names: str, allow_zero: bool = False) -> Iterator[Problem]:
+    """Each named field (or each element of a tuple field) finite and > 0 (>= 0)."""
+    bound = ">= 0" if allow_zero else "> 0"
+    for name in names:
+        for key, v in _elements(section, name):
+            if not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+                yield problem(key, f"a finite number {bound}", v)
+
+
+def increasing(section: Any, lo: str, hi: str, strict: bool = True) -> Iterator[Problem]:
+    """Field `hi` > (>=) field `lo`, elementwise for tuples; reported at `hi`."""
+    op = ">" if strict else ">="
+    for (lo_key, a), (hi_key, b) in zip(
+        _elements(section, lo), _elements(section, hi), strict=True
+    ):
+        if not (b > a if strict else b >= a):
+            yield problem(hi_key, f"{op} {lo_key} = {_show(a)}", b)
+
+
+def one_of(section: Any, name: str, choices: Sequence[str]) -> Iterator[Problem]:
+    """Field `name` one of `choices` (with the closest as a suggestion)."""
+    value = getattr(section, name)
+    if value not in choices:
+        close = difflib.get_close_matches(value, choices, n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        key, message = problem(name, "one of " + ", ".join(map(repr, choices)), value)
+        yield key, message + hint
+
+
+def _nonempty(section: Any, *names: str) -> Iterator[Problem]:
+    for name in names:
+        if not getattr(section, name):
+            yield problem(name, "a non-empty array", getattr(section, name))
+
+
+class Scenario(Section):
+    """Base of a whole scenario file: ``Schema.load(path=None)`` reads `path`, or the
+    schema's built-in file `DEFAULT`."""
+
+    DEFAULT: ClassVar[Path]
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str] | None = None) -> Self:
+        return load(cls.DEFAULT if path is None else path, cls)
+
+
+# ---------------------------------------------------------------- crowd (paper V-B)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class NominalGains(Section):
+    """The unicycle's go-to-goal gains (:class:`fscbf.nominal.UnicycleToGoal`):
+    ``omega_ref = -k_omega psi_e`` (1/s), ``v_ref = k_x |p - g| cos psi_e`` (1/s),
+    ``a_ref = k_v (v_ref - v)`` (1/s)."""
+
+    k_omega: float
+    k_x: float
+    k_v: float
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "k_omega", "k_x", "k_v")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Obstacles(Section):
+    """The static prohibited zones: disc `centers` (m) of radius `safe_distance` (m)."""
+
+    centers: tuple[tuple[float, float], ...]
+    safe_distance: float
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "safe_distance")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Humans(Section):
+    """The social-force crowd: one `start` and one `goal` position (m) per human, the
+    robot's `safe_distance` to each (m), their `desired_speed` and `initial_speed` (m/s;
+    at t = 0 each walks towards its goal at `initial_speed`)."""
+
+    start: tuple[tuple[float, float], ...]
+    goals: tuple[tuple[float, float], ...]
+    safe_distance: float
+    desired_speed: float
+    initial_speed: float
+
+    def validate(self) -> Iterator[Problem]:
+        if len(self.goals) != len(self.start):
+            yield (
+                "goals",
+                (
+                    f"expected one goal per human in `start` ({len(self.start)}), "
+                    f"got {len(self.goals)}"
+                ),
+            )
+        yield from positive(self, "safe_distance", "desired_speed")
+        yield from positive(self, "initial_speed", allow_zero=True)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SocialForceParams(Section):
+    """Helbing & Molnár's social force model; the keyword arguments of
+    :class:`fscbf.humans.SocialForce` (``SocialForce(**dataclasses.asdict(p))``):
+    relaxation time `tau` (s), potential strength `v0` (m^2/s^2) and range `sigma` (m),
+    `step_width` (s), full field of view `fov_deg` (degrees), `out_of_view` weight,
+    `max_speed_factor` (of the desired speed) and `goal_radius` (m)."""
+
+    tau: float
+    v0: float
+    sigma: float
+    step_width: float
+    fov_deg: float
+    out_of_view: float
+    max_speed_factor: float
+    goal_radius: float
+
+    def validate(self) -> Iterator[Problem]:
+        # the same bounds as SocialForce's own checks, but reported at the file's key
+        yield from positive(self, "tau", "sigma", "step_width", "max_speed_factor")
+        yield from positive(self, "v0", "goal_radius", "out_of_view", allow_zero=True)
+        if not 0 < self.fov_deg <= 360:
+            yield problem("fov_deg", "a number in (0, 360]", self.fov_deg)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FSParams(Section):
+    """The FS-CBF-QP (paper eq. (12), :class:`fscbf.FSCBFQP`): volume estimator `method`,
+    class-K gain `alpha_v` (1/s), volume threshold `epsilon` (the volume's units: input
+    units squared for two inputs), slack `penalty` and `barrier` shape."""
+
+    METHODS: ClassVar[tuple[str, ...]] = ("ellipsoid", "chebyshev", "exact", "smooth")
+    BARRIERS: ClassVar[tuple[str, ...]] = ("linear", "log")
+
+    method: str
+    alpha_v: float
+    epsilon: float
+    penalty: float
+    barrier: str
+
+    def validate(self) -> Iterator[Problem]:
+        yield from one_of(self, "method", self.METHODS)
+        yield from one_of(self, "barrier", self.BARRIERS)
+        yield from positive(self, "alpha_v", "penalty")
+        # log(V / epsilon) needs epsilon > 0; the linear barrier allows the paper's 0
+        yield from positive(self, "epsilon", allow_zero=self.barrier != "log")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PaperTimes(Section):
+    """The paper's Table 1 mean run times (s): `T1` under the CBF-QP, `T2` under the
+    FS-CBF-QP, one per `table1.alpha_v`."""
+
+    T1: float
+    T2: tuple[float, ...]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Table1Scene(Section):
+    """One Table 1 scene: its number `scene` (also the random stream), the uniform sampling
+    `ranges` ``(lo, hi)`` of each of `PARAMS` (start position px, py in m, speed v in m/s,
+    gains k_x, k_v in 1/s) and, optionally, the `paper`'s run times."""
+
+    PARAMS: ClassVar[tuple[str, ...]] = ("px", "py", "v", "k_x", "k_v")
+
+    scene: int
+    ranges: dict[str, tuple[float, float]]
+    paper: PaperTimes | None = None
+
+    def validate(self) -> Iterator[Problem]:
+        if self.scene < 0:
+            yield problem("scene", "an integer >= 0", self.scene)
+        for key in self.ranges:
+            if key not in self.PARAMS:
+                close = difflib.get_close_matches(key, self.PARAMS, n=1)
+                hint = f"did you mean '{close[0]}'? " if close else ""
+                yield (
+                    f"ranges.{_key(key)}",
+                    f"unknown key; {hint}expected one of: {', '.join(self.PARAMS)}",
+                )
+        for key in self.PARAMS:
+            if key not in self.ranges:
+                yield f"ranges.{key}", "missing required key; expected an array of 2 numbers"
+            elif not self.ranges[key][0] <= self.ranges[key][1]:
+                yield problem(f"ranges.{key}", "[lo, hi] with lo <= hi", self.ranges[key])
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Table1(Section):
+    """The Table 1 Monte Carlo: the FS-CBF-QP gains `alpha_v` (1/s) to compare, and the
+    `scenes`."""
+
+    alpha_v: tuple[float, ...]
+    scenes: tuple[Table1Scene, ...]
+
+    def validate(self) -> Iterator[Problem]:
+        yield from _nonempty(self, "alpha_v", "scenes")
+        yield from positive(self, "alpha_v")
+        seen: set[int] = set()
+        for i, s in enumerate(self.scenes):
+            if s.scene in seen:
+                yield problem(f"scenes[{i}].scene", "a scene number not used before", s.scene)
+            seen.add(s.scene)
+            if s.paper is not None and len(s.paper.T2) != len(self.alpha_v):
+                yield (
+                    f"scenes[{i}].paper.T2",
+                    f"expected one time per alpha_v ({len(self.alpha_v)}), got {len(s.paper.T2)}",
+                )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class CrowdScenario(Scenario):
+    """Paper case study 2 (section V-B, Fig. 5, Table 1): a dynamic unicycle among static
+    zones and social-force humans. Time step `dt` and `horizon` (s); `start`
+    ``(p_x, p_y, psi, v)`` (m, m, rad, m/s); `goal` (m); the input box `input_lo`,
+    `input_hi` ``(a, omega)`` (m/s^2, rad/s); the HOCBF class-K gains `alphas` (one per
+    derivative); `snapshot_times` (s) of the polygon panels."""
+
+    DEFAULT: ClassVar[Path] = _SCENARIOS / "crowd.toml"
+
+    name: str
+    dt: float
+    horizon: float
+    start: tuple[float, float, float, float]
+    goal: tuple[float, float]
+    input_lo: tuple[float, float]
+    input_hi: tuple[float, float]
+    alphas: tuple[float, ...]
+    snapshot_times: tuple[float, ...]
+    nominal: NominalGains
+    obstacles: Obstacles
+    humans: Humans
+    social_force: SocialForceParams
+    fs: FSParams
+    table1: Table1
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "dt", "horizon")
+        yield from increasing(self, "input_lo", "input_hi")
+        yield from _nonempty(self, "alphas")
+        yield from positive(self, "alphas")
+        yield from _times(self.snapshot_times, self.horizon)
+
+
+def _times(times: tuple[float, ...], horizon: float) -> Iterator[Problem]:
+    for i, t in enumerate(times):
+        if not 0 <= t <= horizon:
+            yield problem(f"snapshot_times[{i}]", f"a time in [0, {horizon:g}] s", t)
+
+
+# ---------------------------------------------------------------- three circles (Fig. 3)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class CircleObstacle(Section):
+    """A disc to keep out of: `center` and `radius` (m)."""
+
+    center: tuple[float, float]
+    radius: float
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "radius")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ThreeCirclesScenario(Scenario):
+    """The demo (paper Fig. 3's setting): a single integrator crossing circles under the
+    CBF-QP. `steps` of `dt` (s); `start`, `goal` (m); the velocity box `input_lo`,
+    `input_hi` (m/s); the CBFs' linear class-K gain `alpha` (1/s); the go-to-goal
+    `nominal_gain` (1/s) and `nominal_max_speed` (m/s); `snapshot_times` (s); the
+    `obstacles` (``[[obstacles]]``)."""
+
+    DEFAULT: ClassVar[Path] = _SCENARIOS / "three_circles.toml"
+
+    name: str
+    dt: float
+    steps: int
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    input_lo: tuple[float, float]
+    input_hi: tuple[float, float]
+    alpha: float
+    nominal_gain: float
+    nominal_max_speed: float
+    snapshot_times: tuple[float, ...]
+    obstacles: tuple[CircleObstacle, ...]
+
+    def validate(self) -> Iterator[Problem]:
+        if self.steps < 1:
+            yield problem("steps", "an integer >= 1", self.steps)
+        yield from positive(self, "dt", "alpha", "nominal_gain", "nominal_max_speed")
+        yield from increasing(self, "input_lo", "input_hi")
+        yield from _times(self.snapshot_times, self.steps * self.dt)
