@@ -107,8 +107,10 @@ def main() -> None:
     for name in ("compile_cbf_qp_step", "compile_fs_cbf_qp_step"):
         s = {r["k"]: r["seconds"] for r in results if r["name"] == name}
         if len(s) > 1:
-            print(f"{name}: compile-time ratio K={max(s)} / K={min(s)} = "
-                  f"{s[max(s)] / s[min(s)]:.2f} (goal <= 1.5)")
+            print(
+                f"{name}: compile-time ratio K={max(s)} / K={min(s)} = "
+                f"{s[max(s)] / s[min(s)]:.2f} (goal <= 1.5)"
+            )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"machine": machine(), "results": results}, indent=2))

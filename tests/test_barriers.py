@@ -1,4 +1,5 @@
-"""HOCBF rows against hand-derived Lie derivatives (paper section V-B)."""
+"""HOCBF rows against hand-derived Lie derivatives (paper section V-B), and barrier
+families (K members, one vmap) against their members one by one."""
 
 import jax
 import jax.numpy as jnp
@@ -6,22 +7,28 @@ import numpy as np
 import pytest
 
 import fscbf
-from fscbf import dynamics
+from fscbf import Env, Group, dynamics
 from fscbf.barriers import (
     HOCBF,
+    AbstractBarrier,
     Barrier,
     Circle,
     ClassK,
-    Env,
-    EnvCircle,
+    GroupCircle,
     Halfspace,
-    hocbf_row,
+    hocbf_rows,
     relative_degree,
 )
 
 C = jnp.array([0.4, -0.3])
 W = jnp.array([0.7, -0.2])  # obstacle velocity
 R = 0.5
+
+
+def row(cbf, dyn, t, x, env=None):
+    """The first member's row `(a: (m,), b: ())`."""
+    P = hocbf_rows(cbf, dyn, t, x, env)
+    return P.A[0], P.b[0]
 
 
 def e(th):
@@ -36,7 +43,7 @@ def test_single_integrator_moving_circle():
     dyn = dynamics.SingleIntegrator2D()
     t, x, alpha = 0.8, jnp.array([1.3, 0.9]), 1.7
     cbf = HOCBF(Circle(C, R, velocity=W), (alpha,))
-    a, b = hocbf_row(cbf, dyn, t, x, None)
+    a, b = row(cbf, dyn, t, x)
     c = np.asarray(C + W * t)
     d = np.asarray(x) - c
     h = d @ d - R**2
@@ -48,7 +55,7 @@ def test_single_integrator_moving_circle():
 def test_unicycle_degree_one():
     dyn = dynamics.Unicycle()
     x, alpha = jnp.array([1.3, 0.9, 2.1]), 0.8
-    a, b = HOCBF(Circle(C, R), alpha).row(dyn, 0.0, x, None)
+    a, b = row(HOCBF(Circle(C, R), alpha), dyn, 0.0, x)
     d = np.asarray(x[:2] - C)
     np.testing.assert_allclose(a, [-2 * d @ e(2.1), 0.0], atol=1e-14)
     np.testing.assert_allclose(b, alpha * (d @ d - R**2), rtol=1e-12)
@@ -58,7 +65,7 @@ def test_dubins_hocbf():
     v, th = 1.3, 0.6
     dyn = dynamics.DubinsCar(speed=v)
     x, (a1, a2) = jnp.array([1.3, 0.9, th]), (2.0, 6.0)
-    a, b = HOCBF(Circle(C, R), (a1, a2)).row(dyn, 0.0, x, None)
+    a, b = row(HOCBF(Circle(C, R), (a1, a2)), dyn, 0.0, x)
     d = np.asarray(x[:2] - C)
     h = d @ d - R**2
     hd = 2 * v * d @ e(th)
@@ -73,7 +80,7 @@ def test_dynamic_unicycle_hocbf(moving):
     th, v, t = 2.4, 1.3, 0.35
     x, (a1, a2) = jnp.array([1.0, 1.0, th, v]), (2.0, 6.0)
     w = np.asarray(W) if moving else np.zeros(2)
-    a, b = HOCBF(Circle(C, R, velocity=jnp.asarray(w)), (a1, a2)).row(dyn, t, x, None)
+    a, b = row(HOCBF(Circle(C, R, velocity=jnp.asarray(w)), (a1, a2)), dyn, t, x)
     d = np.asarray(x[:2]) - (np.asarray(C) + w * t)
     rel = v * e(th) - w
     h = d @ d - R**2
@@ -83,22 +90,68 @@ def test_dynamic_unicycle_hocbf(moving):
     np.testing.assert_allclose(b, 2 * rel @ rel + (a1 + a2) * hd + a1 * a2 * h, rtol=1e-12)
 
 
-def test_env_circle_matches_circle_and_masks():
+def test_group_circle_matches_moving_circle_and_masks():
     dyn = dynamics.DynamicUnicycle()
     x, t = jnp.array([1.0, 1.0, 2.4, 1.3]), 0.35
-    env = Env(
-        0.1,
-        positions=jnp.stack([C, -C]),
-        velocities=jnp.stack([W, W]),
-        active=jnp.array([True, False]),
-    )
-    ref = HOCBF(Circle(C, R, velocity=W, t0=0.1), (2.0, 6.0)).row(dyn, t, x, None)
-    got = HOCBF(EnvCircle(0, R), (2.0, 6.0)).row(dyn, t, x, env)
+    env = Env(0.1, humans=Group(jnp.stack([C, -C]), jnp.stack([W, W]), jnp.array([True, False])))
+    ref = row(HOCBF(Circle(C, R, velocity=W, t0=0.1), (2.0, 6.0)), dyn, t, x)
+    got = row(HOCBF(GroupCircle("humans", R), (2.0, 6.0)), dyn, t, x, env)
     np.testing.assert_allclose(got[0], ref[0], rtol=1e-12)
     np.testing.assert_allclose(got[1], ref[1], rtol=1e-12)
-    ctrl = fscbf.CBFQP(dyn, [HOCBF(EnvCircle(k, R), (2.0, 6.0)) for k in range(2)])
+    ctrl = fscbf.CBFQP(dyn, [HOCBF(GroupCircle("humans", R), (2.0, 6.0))])
     P = ctrl.constraints(t, x, env)
     np.testing.assert_array_equal(P.mask, [True, False, True, True, True, True])
+    np.testing.assert_array_equal(ctrl.barrier_mask(env), [True, False])
+
+
+@pytest.mark.parametrize("K", [1, 7])
+def test_family_rows_are_the_members_rows(K):
+    """K discs in one family give, row for row, the K one-disc HOCBFs' rows; so do K walls
+    and a group of K humans (value, gradient and mask)."""
+    rng = np.random.default_rng(K)
+    dyn = dynamics.DynamicUnicycle()
+    x, t = jnp.array([0.2, -0.4, 0.7, 1.1]), 0.3
+    centers, radii = rng.normal(size=(K, 2)) * 3, rng.uniform(0.2, 0.8, K)
+    vels = rng.normal(size=(K, 2))
+    fam = rows_of(HOCBF(Circle(centers, radii, velocity=vels), (2.0, 6.0)), dyn, t, x)
+    for k in range(K):
+        one = rows_of(HOCBF(Circle(centers[k], radii[k], velocity=vels[k]), (2.0, 6.0)), dyn, t, x)
+        np.testing.assert_allclose(fam.A[k], one.A[0], rtol=1e-13)
+        np.testing.assert_allclose(fam.b[k], one.b[0], rtol=1e-13)
+    normals, offsets = rng.normal(size=(K, 2)), rng.normal(size=K)
+    walls = rows_of(HOCBF(Halfspace(normals, offsets), (1.0, 1.0)), dyn, t, x)
+    for k in range(K):
+        one = rows_of(HOCBF(Halfspace(normals[k], offsets[k]), (1.0, 1.0)), dyn, t, x)
+        np.testing.assert_allclose(walls.b[k], one.b[0], rtol=1e-13)
+    active = jnp.asarray(rng.random(K) < 0.6)
+    env = Env(0.1, humans=Group(centers, vels, active))
+    grp = HOCBF(GroupCircle("humans", 0.5), (2.0, 6.0))
+    P = rows_of(grp, dyn, t, x, env)
+    np.testing.assert_array_equal(P.mask, active)
+    for k in range(K):
+        ref = rows_of(
+            HOCBF(Circle(centers[k], 0.5, velocity=vels[k], t0=0.1), (2.0, 6.0)), dyn, t, x
+        )
+        np.testing.assert_allclose(P.b[k], ref.b[0], rtol=1e-13)
+    # gradients through the scene: d b_k / d p_j is zero off the diagonal
+    gb = jax.jacobian(lambda pos: rows_of(grp, dyn, t, x, Env(0.1, humans=Group(pos, vels))).b)(
+        jnp.asarray(centers)
+    )
+    off = np.asarray(gb)[~np.eye(K, dtype=bool)]
+    assert np.all(off == 0.0) and np.all(np.abs(np.diagonal(np.asarray(gb)[:, :, 0])) > 0)
+
+
+def rows_of(cbf, dyn, t, x, env=None):
+    return hocbf_rows(cbf, dyn, t, x, env)
+
+
+def test_an_empty_group_gives_no_rows():
+    dyn = dynamics.DynamicUnicycle()
+    env = Env(0.0, humans=Group(jnp.zeros((0, 2))))
+    ctrl = fscbf.CBFQP(dyn, [HOCBF(GroupCircle("humans", 0.5), (2.0, 6.0))])
+    P = ctrl.constraints(0.0, jnp.array([0.0, 0.0, 0.0, 1.0]), env)
+    assert P.A.shape == (4, 2)  # the input bounds alone
+    assert ctrl.barrier_values(0.0, jnp.zeros(4), env).shape == (0,)
 
 
 def test_double_integrator_nonlinear_class_k():
@@ -106,7 +159,7 @@ def test_double_integrator_nonlinear_class_k():
     x = jnp.array([1.0, 0.5, -0.4, 0.3])
     a2 = 3.0
     cbf = HOCBF(Circle(C, R), (ClassK(lambda h: h**3), a2))
-    a, b = cbf.row(dyn, 0.0, x, None)
+    a, b = row(cbf, dyn, 0.0, x)
     d, q = np.asarray(x[:2] - C), np.asarray(x[2:])
     h, hd = d @ d - R**2, 2 * d @ q
     np.testing.assert_allclose(a, -2 * d, rtol=1e-12)
@@ -116,7 +169,7 @@ def test_double_integrator_nonlinear_class_k():
 def test_halfspace_wall():
     dyn = dynamics.SingleIntegrator2D()
     n = jnp.array([0.0, 2.0])
-    a, b = HOCBF(Halfspace(n, 0.5), 1.5).row(dyn, 0.0, jnp.array([0.2, 1.0]), None)
+    a, b = row(HOCBF(Halfspace(n, 0.5), 1.5), dyn, 0.0, jnp.array([0.2, 1.0]))
     np.testing.assert_allclose(a, -np.asarray(n))
     np.testing.assert_allclose(b, 1.5 * (2.0 - 0.5))
 
@@ -125,15 +178,12 @@ def test_rows_jit_vmap_grad():
     dyn = dynamics.DynamicUnicycle()
     cbf = HOCBF(Circle(C, R), (2.0, 6.0))
     xs = jnp.array([[1.0, 1.0, 2.4, 1.3], [0.0, 1.5, -1.0, 0.5]])
-    rows = jax.jit(jax.vmap(lambda x: cbf.row(dyn, 0.0, x, None)))(xs)
-    np.testing.assert_allclose(rows[1][1], cbf.row(dyn, 0.0, xs[1], None)[1], rtol=1e-12)
-    g = jax.grad(lambda x: cbf.row(dyn, 0.0, x, None)[1])(xs[0])
+    rows = jax.jit(jax.vmap(lambda x: row(cbf, dyn, 0.0, x)))(xs)
+    np.testing.assert_allclose(rows[1][1], row(cbf, dyn, 0.0, xs[1])[1], rtol=1e-12)
+    g = jax.grad(lambda x: row(cbf, dyn, 0.0, x)[1])(xs[0])
     eps = 1e-6
     fd = [
-        (
-            cbf.row(dyn, 0.0, xs[0].at[i].add(eps), None)[1]
-            - cbf.row(dyn, 0.0, xs[0].at[i].add(-eps), None)[1]
-        )
+        (row(cbf, dyn, 0.0, xs[0].at[i].add(eps))[1] - row(cbf, dyn, 0.0, xs[0].at[i].add(-eps))[1])
         / (2 * eps)
         for i in range(4)
     ]
@@ -168,10 +218,32 @@ def test_nice_errors():
     with pytest.raises(ValueError, match="identically zero"):
         relative_degree(Barrier(lambda t, x, env: 1.0 - t), dyn, 0.0, x)
     with pytest.raises(TypeError, match="scalar"):
-        HOCBF(Barrier(lambda t, x, env: x[:2]), 1.0).row(dyn, 0.0, x, None)
+        row(HOCBF(Barrier(lambda t, x, env: x[:2]), 1.0), dyn, 0.0, x)
     with pytest.raises(ValueError, match="gain"):
         HOCBF(Circle(C, R), (-1.0,))
     with pytest.raises(ValueError, match="`center`"):
         Circle(jnp.zeros(3), R)
     with pytest.raises(ValueError, match="`positions`"):
-        Env(0.0, jnp.zeros((3, 3)))
+        Group(jnp.zeros((3, 3)))
+    with pytest.raises(ValueError, match="`radius`"):
+        Circle(jnp.zeros((3, 2)), jnp.ones(2))
+    with pytest.raises(KeyError, match="`humans`"):
+        row(HOCBF(GroupCircle("humans", R), (2.0, 6.0)), dyn, 0.0, x, Env(0.0, hits=Group(C[None])))
+    with pytest.raises(TypeError, match="`humans`"):
+        row(HOCBF(GroupCircle("humans", R), (2.0, 6.0)), dyn, 0.0, x, None)
+    # members of one family with different relative degrees are refused, by name
+    mixed = Linear(jnp.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]))  # p_x: 2, v: 1
+    with pytest.raises(ValueError, match=r"different relative degrees .*\[2, 1\]"):
+        relative_degree(mixed, dyn, 0.0, x)
+
+
+class Linear(AbstractBarrier):
+    """`h_k = w_k . x`: members that read different state components."""
+
+    w: jax.Array
+
+    def members(self, env):
+        return self.w
+
+    def value(self, theta, t, x, env, dynamics):
+        return jnp.sum(theta * x)

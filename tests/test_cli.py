@@ -1,6 +1,7 @@
 import csv
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 import fscbf
@@ -26,35 +27,34 @@ def test_three_circles_writes_figure_and_summary(tmp_path):
     assert summary["min_barrier_value"] >= 0
 
 
-def test_crowd_run_writes_figures_animation_and_summary(tmp_path):
-    res = runner.invoke(
+def _crowd_run(out, *extra):
+    return runner.invoke(
         app,
-        [
-            "crowd",
-            "run",
-            "--out",
-            str(tmp_path),
-            "--dt",
-            "0.03",
-            "--method",
-            "chebyshev",
-            "--time",
-            "0.3",
-            "--time",
-            "1.2",
-        ],
-    )
+        ["crowd", "run", "--out", str(out), "--dt", "0.03", "--method", "chebyshev",
+         "--time", "0.3", "--time", "1.2", *extra],
+    )  # fmt: skip
+
+
+def test_crowd_run_writes_figures_and_summary(tmp_path):
+    res = _crowd_run(tmp_path, "--no-animate")
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert set(summary["controllers"]) == {"CBF-QP", "FS-CBF-QP"}
+    assert set(summary["controllers"]) == {"cbf-qp", "fs-cbf-qp"}
     for name in ("paths.png", "polygons.png", "volume.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    for name in ("crowd_cbf.gif", "crowd_fs.gif"):
-        assert (tmp_path / name).read_bytes()[:6] == b"GIF89a"
+    assert not list(tmp_path.glob("*.gif"))
     for d in summary["controllers"].values():
         assert 0 < d["run_time_s"] <= 7.0
         # safe while it ran: every barrier >= 0 up to the first infeasible step
         assert d["min_barrier_value"] >= -1e-6
+
+
+@pytest.mark.slow
+def test_crowd_run_writes_animations(tmp_path):
+    res = _crowd_run(tmp_path)
+    assert res.exit_code == 0, res.output
+    for name in ("crowd_cbf-qp.gif", "crowd_fs-cbf-qp.gif"):
+        assert (tmp_path / name).read_bytes()[:6] == b"GIF89a"
 
 
 def test_crowd_table1_end_to_end_and_reproducible(tmp_path):
@@ -66,9 +66,9 @@ def test_crowd_table1_end_to_end_and_reproducible(tmp_path):
     assert data["volume_method"] == "chebyshev"
     assert [s["scene"] for s in data["scenes"]] == [1, 2, 3]
     for s in data["scenes"]:
-        assert s["cbf_qp"]["n"] == 3
-        assert [f["alpha_v"] for f in s["fs_cbf_qp"]] == [0.8, 1.0, 2.0]
-        for f in [s["cbf_qp"], *s["fs_cbf_qp"]]:
+        assert s["cbf-qp"]["n"] == 3 and s["stream"] == [5, s["scene"]]
+        assert [f["alpha_v"] for f in s["fs-cbf-qp"]] == [0.8, 1.0, 2.0]
+        for f in [s["cbf-qp"], *s["fs-cbf-qp"]]:
             assert 0 < f["mean"] <= 7.0
     with (tmp_path / "a" / "samples.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -76,7 +76,7 @@ def test_crowd_table1_end_to_end_and_reproducible(tmp_path):
     # the same draws for every controller of a scene
     cols = ("px", "py", "v", "k_x", "k_v")
     first = {
-        (r["scene"], r["sample"]): [r[c] for c in cols] for r in rows if r["controller"] == "cbf_qp"
+        (r["scene"], r["sample"]): [r[c] for c in cols] for r in rows if r["controller"] == "cbf-qp"
     }
     assert all(first[(r["scene"], r["sample"])] == [r[c] for c in cols] for r in rows)
     assert all(r["end"] in {"horizon", "INFEASIBLE", "NOT_CONVERGED", "BAD_INPUT"} for r in rows)
@@ -95,3 +95,16 @@ def test_crowd_run_rejects_a_bad_controller(tmp_path):
     res = runner.invoke(app, ["crowd", "run", "--out", str(tmp_path), "--controller", "mpc"])
     assert res.exit_code != 0
     assert "--controller" in res.output
+
+
+def test_a_broken_scenario_is_refused_before_computing(tmp_path):
+    bad = tmp_path / "crowd.toml"
+    from fscbf.studies import CrowdScenario
+
+    text = CrowdScenario.DEFAULT.read_text().replace("alpha_v = 1.0", "alpha_vv = 1.0")
+    bad.write_text(text)
+    for cmd in (["crowd", "run"], ["crowd", "table1"], ["crowd", "kv-sweep"]):
+        res = runner.invoke(app, [*cmd, "--out", str(tmp_path / "o"), "--scenario", str(bad)])
+        assert res.exit_code != 0
+        assert "fs.alpha_vv" in res.output and "alpha_v" in res.output
+    assert not (tmp_path / "o").exists()

@@ -9,16 +9,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import scipy_volume
 
-from fscbf import CBFQP, FSCBFQP, GeometryStatus, QPStatus, rollout
+from fscbf import CBFQP, FSCBFQP, GeometryStatus, Group, QPStatus, rollout
+from fscbf.sim import sweep
 from fscbf.studies import crowd
 
-SCENE = crowd.build(crowd.load_scenario())
+SCENE = crowd.build()
 
 
 def _states(n: int = 4, steps: int = 60) -> list[tuple[float, jax.Array, object]]:
     """`(t, x, env)` along an FS-CBF-QP rollout of the crowd scene (humans moving)."""
-    ctrl = crowd.controller(SCENE, "fs", method="exact", margin=False)
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
     tr = crowd.simulate(SCENE, ctrl, dt=0.01, record=True)
     assert int(tr.steps_run) > steps
     ks = np.linspace(5, steps, n).astype(int)
@@ -39,7 +41,7 @@ def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: 
 
 @pytest.mark.parametrize("method", ["exact", "ellipsoid", "chebyshev"])
 def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> None:
-    ctrl = crowd.controller(SCENE, "fs", method=method, margin=False)
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp", method=method, compute_radius=False)
     rng = np.random.default_rng(0)
     for t, x, env in _states():
         V, status, drift, lgv, _ = ctrl.volume_rate(t, x, env)
@@ -55,7 +57,7 @@ def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> Non
 def test_humans_motion_enters_the_rate() -> None:
     """Dropping `env_rate` (frozen-velocity humans) changes dV/dt measurably here, so the
     test above does check the chain rule through the crowd."""
-    with_rate = crowd.controller(SCENE, "fs", method="exact", margin=False)
+    with_rate = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
     without = eqx.tree_at(lambda c: c.env_rate, with_rate, None, is_leaf=lambda v: v is None)
     diffs = []
     for t, x, env in _states():
@@ -68,7 +70,7 @@ def test_humans_motion_enters_the_rate() -> None:
 def test_rollout_volume_differences_match_the_predicted_rate() -> None:
     """(V_{k+1} - V_k) / dt along the recorded FS rollout (Euler robot, semi-implicit
     humans) against the step's predicted dV/dt: first-order agreement at dt = 1e-3."""
-    ctrl = crowd.controller(SCENE, "fs", method="exact", margin=False)
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
     dt = 1e-3
     tr = rollout(
         ctrl, SCENE.nominal, SCENE.x0, dt=dt, steps=300, env=SCENE.env, env_step=SCENE.crowd.step
@@ -97,7 +99,7 @@ def _fd_row(ctrl: FSCBFQP, t: float, x: jax.Array, env: object) -> tuple[float, 
 
 @pytest.mark.parametrize("barrier", ["linear", "log"])
 def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
-    base = crowd.controller(SCENE, "fs", method="exact", margin=True)
+    base = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=True)
     ctrl = FSCBFQP(
         SCENE.dynamics,
         SCENE.cbfs,
@@ -126,40 +128,40 @@ def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
         prob.solve(solver=cp.CLARABEL)
         np.testing.assert_allclose(np.asarray(res.u), u.value, atol=2e-5)
         assert float(res.fs.slack) == pytest.approx(float(d.value), abs=2e-5)
-        assert float(res.fs.volume) == pytest.approx(V, rel=1e-12)
+        # the exact area of U_c against scipy's halfspace intersection + convex hull
+        assert float(res.fs.volume) == pytest.approx(scipy_volume(A, b), rel=1e-9)
+        assert V == pytest.approx(float(res.fs.volume), rel=1e-12)
         # the FS row holds at the solution (the sign convention of eq. (12))
         assert float(res.fs.dh_v) >= -0.8 * float(res.fs.h_v) + float(res.fs.slack) - 1e-7
-        assert float(res.fs.margin) > 0
+        assert float(res.fs.chebyshev_radius) > 0
 
 
 def test_infeasible_step_reports_status_and_no_fs_row() -> None:
-    ctrl = crowd.controller(SCENE, "fs", method="ellipsoid")
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="ellipsoid")
     x = jnp.array([-1.0, 0.2, 0.0, 2.0])  # fast, with a human placed inside the safe distance
-    env = eqx.tree_at(lambda e: e.positions, SCENE.env, SCENE.env.positions.at[0].set(x[:2] + 0.3))
+    humans = SCENE.env["humans"]
+    env = SCENE.env.replace(
+        humans=Group(humans.positions.at[0].set(x[:2] + 0.3), humans.velocities)
+    )
     res = ctrl(0.0, x, env, jnp.zeros(2))
     assert int(res.status) == QPStatus.INFEASIBLE
     assert not bool(res.fs.fs_row)
-    assert float(res.fs.margin) < 0
+    assert float(res.fs.chebyshev_radius) < 0
     assert int(res.fs.volume_status) == GeometryStatus.EMPTY
     assert np.all(np.isfinite(np.asarray(res.u)))
 
 
-def test_fs_rollout_vmaps_over_gains_and_records_fs() -> None:
-    ctrl = crowd.controller(SCENE, "fs", method="exact", margin=False)
-    draws = crowd.sample(
-        {"px": [0.9, 1.1], "py": [0.9, 1.1], "v": [1.2, 1.4], "k_x": [0.9, 1.1], "k_v": [1.5, 1.6]},
-        3,
-        seed=1,
-        scene=1,
-    )
-    out = crowd.run_times(SCENE, ctrl, draws, dt=0.03)
-    assert out["T"].shape == (3,)
+def test_fs_sweep_over_gains_matches_single_rollouts_and_records_fs() -> None:
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
+    spec = SCENE.sc.table1.scenes[0]
+    table = crowd.table1_draws(spec, 3, seed=1)
+    out = sweep(crowd._one_run, crowd._batch(SCENE, ctrl, 0.03), table, horizon=7.0)
+    assert out.T.shape == (3,) and table.seed == 1 and table.stream == (spec.scene,)
     for i in range(3):
-        x0 = SCENE.x0.at[0].set(draws[i, 0]).at[1].set(draws[i, 1]).at[3].set(draws[i, 2])
-        tr = crowd.simulate(
-            SCENE, ctrl, dt=0.03, x0=x0, k_x=draws[i, 3], k_v=draws[i, 4], record=False
-        )
-        assert min(float(tr.run_time), 7.0) == pytest.approx(out["T"][i])
+        p = table.row(i)
+        x0 = SCENE.x0.at[0].set(p["px"]).at[1].set(p["py"]).at[3].set(p["v"])
+        tr = crowd.simulate(SCENE, ctrl, dt=0.03, x0=x0, k_x=p["k_x"], k_v=p["k_v"], record=False)
+        assert min(float(tr.run_time), 7.0) == pytest.approx(out.T[i])
         assert tr.fs.volume.shape == (234,)  # ceil(7 / 0.03) steps cover the horizon
 
 
@@ -184,4 +186,29 @@ def test_bad_arguments_are_named() -> None:
         FSCBFQP(d, c, env_rate=3)
     with pytest.raises(TypeError, match="cbfs"):
         FSCBFQP(d, [1.0])
-    assert isinstance(CBFQP(d, c), CBFQP)
+    # one family of 4 zones and one of 5 humans: 9 CBF rows over the 4 bound rows
+    P = CBFQP(d, c).constraints(0.0, SCENE.x0, SCENE.env)
+    assert P.A.shape == (13, 2) and bool(P.mask.all())
+
+
+def test_lifted_qp_is_projected_onto_the_rows_of_u_c() -> None:
+    """`FilterResult.qp` of the FS-CBF-QP describes the N rows of U_c and `fs` the FS row:
+    together they satisfy the KKT conditions of eq. (12) in u (stationarity with the FS
+    row's multiplier, complementary slackness, dual feasibility)."""
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
+    for t, x, env in _states():
+        u_ref = SCENE.nominal(t, x, env)
+        res = ctrl(t, x, env, u_ref)
+        P, qp = res.polytope, res.qp
+        assert qp.active.shape == qp.multipliers.shape == (P.A.shape[0],)
+        assert bool(res.fs.fs_row)
+        _, _, _, lgv, _ = ctrl.volume_rate(t, x, env)
+        lam, mu = np.asarray(qp.multipliers), float(res.fs.fs_multiplier)
+        A, b, u = np.asarray(P.A), np.asarray(P.b), np.asarray(res.u)
+        grad = (u - np.asarray(u_ref)) + A.T @ lam + mu * (-np.asarray(lgv))
+        np.testing.assert_allclose(grad, 0.0, atol=1e-9)
+        assert np.all(lam >= -1e-12) and mu >= -1e-12
+        # complementary slackness: rows with a multiplier are tight (to the QP's 1e-9)
+        np.testing.assert_allclose((b - A @ u)[lam > 1e-9], 0.0, atol=1e-8)
+        assert (mu > 1e-9) <= bool(res.fs.fs_active)
+        np.testing.assert_array_equal(np.asarray(qp.active) & (lam > 1e-9), lam > 1e-9)

@@ -61,9 +61,7 @@ def steps() -> dict[str, np.ndarray]:
     "name", ["u_ref", "A", "b", "fs_u", "fs_V", "fs_slack", "fs_dhv", "fs_radius", "cbf_u"]
 )
 def test_single_steps_match_the_recorded_answers(steps: dict, name: str) -> None:
-    np.testing.assert_allclose(
-        np.asarray(steps[name]), GOLDEN[f"steps_{name}"], rtol=0, atol=1e-10
-    )
+    np.testing.assert_allclose(np.asarray(steps[name]), GOLDEN[f"steps_{name}"], rtol=0, atol=1e-10)
 
 
 def test_single_step_statuses_match(steps: dict) -> None:
@@ -81,11 +79,15 @@ def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: flo
     np.testing.assert_array_equal(np.asarray(tr.status), GOLDEN[f"{key}_status"])
     if name == "cbf-qp":  # no iterative estimator in the loop: identical to round-off
         np.testing.assert_allclose(np.asarray(tr.u)[:k], GOLDEN[f"{key}_u"][:k], atol=1e-12)
-        np.testing.assert_allclose(np.asarray(tr.x)[: k + 1], GOLDEN[f"{key}_x"][: k + 1], atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(tr.x)[: k + 1], GOLDEN[f"{key}_x"][: k + 1], atol=1e-12
+        )
     else:
         np.testing.assert_allclose(np.asarray(tr.u)[:k], GOLDEN[f"{key}_u"][:k], atol=1e-6)
         np.testing.assert_allclose(np.asarray(tr.fs.volume)[:k], GOLDEN[f"{key}_V"][:k], atol=1e-7)
-        np.testing.assert_allclose(np.asarray(tr.x)[: k + 1], GOLDEN[f"{key}_x"][: k + 1], atol=1e-8)
+        np.testing.assert_allclose(
+            np.asarray(tr.x)[: k + 1], GOLDEN[f"{key}_x"][: k + 1], atol=1e-8
+        )
     assert np.asarray(tr.status)[k:].tolist() == [StepStatus.NOT_RUN] * (len(tr.status) - k) or (
         k < len(tr.status) and np.asarray(tr.status)[k] != StepStatus.SOLVED
     )
@@ -100,8 +102,12 @@ def test_table1_sweeps_match_the_recorded_run_times(scene: int) -> None:
     batch = crowd._batch(SETUP, crowd.controller(SETUP, "cbf-qp"), 0.03)
     cbf = sweep(crowd._one_run, batch, table, horizon=SETUP.sc.horizon)
     np.testing.assert_allclose(cbf.T, GOLDEN[f"table1_s{scene}_cbf_T"], atol=1e-12)
-    np.testing.assert_allclose(cbf.metrics["min_h"], GOLDEN[f"table1_s{scene}_cbf_minh"], atol=1e-10)
+    np.testing.assert_allclose(
+        cbf.metrics["min_h"], GOLDEN[f"table1_s{scene}_cbf_minh"], atol=1e-10
+    )
     fs = crowd.controller(SETUP, "fs-cbf-qp", alpha_v=0.8, compute_radius=False)
     out = sweep(crowd._one_run, crowd._batch(SETUP, fs, 0.03), table, horizon=7.0, chunk=3)
     np.testing.assert_allclose(out.T, GOLDEN[f"table1_s{scene}_fs0.8_T"], atol=1e-12)
-    np.testing.assert_allclose(out.metrics["min_h"], GOLDEN[f"table1_s{scene}_fs0.8_minh"], atol=1e-7)
+    np.testing.assert_allclose(
+        out.metrics["min_h"], GOLDEN[f"table1_s{scene}_fs0.8_minh"], atol=1e-7
+    )

@@ -5,12 +5,13 @@ from __future__ import annotations
 import logging
 import tempfile
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fscbf.barriers import Env
+from fscbf import Env, Group
 from fscbf.dynamics import DynamicUnicycle
 from fscbf.humans import Crowd, SocialForce
 
@@ -82,6 +83,11 @@ def _random_scene(rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     return pos, vel, goals
 
 
+# jitted once per crowd size (eager JAX dispatches op by op)
+_forces = eqx.filter_jit(lambda model, *a: model.forces(*a))
+_step = eqx.filter_jit(lambda model, *a: model.step(*a))
+
+
 @pytest.mark.parametrize("dt", [0.4, 0.03])
 def test_forces_and_step_match_pysocialforce(reference, dt: float) -> None:
     rng = np.random.default_rng(7)
@@ -92,11 +98,10 @@ def test_forces_and_step_match_pysocialforce(reference, dt: float) -> None:
         sim = reference(np.concatenate([pos, vel, goals], 1), dt)
         f_ref = sim.compute_forces()
         speeds = np.linalg.norm(vel, axis=1)
-        model = SocialForce(step_width=dt)
         args = (jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(goals), jnp.asarray(speeds))
-        f = np.asarray(model.forces(*args))
+        f = np.asarray(_forces(SocialForce(step_width=dt), *args))
         worst_f = max(worst_f, np.abs(f - f_ref).max() / np.abs(f_ref).max())
-        p_new, v_new = model.step(*args, dt)
+        p_new, v_new = _step(SocialForce(step_width=dt), *args, jnp.asarray(dt))
         capped += int(np.sum(np.linalg.norm(vel + dt * f, axis=1) > 1.3 * speeds))
         sim.step_once()
         worst_x = max(worst_x, np.abs(np.asarray(p_new) - sim.peds.pos()).max())
@@ -134,8 +139,10 @@ def _crowd() -> tuple[Crowd, Env, jnp.ndarray]:
 def test_crowd_treats_the_robot_as_an_agent() -> None:
     crowd, env, x = _crowd()
     acc = crowd.accelerations(env, x)
-    pos = jnp.concatenate([env.positions, x[None, :2]])
-    vel = jnp.concatenate([env.velocities, 1.3 * jnp.array([[np.cos(np.pi), np.sin(np.pi)]])])
+    pos = jnp.concatenate([env["humans"].positions, x[None, :2]])
+    vel = jnp.concatenate(
+        [env["humans"].velocities, 1.3 * jnp.array([[np.cos(np.pi), np.sin(np.pi)]])]
+    )
     goals = jnp.concatenate([crowd.goals, crowd.robot_goal[None]])
     full = crowd.model.forces(pos, vel, goals, jnp.array([1.0, 1.0, 1.0]))
     np.testing.assert_allclose(np.asarray(acc), np.asarray(full[:2]), rtol=1e-12)
@@ -144,11 +151,34 @@ def test_crowd_treats_the_robot_as_an_agent() -> None:
     nxt = crowd.step(0.0, env, x, jnp.zeros(2), 0.01)
     assert float(nxt.time) == pytest.approx(0.01)
     np.testing.assert_allclose(
-        np.asarray(nxt.velocities), np.asarray(env.velocities + 0.01 * acc), rtol=1e-12
+        np.asarray(nxt["humans"].velocities),
+        np.asarray(env["humans"].velocities + 0.01 * acc),
+        rtol=1e-12,
     )
     rate = crowd.rate(0.0, env, x)
-    np.testing.assert_allclose(np.asarray(rate.positions), np.asarray(env.velocities))
-    np.testing.assert_allclose(np.asarray(rate.velocities), np.asarray(acc))
+    np.testing.assert_allclose(
+        np.asarray(rate["humans"].positions), np.asarray(env["humans"].velocities)
+    )
+    np.testing.assert_allclose(np.asarray(rate["humans"].velocities), np.asarray(acc))
+
+
+def test_other_scene_groups_pass_through_the_crowd() -> None:
+    """Static points in another group (e.g. ray hits) are not moved by the social force
+    and have a zero rate; the humans move as they would alone."""
+    crowd, env, x = _crowd()
+    hits = Group(jnp.array([[0.0, 3.0], [1.0, 3.0], [2.0, 3.0]]))
+    both = Env(env.time, humans=env["humans"], hits=hits)
+    nxt, alone = (
+        crowd.step(0.0, both, x, jnp.zeros(2), 0.01),
+        crowd.step(0.0, env, x, jnp.zeros(2), 0.01),
+    )
+    np.testing.assert_array_equal(np.asarray(nxt["hits"].positions), np.asarray(hits.positions))
+    np.testing.assert_allclose(
+        np.asarray(nxt["humans"].positions), np.asarray(alone["humans"].positions), rtol=1e-14
+    )
+    rate = crowd.rate(0.0, both, x)
+    assert float(jnp.abs(rate["hits"].positions).max()) == 0.0
+    assert float(rate.time) == 1.0
 
 
 def test_bad_parameters_are_named() -> None:

@@ -1,80 +1,161 @@
-"""Closed-loop rollouts: safe while feasible, stop at the first infeasible step."""
+"""Closed-loop rollouts: safe while feasible, the infeasible-step policies, the filter state
+in the scan, and one trajectory shape for every filter."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fscbf import CBFQP, HOCBF, QPStatus, rollout
-from fscbf.barriers import Circle, Env, EnvCircle, Halfspace
-from fscbf.dynamics import DynamicUnicycle, SingleIntegrator2D
+from fscbf import CBFQP, FSCBFQP, HOCBF, Applied, Env, Group, StepStatus, rollout
+from fscbf.barriers import Barrier, Circle, GroupCircle, Halfspace
+from fscbf.dynamics import DoubleIntegrator2D, DynamicUnicycle, SingleIntegrator2D
 from fscbf.nominal import GoToGoal
-from fscbf.sim import NOT_RUN
-from fscbf.studies import three_circles
+from fscbf.studies import ThreeCirclesScenario, three_circles
 
 
 def test_demo_scenario_is_safe_and_reaches_goal():
-    sc = three_circles.load_scenario()
+    sc = ThreeCirclesScenario.load()
     traj = three_circles.simulate(sc)
-    assert np.all(np.asarray(traj.status) == QPStatus.SOLVED)
+    assert np.all(np.asarray(traj.status) == StepStatus.SOLVED)
+    assert np.all(np.asarray(traj.applied) == Applied.FILTER)
     assert float(jnp.min(traj.h)) >= 0.0  # every barrier, every step
-    assert np.all(np.asarray(traj.margin) >= -1e-9)  # the applied u satisfied every row
-    assert float(jnp.linalg.norm(traj.x[-1] - jnp.asarray(sc["goal"]))) < 0.2
-    assert float(traj.run_time) == pytest.approx(sc["steps"] * sc["dt"])
+    assert np.all(np.asarray(traj.min_slack) >= -1e-9)  # the applied u satisfied every row
+    assert float(jnp.linalg.norm(traj.x[-1] - jnp.asarray(sc.goal))) < 0.2
+    assert float(traj.run_time) == pytest.approx(sc.steps * sc.dt)
     # the nominal control left the box: the filter was doing something
     assert float(jnp.max(jnp.abs(traj.u_ref - traj.u))) > 0.1
 
 
-def _unicycle_scene(v0: float):
+def _unicycle_scene():
     """Dynamic unicycle driving at a wall x >= 0 and two moving discs (HOCBF, r = 2)."""
     dyn = DynamicUnicycle()
     env = Env(
         0.0,
-        positions=jnp.array([[2.0, 1.2], [2.0, -1.2]]),
-        velocities=jnp.array([[0.0, -0.2], [0.0, 0.2]]),
+        humans=Group(jnp.array([[2.0, 1.2], [2.0, -1.2]]), jnp.array([[0.0, -0.2], [0.0, 0.2]])),
     )
-    cbfs = [HOCBF(Halfspace(jnp.array([1.0, 0.0]), 0.0), (1.0, 1.0))] + [
-        HOCBF(EnvCircle(k, 0.5), (2.0, 6.0)) for k in range(2)
+    cbfs = [
+        HOCBF(Halfspace(jnp.array([1.0, 0.0]), 0.0), (1.0, 1.0)),
+        HOCBF(GroupCircle("humans", 0.5), (2.0, 6.0)),
     ]
 
     def nominal(t, x, env):
         return jnp.array([-1.0, 0.0])  # accelerate straight at the wall
 
-    x0 = jnp.array([3.0, 0.0, jnp.pi, v0])
-    return CBFQP(dyn, cbfs), nominal, x0, env
+    return CBFQP(dyn, cbfs), nominal, env
+
+
+X0 = jnp.array([3.0, 0.0, jnp.pi, 1.0])
+X0_DOOMED = jnp.array([1.0, 0.0, jnp.pi, 3.0])  # 3 m/s at 1 m from the wall
 
 
 def test_moving_obstacles_safe_while_feasible():
-    ctrl, nominal, x0, env = _unicycle_scene(v0=1.0)
-    traj = rollout(ctrl, nominal, x0, dt=0.01, steps=400, env=env)
-    ok = np.asarray(traj.solved)
-    assert ok.all()
+    ctrl, nominal, env = _unicycle_scene()
+    traj = rollout(ctrl, nominal, X0, dt=0.01, steps=400, env=env)
+    assert np.asarray(traj.solved).all()
     assert float(jnp.min(traj.h)) >= 0.0
     assert float(traj.x[-1, 0]) > 0.0  # stopped before the wall
 
 
 def test_stops_at_first_infeasible_step():
     # 3 m/s at 1 m from the wall needs a <= -5 m/s^2; the bound is -2: infeasible at once
-    ctrl, nominal, _, env = _unicycle_scene(v0=0.0)
-    x0 = jnp.array([1.0, 0.0, jnp.pi, 3.0])
-    traj = rollout(ctrl, nominal, x0, dt=0.01, steps=50, env=env)
+    ctrl, nominal, env = _unicycle_scene()
+    traj = rollout(ctrl, nominal, X0_DOOMED, dt=0.01, steps=50, env=env)
     status = np.asarray(traj.status)
-    assert status[0] == QPStatus.INFEASIBLE
-    assert np.all(status[1:] == NOT_RUN)
+    assert status[0] == StepStatus.INFEASIBLE
+    assert np.all(status[1:] == StepStatus.NOT_RUN)
+    assert np.all(np.asarray(traj.applied) == Applied.NONE)
+    assert np.all(np.isnan(np.asarray(traj.u_applied)))
     assert float(traj.run_time) == 0.0
-    np.testing.assert_array_equal(traj.x[-1], x0)  # held
-    res = ctrl(0.0, x0, env, nominal(0.0, x0, env))
+    np.testing.assert_array_equal(traj.x[-1], X0_DOOMED)  # held
+    res = ctrl(0.0, X0_DOOMED, env, nominal(0.0, X0_DOOMED, env))
     # the certificate: the wall row against the lower acceleration bound (row 3 + 2)
     conflict = np.flatnonzero(np.asarray(res.qp.conflict))
     assert 0 in conflict and 5 in conflict
-    # without stopping, the rollout goes on (and the wall is crossed)
-    cont = rollout(ctrl, nominal, x0, dt=0.01, steps=50, env=env, stop_on_infeasible=False)
-    assert np.all(np.asarray(cont.status) != NOT_RUN)
+
+
+def test_brake_policy_applies_full_deceleration_and_goes_on():
+    ctrl, nominal, env = _unicycle_scene()
+    dt = 0.01
+    traj = rollout(ctrl, nominal, X0_DOOMED, dt=dt, steps=60, env=env, on_infeasible="brake")
+    status, applied = np.asarray(traj.status), np.asarray(traj.applied)
+    assert status[0] == StepStatus.INFEASIBLE and float(traj.run_time) == 0.0
+    assert np.all(status != StepStatus.NOT_RUN)
+    fails = status != StepStatus.SOLVED
+    np.testing.assert_array_equal(applied[fails], Applied.BRAKE)
+    np.testing.assert_array_equal(applied[~fails], Applied.FILTER)
+    u = np.asarray(traj.u_applied)
+    # brake = (a = -v / dt clipped to the box, omega = 0): here the box's -2 m/s^2
+    np.testing.assert_allclose(u[fails], np.tile([-2.0, 0.0], (fails.sum(), 1)))
+    v = np.asarray(traj.x)[:, 3]
+    k = np.flatnonzero(fails)
+    np.testing.assert_allclose(v[k + 1], v[k] - 2.0 * dt, rtol=1e-12)  # the Euler step of it
+
+
+def test_hold_policy_reuses_the_last_applied_command():
+    # a wall accelerating at 3 m/s^2 towards a robot that can reach 2: feasible for 0.47 s
+    dyn = DynamicUnicycle()
+    wall = CBFQP(dyn, [HOCBF(Barrier(lambda t, x, env: x[0] - 1.5 * t**2), (1.0, 1.0))])
+    x0 = jnp.array([3.0, 0.0, jnp.pi, 0.0])
+    traj = rollout(wall, lambda t, x, e: jnp.zeros(2), x0, dt=0.01, steps=80, on_infeasible="hold")
+    status, applied = np.asarray(traj.status), np.asarray(traj.applied)
+    fails = np.flatnonzero(status != StepStatus.SOLVED)
+    assert fails[0] == 47 and float(traj.run_time) == pytest.approx(0.47)
+    u = np.asarray(traj.u_applied)
+    assert np.all(applied[fails] == Applied.HOLD) and np.all(applied[:47] == Applied.FILTER)
+    np.testing.assert_array_equal(u[fails], np.tile(u[46], (len(fails), 1)))
+    # before any command: hold falls back to brake
+    ctrl, nominal, env = _unicycle_scene()
+    first = rollout(ctrl, nominal, X0_DOOMED, dt=0.01, steps=3, env=env, on_infeasible="hold")
+    assert int(first.applied[0]) == Applied.BRAKE
+
+
+def test_brake_of_acceleration_models_is_rest_in_one_step_when_possible():
+    dyn = DoubleIntegrator2D()
+    x = jnp.array([0.0, 0.0, 0.004, -0.5])
+    np.testing.assert_allclose(dyn.brake(x, 0.01), [-0.4, 1.0])  # -v / dt, clipped to [-1, 1]
+    np.testing.assert_allclose(SingleIntegrator2D().brake(x[:2], 0.01), [0.0, 0.0])
+
+
+def test_the_filter_state_is_carried_through_the_scan():
+    ctrl, nominal, env = _unicycle_scene()
+    state = ctrl.init(0.0, X0, env)
+    assert int(state.steps) == 0 and int(state.status) == StepStatus.NOT_RUN
+    assert state.active.shape == (2 + 1 + 4,) and not bool(state.active.any())
+    x, t = X0, 0.0
+    for _ in range(3):
+        u_ref = nominal(t, x, env)
+        res, state = ctrl.step(state, t, x, env, u_ref)
+        np.testing.assert_array_equal(state.active, res.qp.active)
+        np.testing.assert_array_equal(state.u, res.u)
+        # the stateless call is a step from a fresh init
+        np.testing.assert_array_equal(ctrl(t, x, env, u_ref).u, res.u)
+        x = x + 0.01 * ctrl.dynamics(x, res.u)
+        t += 0.01
+    assert int(state.steps) == 3
+
+
+def test_trajectories_of_both_filters_stack_leaf_by_leaf():
+    dyn = DynamicUnicycle()
+    cbfs = [HOCBF(Circle(jnp.array([[0.0, 0.4], [1.0, -2.0]]), 0.5), (2.0, 6.0))]
+    run = {}
+    for ctrl in (CBFQP(dyn, cbfs), FSCBFQP(dyn, cbfs, method="exact", compute_radius=False)):
+        run[ctrl.name] = rollout(
+            ctrl, lambda t, x, e: jnp.array([0.5, 0.0]), jnp.array([-2.0, 0.0, 0.0, 1.0]),
+            dt=0.02, steps=40,
+        )  # fmt: skip
+    a, b = run["cbf-qp"], run["fs-cbf-qp"]
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    for la, lb in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        assert la.shape == lb.shape and la.dtype == lb.dtype
+    both = jax.tree_util.tree_map(lambda p, q: jnp.stack([p, q]), a, b)
+    assert both.x.shape == (2, 41, 4)
+    assert np.all(np.isnan(np.asarray(a.fs.volume)))  # the CBF-QP has no FS row
+    assert np.all(np.asarray(b.fs.volume)[np.asarray(b.solved)] > 0)
 
 
 def test_vmap_over_initial_states_matches_single_rollouts():
-    ctrl, nominal, x0, env = _unicycle_scene(v0=1.0)
-    x0s = jnp.stack([x0, x0.at[3].set(2.5), x0.at[1].set(0.3)])
+    ctrl, nominal, env = _unicycle_scene()
+    x0s = jnp.stack([X0, X0.at[3].set(2.5), X0.at[1].set(0.3)])
     run = jax.jit(jax.vmap(lambda x: rollout(ctrl, nominal, x, dt=0.01, steps=100, env=env)))
     batch = run(x0s)
     for i in range(3):
@@ -91,6 +172,8 @@ def test_nice_errors():
         rollout(ctrl, nominal, jnp.zeros(2), dt=0.0, steps=10)
     with pytest.raises(ValueError, match="`steps`"):
         rollout(ctrl, nominal, jnp.zeros(2), dt=0.1, steps=0)
+    with pytest.raises(ValueError, match="`on_infeasible`"):
+        rollout(ctrl, nominal, jnp.zeros(2), dt=0.1, steps=10, on_infeasible="ignore")
     with pytest.raises(ValueError, match="`x0`"):
         rollout(ctrl, nominal, jnp.array([jnp.nan, 0.0]), dt=0.1, steps=10)
     with pytest.raises(ValueError, match="`x0`"):
@@ -104,16 +187,17 @@ def test_nice_errors():
         CBFQP(dyn, [Circle(jnp.zeros(2), 1.0)])
 
 
-def test_nan_midway_gives_status_not_crash():
+@pytest.mark.parametrize("policy", ["stop", "brake", "hold"])
+def test_nan_midway_gives_status_not_crash(policy):
     dyn = SingleIntegrator2D()
     ctrl = CBFQP(dyn, [HOCBF(Circle(jnp.array([5.0, 0.0]), 0.3), 1.0)])
 
     def nominal(t, x, env):  # goes NaN after 1 s
         return jnp.where(t > 1.0, jnp.nan, 1.0) * jnp.ones(2)
 
-    traj = rollout(ctrl, nominal, jnp.zeros(2), dt=0.1, steps=30)
+    traj = rollout(ctrl, nominal, jnp.zeros(2), dt=0.1, steps=30, on_infeasible=policy)
     status = np.asarray(traj.status)
-    first = np.flatnonzero(status != QPStatus.SOLVED)[0]
-    assert status[first] == QPStatus.BAD_INPUT
+    first = np.flatnonzero(status != StepStatus.SOLVED)[0]
+    assert status[first] == StepStatus.BAD_INPUT
     assert np.all(np.isfinite(np.asarray(traj.x)))
     assert float(traj.run_time) == pytest.approx(first * 0.1)

@@ -121,9 +121,8 @@ def crowd_run(
     scenario: Scenario = None,
 ) -> None:
     """One rollout per controller: paths, feasible polygons, volume, animation."""
-    from .studies import crowd as study
-
     from .controllers import CONTROLLERS
+    from .studies import crowd as study
 
     kinds = {"both": tuple(CONTROLLERS), **{name: (name,) for name in CONTROLLERS}}
     if controller not in kinds:

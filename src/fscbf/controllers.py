@@ -107,9 +107,7 @@ class FSInfo(eqx.Module):
         """The record of a step without an FS row."""
         nan = jnp.asarray(jnp.nan, dtype)
         no = jnp.asarray(False)
-        return cls(
-            nan, nan, nan, nan, jnp.asarray(NOT_COMPUTED, jnp.int32), no, no, nan, nan
-        )
+        return cls(nan, nan, nan, nan, jnp.asarray(NOT_COMPUTED, jnp.int32), no, no, nan, nan)
 
 
 class FilterState(eqx.Module):
@@ -224,9 +222,7 @@ class AbstractFilter(eqx.Module):
     ) -> tuple[FilterResult, FilterState]:
         """One filtered step: `(FilterResult, next FilterState)`."""
         res = self._solve(state, t, x, env, u_ref)
-        nxt = FilterState(
-            u=res.u, active=res.qp.active, status=res.status, steps=state.steps + 1
-        )
+        nxt = FilterState(u=res.u, active=res.qp.active, status=res.status, steps=state.steps + 1)
         return res, nxt
 
     def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:

@@ -87,7 +87,9 @@ class Env(eqx.Module):
     def __init__(self, time: float | Array = 0.0, **groups: Group):
         for name, g in groups.items():
             if not isinstance(g, Group):
-                raise TypeError(f"Env group `{name}` must be a fscbf.Group; got {type(g).__name__}.")
+                raise TypeError(
+                    f"Env group `{name}` must be a fscbf.Group; got {type(g).__name__}."
+                )
         dtypes = [g.positions.dtype for g in groups.values()]
         dtype = jnp.result_type(*dtypes) if dtypes else jnp.result_type(float)
         self.time = jnp.asarray(time, dtype=dtype)
@@ -133,4 +135,3 @@ def group_of(env: object, name: str) -> Group:
 def extrapolate(group: Group, t: Array, t_env: Array) -> Array:
     """Positions at time `t` at constant velocity: `(K, 2)`."""
     return group.positions + group.velocities * (t - t_env)
-

@@ -11,7 +11,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection
 
 __all__ = [
@@ -36,22 +35,32 @@ def _plt() -> Any:
 
 
 def polygon_vertices(A: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """Vertices `(V, 2)` of `{u | A u <= b}` in counter-clockwise order; `(0, 2)` if empty
-    or of zero area."""
+    """Vertices `(V, 2)` of `{u | A u <= b}` in counter-clockwise order; `(0, 2)` if empty,
+    unbounded or of zero area (Chebyshev radius <= 1e-12); `A: (N, 2)`, `b: (N,)`,
+    `mask: (N,)` bool (default all rows).
+
+    The interior point is the library's Chebyshev centre (:func:`fscbf.chebyshev_ball`);
+    scipy's `HalfspaceIntersection` only enumerates the vertices.
+    """
+    from .geometry import GeometryStatus, chebyshev_ball
+    from .polytope import Polytope
+
     A, b = np.asarray(A, float), np.asarray(b, float)
-    if mask is not None:
-        A, b = A[np.asarray(mask)], b[np.asarray(mask)]
+    mask = np.ones(len(b), bool) if mask is None else np.asarray(mask, bool)
+    ball = chebyshev_ball(Polytope(A, b, mask))
+    if int(ball.status) != GeometryStatus.OK:
+        return np.zeros((0, 2))
     nrm = np.linalg.norm(A, axis=1)
-    keep = nrm > 0
-    if np.any(b[~keep] < 0):
+    live = mask & (nrm > 0)
+    A, b, nrm = A[live], b[live], nrm[live]
+    c = np.asarray(ball.center, float)
+    # the margin of the centre in float64 (the ball may have been solved in float32)
+    if np.min((b - A @ c) / nrm, initial=np.inf) <= 1e-12:
         return np.zeros((0, 2))
-    A, b, nrm = A[keep], b[keep], nrm[keep]
-    # Chebyshev centre: an interior point for the halfspace intersection
-    lp = linprog([0, 0, -1], A_ub=np.c_[A, nrm], b_ub=b, bounds=[(None, None)] * 2 + [(0, None)])
-    if lp.status != 0 or lp.x[2] <= 1e-12:
+    with np.errstate(divide="ignore", invalid="ignore"):  # unbounded: vertices at infinity
+        v = HalfspaceIntersection(np.c_[A, -b], c).intersections
+    if not np.all(np.isfinite(v)):
         return np.zeros((0, 2))
-    hs = HalfspaceIntersection(np.c_[A, -b], lp.x[:2])
-    v = hs.intersections
     c = v.mean(axis=0)
     return v[np.argsort(np.arctan2(v[:, 1] - c[1], v[:, 0] - c[0]))]
 
@@ -186,8 +195,8 @@ def plot_crowd_paths(
     title: str = "",
 ) -> None:
     """Robot paths of several controllers (`{registry name: Trajectory}` with `env`
-    recorded, the humans in its group `"humans"`) with the humans' paths, prohibited zones and goal (paper Fig. 5 a-b). A cross marks where a
-    controller became infeasible."""
+    recorded, the humans in its group `"humans"`) with the humans' paths, prohibited zones
+    and goal (paper Fig. 5 a-b). A cross marks where a controller became infeasible."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     _draw_zones(ax, zones)

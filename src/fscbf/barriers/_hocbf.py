@@ -183,9 +183,7 @@ class HOCBF(eqx.Module):
             )
 
 
-def hocbf_rows(
-    cbf: HOCBF, dynamics: AbstractDynamics, t: Array, x: Array, env: Any
-) -> Polytope:
+def hocbf_rows(cbf: HOCBF, dynamics: AbstractDynamics, t: Array, x: Array, env: Any) -> Polytope:
     r"""The HOCBF conditions $\dot\psi_{r-1} + \alpha_r(\psi_{r-1}) \ge 0$ of every member
     as `a_k u <= b_k`.
 

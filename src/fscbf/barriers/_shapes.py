@@ -35,8 +35,9 @@ def _rows(name: str, v: Any, k: int | None, width: int | None) -> Array:
     if a.ndim == len(single) + 1 and a.shape[1:] == single and (k is None or a.shape[0] == k):
         return a
     want = f"{single} or (K, {width})" if width else "() or (K,)"
-    raise ValueError(f"`{name}` must have shape {want}" + (f" with K={k}" if k else "") +
-                     f"; got {a.shape}.")
+    raise ValueError(
+        f"`{name}` must have shape {want}" + (f" with K={k}" if k else "") + f"; got {a.shape}."
+    )
 
 
 class Circle(AbstractBarrier):

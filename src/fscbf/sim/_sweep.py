@@ -134,8 +134,7 @@ class SweepResult:
     def end_names(self) -> list[str]:
         """`end` as words: `"horizon"` or the status name (`"INFEASIBLE"`, ...)."""
         return [
-            "horizon" if int(e) == StepStatus.NOT_RUN else StepStatus(int(e)).name
-            for e in self.end
+            "horizon" if int(e) == StepStatus.NOT_RUN else StepStatus(int(e)).name for e in self.end
         ]
 
     def stats(self, name: str = "T") -> dict[str, float | int]:

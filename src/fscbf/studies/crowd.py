@@ -469,9 +469,7 @@ def kv_sweep(
     paths: dict[str, dict[str, Any]] = {}
     for name in CONTROLLERS:
         ctrl = controller(setup, name, method=method, compute_radius=False)
-        r = sweep(
-            _one_run, _batch(setup, ctrl, dt), grid, horizon=sc.horizon, metrics={"x": _path}
-        )
+        r = sweep(_one_run, _batch(setup, ctrl, dt), grid, horizon=sc.horizon, metrics={"x": _path})
         paths[name] = {}
         for i, kv in enumerate(grid.column("k_v")):
             k = int(r.steps_run[i])
