@@ -230,7 +230,7 @@ def three_circles_cmd(
 
     _scenario(ThreeCirclesScenario, scenario)
     summary = three_circles.run(out, scenario)
-    table = Table(title="fscbf demo: CBF-QP, three circles")
+    table = Table(title="three circles: CBF-QP, single integrator")
     table.add_column("quantity")
     table.add_column("value", justify="right")
     for k, v in summary.items():

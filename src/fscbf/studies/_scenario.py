@@ -570,7 +570,7 @@ class CircleObstacle(Section):
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ThreeCirclesScenario(Scenario):
-    """The demo (paper Fig. 3's setting): a single integrator crossing circles under the
+    """Paper Fig. 3's setting: a single integrator crossing circles under the
     CBF-QP. `steps` of `dt` (s); `start`, `goal` (m); the velocity box `input_lo`,
     `input_hi` (m/s); the CBFs' linear class-K gain `alpha` (1/s); the go-to-goal
     `nominal_gain` (1/s) and `nominal_max_speed` (m/s); `snapshot_times` (s); the

@@ -1,4 +1,4 @@
-"""The demo: a single integrator crossing three circles under the CBF-QP (paper Fig. 3)."""
+"""Paper Fig. 3's setting: a single integrator crossing three circles under the CBF-QP."""
 
 from __future__ import annotations
 
