@@ -35,9 +35,9 @@ from timing import median_time  # noqa: E402
 from fscbf.studies import crowd  # noqa: E402
 
 
-def states(scene: crowd.Scene, count: int) -> list[tuple[float, jax.Array, object]]:
+def states(scene: crowd.Setup, count: int) -> list[tuple[float, jax.Array, object]]:
     """States along an FS-CBF-QP rollout of the scene (t in [0.2, 1.5] s)."""
-    ctrl = crowd.controller(scene, "fs", margin=False)
+    ctrl = crowd.controller(scene, "fs-cbf-qp", compute_radius=False)
     tr = crowd.simulate(scene, ctrl, dt=0.01)
     ks = np.linspace(20, min(150, int(tr.steps_run) - 1), count).astype(int)
     return [
@@ -48,9 +48,9 @@ def states(scene: crowd.Scene, count: int) -> list[tuple[float, jax.Array, objec
 class Reference:
     """The same FS-CBF-QP step with cvxpylayers (ellipsoid) and cvxpy + Clarabel (QP)."""
 
-    def __init__(self, scene: crowd.Scene, ctrl: object):
+    def __init__(self, scene: crowd.Setup, ctrl: object):
         self.scene, self.ctrl = scene, ctrl
-        n_rows = len(scene.cbfs) + 4
+        n_rows = ctrl.constraints(0.0, scene.x0, scene.env).A.shape[0]
         A, b = cp.Parameter((n_rows, 2)), cp.Parameter(n_rows)
         B, d = cp.Variable((2, 2), PSD=True), cp.Variable(2)
         cons = [cp.norm(B @ A[i]) + A[i] @ d <= b[i] for i in range(n_rows)]
@@ -77,8 +77,8 @@ class Reference:
             gt, gx, genv = pull((gA, gb))
             rate = scene.crowd.rate(t, env, x)
             c = gt + gx @ dyn.f(x) + genv.time * rate.time
-            c = c + jnp.sum(genv.positions * rate.positions)
-            c = c + jnp.sum(genv.velocities * rate.velocities)
+            g, r = genv["humans"], rate["humans"]
+            c = c + jnp.sum(g.positions * r.positions) + jnp.sum(g.velocities * r.velocities)
             return c, gx @ dyn.g(x)
 
         self.rows, self.chain = rows, chain
@@ -105,14 +105,14 @@ class Reference:
         return self.u.value, float(V), float(self.delta.value)
 
 
-def time_reference(ref: Reference, scene: crowd.Scene, sts: list, reps: int) -> float:
+def time_reference(ref: Reference, scene: crowd.Setup, sts: list, reps: int) -> float:
     def call(s: tuple) -> object:
         return ref(s[0], s[1], s[2], np.asarray(scene.nominal(s[0], s[1], s[2])))
 
     return float(np.median([median_time(lambda s=s: call(s), reps) for s in sts[:3]]))
 
 
-def time_single(step: object, scene: crowd.Scene, sts: list, reps: int) -> float:
+def time_single(step: object, scene: crowd.Setup, sts: list, reps: int) -> float:
     ts = []
     for t, x, env in sts:
         u_ref = scene.nominal(t, x, env)
@@ -120,7 +120,7 @@ def time_single(step: object, scene: crowd.Scene, sts: list, reps: int) -> float
     return float(np.median(ts))
 
 
-def time_batched(ctrl: object, scene: crowd.Scene, sts: list, batch: int, reps: int):
+def time_batched(ctrl: object, scene: crowd.Setup, sts: list, batch: int, reps: int):
     """Per-robot time of the vmapped step over `batch` states (the states tiled, the robot
     state perturbed by 1e-3), and the fraction solved."""
     rng = np.random.default_rng(0)
@@ -142,10 +142,10 @@ def main() -> None:
     ap.add_argument("--states", type=int, default=10)
     args = ap.parse_args()
 
-    scene = crowd.build(crowd.load_scenario())
+    scene = crowd.build()
     sts = states(scene, args.states)
-    ref = Reference(scene, crowd.controller(scene, "fs"))
-    step = eqx.filter_jit(crowd.controller(scene, "fs"))
+    ref = Reference(scene, crowd.controller(scene, "fs-cbf-qp"))
+    step = eqx.filter_jit(crowd.controller(scene, "fs-cbf-qp"))
     du, dv = [], []
     for t, x, env in sts:
         u_ref = scene.nominal(t, x, env)
@@ -163,12 +163,12 @@ def main() -> None:
     t_ref = time_reference(ref, scene, sts, args.ref_reps)
     rows = []
     for margin in (True, False):
-        ctrl = crowd.controller(scene, "fs", margin=margin)
+        ctrl = crowd.controller(scene, "fs-cbf-qp", compute_radius=margin)
         t_single = time_single(eqx.filter_jit(ctrl), scene, sts, args.reps)
         t_batch, ok = time_batched(ctrl, scene, sts, args.batch, args.reps)
         rows.append((margin, t_single, t_batch, ok))
     print(f"\nreference (cvxpylayers ellipsoid + cvxpy/Clarabel QP): {t_ref * 1e3:.1f} ms/step")
-    print("| margin LP | fscbf single | fscbf batched / robot | x single | x batched | solved |")
+    print("| radius LP | fscbf single | fscbf batched / robot | x single | x batched | solved |")
     print("|---|---|---|---|---|---|")
     for margin, ts, tb, ok in rows:
         print(

@@ -31,7 +31,7 @@ from fscbf.barriers import Circle  # noqa: E402
 
 def scene() -> tuple[fscbf.CBFQP, np.ndarray]:
     centers = np.array([[x, y] for x in (-1.0, 0.0, 1.0) for y in (-1.2, 0.0, 1.2)]) * 1.6
-    cbfs = [fscbf.HOCBF(Circle(jnp.asarray(c), 0.4), (2.0, 6.0)) for c in centers]
+    cbfs = [fscbf.HOCBF(Circle(jnp.asarray(centers), 0.4), (2.0, 6.0))]  # one family of 9
     return fscbf.CBFQP(fscbf.dynamics.DynamicUnicycle(), cbfs), centers
 
 
