@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
-import numpy as np
+import functools
+from collections.abc import Callable
 
+import jax
+import numpy as np
+from jax import Array
+
+import fscbf
 from fscbf import dynamics
 
 ALL_DYNAMICS = [
@@ -96,3 +102,107 @@ def central_diff(f, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
         xm[idx] -= eps
         g[idx] = (f(xp) - f(xm)) / (2 * eps)
     return g
+
+
+# Fixed shapes. Compilation dominates the run time of these tests, and `jax.jit` compiles
+# once per shape, so instances are padded with masked-out rows to a few fixed N and run
+# through functions that live as long as the session (their compiled versions with them).
+
+#: the rows single-instance geometry and QP tests pad to (one compile per m and method)
+NPAD = 12
+#: the rows batched geometry tests pad to
+NBATCH = 40
+
+
+def exact_batch(A: Array, b: Array, mask: Array):
+    """One instance's exact volume, for :func:`run_batched` (shared by the test files)."""
+    return fscbf.volume_result(fscbf.Polytope(A, b, mask), "exact")
+
+
+def pad_to(
+    A: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, N: int = NPAD
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One instance `A: (n, m)`, `b: (n,)` (and `mask: (n,)`, default all live) padded to
+    `N` rows, returning `(A: (N, m), b: (N,), mask: (N,))`. The padding is masked-out
+    junk that would poison the answer if it took part: a NaN row, then rows `u_0 <= -1`
+    and `-u_0 <= -1` (together: empty)."""
+    A, b = np.asarray(A), np.asarray(b)
+    dtype = A.dtype if np.issubdtype(A.dtype, np.floating) else np.float64  # float32 stays
+    n, m = A.shape
+    if n > N:
+        raise ValueError(f"cannot pad {n} rows to {N}")
+    mask = np.ones(n, bool) if mask is None else np.asarray(mask, bool)
+    junk = np.zeros((N - n, m), dtype)
+    junk[:, 0] = np.where(np.arange(N - n) % 2 == 0, 1.0, -1.0)
+    if N > n:
+        junk[0] = np.nan
+    return (
+        np.concatenate([A.astype(dtype), junk]),
+        np.concatenate([b.astype(dtype), -np.ones(N - n, dtype)]),
+        np.concatenate([mask, np.zeros(N - n, bool)]),
+    )
+
+
+def pad_batch(
+    A: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, N: int = NPAD
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pad_to` for each of `K` instances: `A: (K, n, m)`, `b: (K, n)` (or lists of
+    instances of different `n`) -> `(A: (K, N, m), b: (K, N), mask: (K, N))`."""
+    masks = [None] * len(A) if mask is None else mask
+    data = [pad_to(a, c, k, N) for a, c, k in zip(A, b, masks, strict=True)]
+    return tuple(np.stack([d[j] for d in data]) for j in range(3))  # type: ignore[return-value]
+
+
+@functools.cache
+def _vmapped(fn: Callable) -> Callable:
+    return jax.jit(jax.vmap(fn))
+
+
+def run_batched(fn: Callable, *args: np.ndarray, chunk: int = 100):
+    """`fn` (one instance -> a pytree) on each of the `K` instances stacked in `args`
+    (leading axis `K`), as `jax.jit(jax.vmap(fn))` over chunks of exactly `chunk`
+    instances (the last one filled up with copies of instance 0), so it compiles once per
+    instance shape, whatever `K`. `fn` must outlive the call (a module-level function) for
+    its compiled version to be reused. Returns the pytree with numpy leaves `(K, ...)`."""
+    f = _vmapped(fn)
+    K = len(args[0])
+    parts = []
+    for s in range(0, K, chunk):
+        part = [np.asarray(a[s : s + chunk]) for a in args]
+        n = len(part[0])
+        part = [np.concatenate([p, np.repeat(p[:1], chunk - n, axis=0)]) for p in part]
+        parts.append(jax.tree_util.tree_map(lambda x, n=n: np.asarray(x)[:n], f(*part)))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def _volume_and_grad(method: str, A: Array, b: Array, mask: Array, key: Array):
+    def vol(A: Array, b: Array):
+        opts = {"key": key} if method == "monte_carlo" else {}
+        r = fscbf.volume_result(fscbf.Polytope(A, b, mask), method, **opts)
+        return r.volume, r
+
+    (_, r), g = jax.value_and_grad(vol, argnums=(0, 1), has_aux=True)(A, b)
+    return r, g
+
+
+@functools.cache
+def volume_and_grad(method: str) -> Callable:
+    """`f(A, b, mask, key) -> (VolumeResult, (dV/dA, dV/db))` for one instance of
+    `method` with default options (`key` is used by Monte Carlo only), jitted once per
+    method for the whole session: pad instances to :data:`NPAD` rows to share it."""
+    return jax.jit(functools.partial(_volume_and_grad, method))
+
+
+def padded_volume(
+    method: str, A: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, key=None
+):
+    """`(VolumeResult, (dV/dA, dV/db))` of one instance, padded to :data:`NPAD` rows and
+    run by :func:`volume_and_grad`; the gradients come back for the `n` given rows only
+    (the padding's are checked to be zero). numpy leaves."""
+    n = len(b)
+    Ap, bp, kp = pad_to(A, b, mask)
+    key = jax.random.key(0) if key is None else key
+    r, (gA, gb) = volume_and_grad(method)(Ap, bp, kp, key)
+    gA, gb = np.asarray(gA), np.asarray(gb)
+    assert np.all(gA[n:] == 0) and np.all(gb[n:] == 0), "gradient leaks into masked rows"
+    return jax.tree_util.tree_map(np.asarray, r), (gA[:n], gb[:n])

@@ -1,16 +1,29 @@
-"""Exact volume against scipy; its analytic gradient against finite differences."""
+"""Exact volume against scipy; its analytic gradient against finite differences.
 
-import jax
+Instances are padded with masked rows to fixed shapes (`helpers.NPAD`, `NMAX`), so each
+function compiles once per dimension for the whole session."""
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_diff, pad_rows, random_polytope, scipy_volume
+from helpers import (
+    NBATCH,
+    NPAD,
+    central_diff,
+    exact_batch,
+    pad_rows,
+    pad_to,
+    padded_volume,
+    random_polytope,
+    run_batched,
+    scipy_volume,
+)
 
 import fscbf
 from fscbf import GeometryStatus, Polytope
+from fscbf.viz import polygon_vertices
 
-NMAX = 40
-batched = jax.jit(jax.vmap(lambda A, b, k: fscbf.volume_result(Polytope(A, b, k), "exact")))
+NMAX = NBATCH
 
 
 @pytest.mark.parametrize("m", [2, 3])
@@ -23,25 +36,25 @@ def test_against_scipy(m, kind):
         for _ in range(400)
     ]
     A, b, mask = (np.stack([d[k] for d in data]) for k in range(3))
-    res = batched(A, b, mask)
-    assert np.all(np.asarray(res.status) == GeometryStatus.OK)
+    res = run_batched(exact_batch, A, b, mask)
+    assert np.all(res.status == GeometryStatus.OK)
     ref = np.array([scipy_volume(A[i][mask[i]], b[i][mask[i]]) for i in range(len(A))])
     np.testing.assert_allclose(res.volume, ref, rtol=1e-9)
 
 
 def test_interval_m1():
-    P = Polytope(jnp.array([[2.0], [-1.0], [1.0], [-4.0]]), jnp.array([3.0, 1.0, 5.0, 8.0]))
+    A, b = np.array([[2.0], [-1.0], [1.0], [-4.0]]), np.array([3.0, 1.0, 5.0, 8.0])
     # u <= 1.5, u >= -1, u <= 5, u >= -2  ->  [-1, 1.5]
-    assert float(fscbf.volume(P, "exact")) == pytest.approx(2.5)
-    g = jax.grad(lambda b: fscbf.volume(Polytope(P.A, b), "exact"))(P.b)
+    r, (_, g) = padded_volume("exact", A, b)
+    assert float(r.volume) == pytest.approx(2.5)
     np.testing.assert_allclose(g, [0.5, 1.0, 0.0, 0.0])  # 1 / |a_i| on the binding rows
 
 
 def _grad_check(A, b, rtol=1e-5):
-    f = jax.jit(lambda A, b: fscbf.volume(Polytope(A, b), "exact"))
-    gA, gb = jax.grad(f, argnums=(0, 1))(A, b)
-    fdA = central_diff(lambda x: float(f(x, b)), A)
-    fdb = central_diff(lambda x: float(f(A, x)), b)
+    """The analytic gradient against central differences of the same (padded) function."""
+    _, (gA, gb) = padded_volume("exact", A, b)
+    fdA = central_diff(lambda x: float(padded_volume("exact", x, b)[0].volume), A)
+    fdb = central_diff(lambda x: float(padded_volume("exact", A, x)[0].volume), b)
     scale = max(np.abs(fdA).max(), np.abs(fdb).max())
     np.testing.assert_allclose(gA, fdA, atol=rtol * scale)
     np.testing.assert_allclose(gb, fdb, atol=rtol * scale)
@@ -51,15 +64,15 @@ def _grad_check(A, b, rtol=1e-5):
 def test_gradient_against_finite_differences(m):
     rng = np.random.default_rng(m)
     for _ in range(3):
-        A, b = random_polytope(rng, m, 2 * m + 6)
+        A, b = random_polytope(rng, m, 2 * m + 6)  # <= NPAD rows
         _grad_check(A, b)
 
 
 def test_gradient_formula_square():
     # unit square [0, 1]^2: dV/db_i = facet length / |a_i| = 1; dV/da_i = -centroid of facet
-    A = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
-    b = jnp.array([1.0, 1.0, 0.0, 0.0])
-    gA, gb = jax.grad(lambda A, b: fscbf.volume(Polytope(A, b), "exact"), (0, 1))(A, b)
+    A = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    b = np.array([1.0, 1.0, 0.0, 0.0])
+    _, (gA, gb) = padded_volume("exact", A, b)
     np.testing.assert_allclose(gb, [1, 1, 1, 1])
     np.testing.assert_allclose(gA, -np.array([[1.0, 0.5], [0.5, 1.0], [0.0, 0.5], [0.5, 0.0]]))
 
@@ -67,34 +80,61 @@ def test_gradient_formula_square():
 def test_degenerate_gradients_are_finite():
     box = [[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]
     # a redundant row, a duplicated row, and a row through the vertex (1, 1)
-    A = jnp.array([*box, [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    b = jnp.array([1.0, 1.0, 1.0, 1.0, 3.0, 2.0, 1.0])
-    v, (gA, gb) = jax.value_and_grad(lambda A, b: fscbf.volume(Polytope(A, b), "exact"), (0, 1))(
-        A, b
-    )
-    assert float(v) == pytest.approx(4.0)
+    A = np.array([*box, [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    b = np.array([1.0, 1.0, 1.0, 1.0, 3.0, 2.0, 1.0])
+    r, (gA, gb) = padded_volume("exact", A, b)
+    assert float(r.volume) == pytest.approx(4.0)
     assert np.all(np.isfinite(gA)) and np.all(np.isfinite(gb))
     assert float(gb.sum()) == pytest.approx(8.0)  # the perimeter, counted once
     assert float(gb[4]) == 0.0  # the redundant row has no facet
 
 
 def test_empty_unbounded_and_bad_input():
-    A = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-    empty = fscbf.volume_result(Polytope(A, jnp.array([-1.0, -1.0, 1.0, 1.0])), "exact")
+    A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    empty, (_, g) = padded_volume("exact", A, np.array([-1.0, -1.0, 1.0, 1.0]))
     assert float(empty.volume) == 0.0 and int(empty.status) == GeometryStatus.EMPTY
-    g = jax.grad(lambda b: fscbf.volume(Polytope(A, b), "exact"))(jnp.array([-1.0, -1, 1, 1]))
     np.testing.assert_array_equal(g, 0.0)
-    half = fscbf.volume_result(Polytope(A[:3], jnp.ones(3)), "exact")
+    half = padded_volume("exact", A[:3], np.ones(3))[0]
     assert np.isinf(float(half.volume)) and int(half.status) == GeometryStatus.UNBOUNDED
-    none = fscbf.volume_result(Polytope(jnp.zeros((2, 2)), jnp.ones(2)), "exact")
+    none = padded_volume("exact", np.zeros((2, 2)), np.ones(2))[0]
     assert int(none.status) == GeometryStatus.UNBOUNDED  # zero rows with b >= 0 are vacuous
-    zero_neg = Polytope(jnp.concatenate([A, jnp.zeros((1, 2))]), jnp.array([1.0, 1, 1, 1, -1]))
-    assert int(fscbf.volume_result(zero_neg, "exact").status) == GeometryStatus.EMPTY
-    nan = fscbf.volume_result(Polytope(A.at[0, 0].set(jnp.nan), jnp.ones(4)), "exact")
+    zero_neg = np.concatenate([A, np.zeros((1, 2))]), np.array([1.0, 1, 1, 1, -1])
+    assert int(padded_volume("exact", *zero_neg)[0].status) == GeometryStatus.EMPTY
+    A_nan = A.copy()
+    A_nan[0, 0] = np.nan
+    nan = padded_volume("exact", A_nan, np.ones(4))[0]
     assert int(nan.status) == GeometryStatus.BAD_INPUT and np.isnan(float(nan.volume))
-    masked = Polytope(A.at[0, 0].set(jnp.nan), jnp.ones(4), jnp.array([False, True, True, True]))
-    assert int(fscbf.volume_result(masked, "exact").status) == GeometryStatus.UNBOUNDED
+    masked = padded_volume("exact", A_nan, np.ones(4), np.array([False, True, True, True]))[0]
+    assert int(masked.status) == GeometryStatus.UNBOUNDED
     with pytest.raises(ValueError, match="m = 1, 2 or 3"):
         fscbf.volume(Polytope(jnp.ones((5, 4)), jnp.ones(5)), "exact")
     with pytest.raises(ValueError, match="`method`"):
         fscbf.volume(Polytope(A, jnp.ones(4)), "simplex")
+
+
+def test_polygon_vertices_match_the_exact_area():
+    """`viz.polygon_vertices` (the library's Chebyshev centre, then scipy's vertex
+    enumeration): its shoelace area is the exact area; empty, thin and unbounded
+    polygons give no vertices."""
+    rng = np.random.default_rng(4)
+    for i in range(30):
+        A, b = random_polytope(
+            rng, 2, int(rng.integers(5, NPAD + 1)), ("plain", "redundant")[i % 2]
+        )
+        A, b, mask = pad_to(A, b)
+        v = polygon_vertices(A, b, mask)
+        x, y = v[:, 0], v[:, 1]
+        area = 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)  # > 0: counter-clockwise
+        exact = float(padded_volume("exact", A[mask], b[mask])[0].volume)
+        assert area == pytest.approx(exact, rel=1e-9)
+    box = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    for A, b in [
+        (box, np.array([-1.0, 1.0, -1.0, 1.0])),  # empty
+        (box, np.array([1e-13, 1.0, 1e-13, 1.0])),  # zero width
+        (box[:3], np.ones(3)),  # unbounded
+        (np.r_[box, [[0.0, 0.0]]], np.r_[np.ones(4), -1.0]),  # a zero row with b < 0
+    ]:
+        assert polygon_vertices(*pad_to(A, b)).shape == (0, 2)
+    np.testing.assert_allclose(
+        polygon_vertices(box, np.ones(4)), [[-1, -1], [1, -1], [1, 1], [-1, 1]], atol=1e-12
+    )

@@ -1,9 +1,10 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import fscbf
-from fscbf.polytope import concatenate, input_polytope
+from fscbf.polytope import concatenate, input_polytope, normalize_rows
 
 
 def test_box_rows_and_contains():
@@ -32,6 +33,24 @@ def test_concatenate_and_normalized():
     n = P.normalized()
     np.testing.assert_allclose(n.A, [[0.6, 0.8]])
     np.testing.assert_allclose(n.b, [2.0])
+
+
+def test_normalize_rows():
+    """The one row normalisation (used by `Polytope.normalized`, the geometry's row
+    clean-up and the QP): unit rows, zero and NaN rows kept, finite gradients at zero."""
+    A = jnp.array([[3.0, 4.0], [0.0, 0.0], [jnp.nan, 1.0], [0.0, -2.0]])
+    b = jnp.array([10.0, -1.0, 2.0, 3.0])
+    a_hat, b_hat, norm, nonzero = normalize_rows(A, b)
+    np.testing.assert_allclose(np.asarray(a_hat)[[0, 3]], [[0.6, 0.8], [0.0, -1.0]])
+    np.testing.assert_allclose(np.asarray(b_hat)[[0, 1, 3]], [2.0, -1.0, 1.5])
+    np.testing.assert_array_equal(nonzero, [True, False, False, True])
+    np.testing.assert_allclose(norm, [5.0, 1.0, 1.0, 2.0])
+    assert np.isnan(a_hat[2, 0]) and float(a_hat[2, 1]) == 1.0  # NaN rows stay as they are
+    g = jax.grad(lambda A: jnp.sum(normalize_rows(A, b)[1]))(A.at[2, 0].set(1.0))
+    assert np.all(np.isfinite(g)) and np.all(g[1] == 0)
+    P = fscbf.Polytope(A, b).normalized()
+    np.testing.assert_array_equal(P.A, a_hat)
+    np.testing.assert_array_equal(P.b, b_hat)
 
 
 def test_nice_errors():

@@ -1,19 +1,55 @@
-"""The dense dual active-set QP against daqp and cvxpy + Clarabel."""
+"""The dense dual active-set QP against daqp and cvxpy + Clarabel.
+
+Instances are padded with masked rows to fixed shapes (`NQP` rows for batches,
+`helpers.NPAD` for single instances), so the solver compiles once per dimension. Masked
+rows never enter the active set, so a padded solve takes the same steps as the unpadded
+one; only its iteration cap `5 (N + m)` is larger, which the tests check separately
+against the unpadded `N`."""
 
 import cvxpy as cp
 import daqp
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_qp
+from helpers import NPAD, pad_batch, pad_to, random_qp, run_batched
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import fscbf
 from fscbf import Polytope, QPStatus, cbf_qp, solve_qp
 
-batched_cbf_qp = jax.jit(jax.vmap(lambda A, b, u: cbf_qp(Polytope(A, b), u)))
+NQP = 64  # rows every batched QP instance is padded to
+
+
+def _cbf_qp(A, b, mask, u):
+    return cbf_qp(Polytope(A, b, mask), u)
+
+
+def batched_cbf_qp(A, b, u):
+    """`cbf_qp` on each instance (`A: (K, N, m)`, `b: (K, N)`, `u: (K, m)`), padded to
+    `NQP` rows; numpy results for the `N` rows given."""
+    N = A.shape[1]
+    res = run_batched(_cbf_qp, *pad_batch(A, b, N=NQP), u)
+    assert np.all(res.iterations < 5 * (N + A.shape[2])), "over the unpadded iteration cap"
+    return jax.tree_util.tree_map(
+        lambda x: x[:, :N] if x.ndim == 2 and x.shape[1] == NQP else x, res
+    )
+
+
+def padded_cbf_qp(A, b, u, mask=None):
+    """`cbf_qp` on one instance padded to `NPAD` rows (`A: (N, m)` with `N <= NPAD`);
+    numpy results for the `N` rows given, the padding checked to stay out of it."""
+    N, m = np.shape(A)
+    res = jax.tree_util.tree_map(np.asarray, cbf_qp(Polytope(*pad_to(A, b, mask)), jnp.asarray(u)))
+    assert res.iterations < 5 * (N + m), "over the unpadded iteration cap"
+    assert not np.any(res.active[N:] | res.conflict[N:]) and np.all(res.multipliers[N:] == 0)
+    return eqx.tree_at(
+        lambda r: (r.active, r.multipliers, r.conflict),
+        res,
+        (res.active[:N], res.multipliers[:N], res.conflict[:N]),
+    )
 
 
 def _daqp(H, c, A, b):
@@ -36,7 +72,7 @@ def test_against_daqp(m, N):
     """4 x 4 x 250 = 4000 random instances, half infeasible by construction."""
     A, b, u = _batch(1000 * m + N, m, N, 250)
     res = batched_cbf_qp(A, b, u)
-    status = np.asarray(res.status)
+    status = res.status
     assert set(np.unique(status)) <= {QPStatus.SOLVED, QPStatus.INFEASIBLE}
     for i in range(len(A)):
         x, feasible = _daqp(np.eye(m), -u[i], A[i], b[i])
@@ -45,15 +81,15 @@ def test_against_daqp(m, N):
         if feasible:
             np.testing.assert_allclose(res.u[i], x, atol=1e-6)
             # KKT: stationarity, complementary slackness, dual feasibility
-            lam = np.asarray(res.multipliers[i])
+            lam = res.multipliers[i]
             assert np.all(lam >= 0)
             np.testing.assert_allclose(res.u[i] - u[i] + A[i].T @ lam, 0, atol=1e-8)
-            slack = b[i] - A[i] @ np.asarray(res.u[i])
+            slack = b[i] - A[i] @ res.u[i]
             assert np.all(slack >= -1e-8)
             np.testing.assert_allclose(lam * slack, 0, atol=1e-8)
         else:
             # the conflict rows alone are infeasible: a certificate, not a guess
-            rows = np.asarray(res.conflict[i])
+            rows = res.conflict[i]
             assert 1 <= rows.sum() <= m + 1
             _, sub_feasible = _daqp(np.eye(m), -u[i], A[i][rows], b[i][rows])
             assert not sub_feasible
@@ -95,44 +131,46 @@ def test_general_hessian_against_daqp():
 def test_degenerate_rows():
     box = fscbf.Box(-jnp.ones(2), jnp.ones(2)).as_polytope()
     # the same row three times, a nearly parallel one, and the box: a vertex at (1, 1)
-    A = jnp.concatenate([jnp.array([[1.0, 1.0]] * 3 + [[1.0, 1.0 + 1e-9]]), box.A])
-    b = jnp.concatenate([jnp.array([1.0, 1.0, 1.0, 1.0]), box.b])
-    res = cbf_qp(Polytope(A, b), jnp.array([3.0, 3.0]))
+    A = np.concatenate([np.array([[1.0, 1.0]] * 3 + [[1.0, 1.0 + 1e-9]]), box.A])
+    b = np.concatenate([np.array([1.0, 1.0, 1.0, 1.0]), box.b])
+    res = padded_cbf_qp(A, b, [3.0, 3.0])
     assert int(res.status) == QPStatus.SOLVED
     np.testing.assert_allclose(res.u, [0.5, 0.5], atol=1e-8)
     # a zero row: vacuous with b >= 0, infeasible alone with b < 0
-    Z = jnp.concatenate([jnp.zeros((1, 2)), box.A])
-    ok = cbf_qp(Polytope(Z, jnp.concatenate([jnp.array([0.0]), box.b])), jnp.array([2.0, 0.0]))
+    Z = np.concatenate([np.zeros((1, 2)), box.A])
+    ok = padded_cbf_qp(Z, np.r_[0.0, box.b], [2.0, 0.0])
     assert int(ok.status) == QPStatus.SOLVED
     np.testing.assert_allclose(ok.u, [1.0, 0.0])
-    bad = cbf_qp(Polytope(Z, jnp.concatenate([jnp.array([-1.0]), box.b])), jnp.zeros(2))
+    bad = padded_cbf_qp(Z, np.r_[-1.0, box.b], np.zeros(2))
     assert int(bad.status) == QPStatus.INFEASIBLE
     np.testing.assert_array_equal(bad.conflict, [True, False, False, False, False])
 
 
 def test_mask_and_bad_input():
-    A = jnp.array([[1.0, 0.0], [-1.0, 0.0], [jnp.nan, 1.0]])
-    b = jnp.array([-1.0, -1.0, 0.0])
+    A = np.array([[1.0, 0.0], [-1.0, 0.0], [np.nan, 1.0]])
+    b = np.array([-1.0, -1.0, 0.0])
     # rows 0 and 1 conflict (u0 <= -1 and u0 >= 1); masked out, garbage included, they vanish
-    free = cbf_qp(Polytope(A, b, jnp.array([True, False, False])), jnp.zeros(2))
+    free = padded_cbf_qp(A, b, np.zeros(2), mask=np.array([True, False, False]))
     assert int(free.status) == QPStatus.SOLVED
     np.testing.assert_allclose(free.u, [-1.0, 0.0])
-    both = cbf_qp(Polytope(A[:2], b[:2]), jnp.zeros(2))
+    both = padded_cbf_qp(A[:2], b[:2], np.zeros(2))
     assert int(both.status) == QPStatus.INFEASIBLE
     np.testing.assert_array_equal(both.conflict, [True, True])
-    nan_row = cbf_qp(Polytope(A, b), jnp.zeros(2))
+    nan_row = padded_cbf_qp(A, b, np.zeros(2))
     assert int(nan_row.status) == QPStatus.BAD_INPUT
     assert np.all(np.isfinite(nan_row.u))
-    nan_ref = cbf_qp(Polytope(A[:1], b[:1]), jnp.array([jnp.inf, 0.0]))
+    nan_ref = padded_cbf_qp(A[:1], b[:1], [np.inf, 0.0])
     assert int(nan_ref.status) == QPStatus.BAD_INPUT
-    # no rows at all: the answer is u_ref
+    # no rows at all (a shape of its own): the answer is u_ref
     empty = cbf_qp(Polytope(jnp.zeros((0, 2)), jnp.zeros(0)), jnp.array([0.3, 0.4]))
     np.testing.assert_allclose(empty.u, [0.3, 0.4])
 
 
 def test_jit_matches_eager_and_float32():
-    A, b, u = _batch(11, 2, 13, 20)
-    eager = [cbf_qp(Polytope(A[i], b[i]), u[i]) for i in range(20)]
+    """One instance at a time (unpadded: N = NPAD) against the padded vmapped batch, in
+    float64 and float32."""
+    A, b, u = _batch(11, 2, NPAD, 20)
+    eager = [padded_cbf_qp(A[i], b[i], u[i]) for i in range(20)]
     batched = batched_cbf_qp(A, b, u)
     f32 = batched_cbf_qp(A.astype(np.float32), b.astype(np.float32), u.astype(np.float32))
     assert batched.u.dtype == jnp.float64 and f32.u.dtype == jnp.float32
@@ -159,12 +197,13 @@ def test_nice_errors():
     scale=st.sampled_from([1e-3, 1.0, 1e3]),
 )
 def test_property_verdict_and_solution(m, N, seed, scale):
-    """Arbitrary (unstructured) rows over many scales: same verdict and solution as daqp."""
+    """Arbitrary (unstructured) rows over many scales: same verdict and solution as daqp
+    (rows padded to a fixed N = 12)."""
     rng = np.random.default_rng(seed)
     A = rng.normal(size=(N, m)) * scale
     b = rng.normal(size=N) * scale
     u = rng.normal(size=m)
-    res = cbf_qp(Polytope(A, b), jnp.asarray(u))
+    res = padded_cbf_qp(A, b, u)
     x, feasible = _daqp(np.eye(m), -u, A, b)
     assert (int(res.status) == QPStatus.SOLVED) == feasible
     if feasible:

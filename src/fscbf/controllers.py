@@ -36,7 +36,7 @@ from jax import Array
 from .barriers import HOCBF, barrier_mask, barrier_values
 from .constraints import feasible_polytope
 from .dynamics import AbstractDynamics
-from .geometry import METHODS, GeometryStatus, chebyshev_ball, volume_result
+from .geometry import METHODS, GeometryStatus, chebyshev_ball, estimator, volume_result
 from .polytope import Polytope
 from .qp import QPResult, QPStatus, cbf_qp
 
@@ -373,13 +373,14 @@ class FSCBFQP(AbstractFilter):
         compute_radius: bool = True,
     ):
         self.dynamics, self.cbfs = _checked(dynamics, cbfs)
-        if method == "monte_carlo":
+        est = estimator(method)  # an unknown name raises, listing the estimators
+        if not est.differentiable:
+            usable = [n for n in METHODS if estimator(n).differentiable]
             raise ValueError(
-                "`method='monte_carlo'` has a zero gradient, so the FS row would be blind; "
-                "use 'smooth', 'exact', 'chebyshev' or 'ellipsoid'."
+                f"`method={method!r}` has a zero gradient, so the FS row would be blind; "
+                f"use one of {usable}."
             )
-        if method not in METHODS:
-            raise ValueError(f"`method` must be one of {METHODS}; got {method!r}.")
+        est.check(volume_options or {}, m=self.dynamics.m)
         if barrier not in ("linear", "log"):
             raise ValueError(f"`barrier` must be 'linear' or 'log'; got {barrier!r}.")
         for name, val in (("alpha_v", alpha_v), ("penalty", penalty)):

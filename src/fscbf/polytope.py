@@ -19,6 +19,23 @@ def _is_concrete(*xs: object) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
+@jax.jit
+def normalize_rows(A: Array, b: Array) -> tuple[Array, Array, Array, Array]:
+    """Rows `a_i u <= b_i` scaled to unit norm, the one place the library does it.
+
+    **Arguments:** `A: (N, m)`, `b: (N,)`.
+
+    **Returns:** `(A_hat: (N, m), b_hat: (N,), norm: (N,), nonzero: (N,) bool)` with
+    `A_hat = A / norm`, `b_hat = b / norm` and `norm = ||a_i||`, except that zero rows
+    (and NaN rows) keep `norm = 1` and so stay as they are. The norm never takes the
+    square root of zero, so gradients stay finite at zero rows.
+    """
+    sq = jnp.sum(A * A, axis=1)
+    nonzero = sq > 0
+    norm = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
+    return A / norm[:, None], b / norm, norm, nonzero
+
+
 class Polytope(eqx.Module):
     r"""The polytope $\{u \in \mathbb{R}^m \mid a_i u \le b_i \text{ for every row } i
     \text{ with } \mathrm{mask}_i\}$ (paper eq. (10)).
@@ -82,9 +99,8 @@ class Polytope(eqx.Module):
 
     def normalized(self) -> Polytope:
         """The same set with each row scaled to unit norm (zero rows kept as they are)."""
-        nrm = jnp.linalg.norm(self.A, axis=1)
-        s = jnp.where(nrm > 0, nrm, 1.0)
-        return Polytope(self.A / s[:, None], self.b / s, self.mask)
+        A, b, _, _ = normalize_rows(self.A, self.b)
+        return Polytope(A, b, self.mask)
 
 
 class Box(eqx.Module):

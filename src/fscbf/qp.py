@@ -32,7 +32,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .polytope import Polytope
+from ._linalg import spd_solve
+from .polytope import Polytope, normalize_rows
 
 __all__ = ["QPResult", "QPStatus", "cbf_qp", "solve_qp"]
 
@@ -92,35 +93,6 @@ def _tolerances(dtype: jnp.dtype) -> tuple[float, float]:
     return (1e-9, 100 * eps) if eps < 1e-10 else (1e-5, 100 * eps)
 
 
-def _spd_solve(K: Array, rhs: Array) -> Array:
-    """Solve `K y = rhs` for a small SPD `K: (m, m)` by an unrolled Cholesky.
-
-    For the `m <= 6` of control spaces this traces to a handful of fused elementwise
-    kernels, several times faster on CPU than a LAPACK call per loop iteration.
-    """
-    m = K.shape[0]
-    if m > 6:
-        return jnp.linalg.solve(K, rhs)
-    tiny = jnp.finfo(K.dtype).tiny
-    L: list[list[Array]] = [[jnp.zeros((), K.dtype)] * m for _ in range(m)]
-    for j in range(m):
-        d = K[j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros((), K.dtype))
-        L[j][j] = jnp.sqrt(jnp.maximum(d, tiny))
-        for i in range(j + 1, m):
-            off = K[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), K.dtype))
-            L[i][j] = off / L[j][j]
-    y: list[Array] = []
-    for i in range(m):  # L y = rhs
-        y.append(
-            (rhs[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros((), K.dtype))) / L[i][i]
-        )
-    x: list[Array] = [jnp.zeros((), K.dtype)] * m
-    for i in reversed(range(m)):  # L^T x = y
-        acc = sum((L[k][i] * x[k] for k in range(i + 1, m)), jnp.zeros((), K.dtype))
-        x[i] = (y[i] - acc) / L[i][i]
-    return jnp.stack(x)
-
-
 def _projection_dual(
     G: Array, h: Array, live: Array, z0: Array, max_iter: int, feas_tol: float, dep_tol: float
 ) -> _State:
@@ -147,7 +119,7 @@ def _projection_dual(
         GW = jnp.where(valid[:, None], G[Wi], 0.0)  # (m, m)
         gp = G[p]
         K = GW @ GW.T + jnp.diag(jnp.where(valid, 0.0, 1.0))
-        r = _spd_solve(K, GW @ gp)  # dual step direction on the active rows
+        r = spd_solve(K, GW @ gp)  # dual step direction on the active rows
         r = jnp.where(valid, r, 0.0)
         d = gp - GW.T @ r  # gp projected onto the null space of the active rows
         dd = d @ d
@@ -270,13 +242,11 @@ def solve_qp(
         L = jnp.linalg.cholesky(H)
         G = jax.scipy.linalg.solve_triangular(L, A.T, lower=True).T  # (N, m)
         z0 = -jax.scipy.linalg.solve_triangular(L, c, lower=True)
-    nrm = jnp.linalg.norm(G, axis=1)
-    scale = jnp.where(nrm > 0, nrm, 1.0)
-    G = G / scale[:, None]
+    G, h, scale, nonzero = normalize_rows(G, b)
     # zero rows: vacuous when b >= 0; when b < 0 they alone are infeasible, so give them
     # a huge violation that the solver picks first and cannot fix
-    h = jnp.where(nrm > 0, b / scale, jnp.where(b < 0, -jnp.finfo(dtype).max / 4, 1.0))
-    live = mask & ((nrm > 0) | (b < 0)) & ~bad
+    h = jnp.where(nonzero, h, jnp.where(b < 0, -jnp.finfo(dtype).max / 4, 1.0))
+    live = mask & (nonzero | (b < 0)) & ~bad
 
     if N == 0:  # no rows: the unconstrained minimiser (static shape, decided at trace time)
         G, h, live = jnp.zeros((1, m), dtype), jnp.ones(1, dtype), jnp.zeros(1, dtype=bool)

@@ -1,5 +1,11 @@
 """Feasible-space geometry: the volume of `U_c = {u | A u <= b}` five ways, its gradients,
-and compatibility diagnostics (paper section IV-C/D). One method per file."""
+and compatibility diagnostics (paper section IV-C/D). One method per file.
+
+`volume(P, method, **options)` and `volume_result` dispatch through a registry of
+:class:`Estimator` objects: `estimator(name)` returns one, with its `name`, whether it is
+`differentiable` (Monte Carlo is not), the dimensions `dims` it supports (exact: m = 1,
+2, 3), its accepted `options` and the `required` ones; `METHODS` lists the names.
+"""
 
 from ._chebyshev import ChebyshevBall as ChebyshevBall
 from ._chebyshev import bounding_box as bounding_box
@@ -11,6 +17,8 @@ from ._ellipsoid import Ellipsoid as Ellipsoid
 from ._ellipsoid import inscribed_ellipsoid as inscribed_ellipsoid
 from ._status import GeometryStatus as GeometryStatus
 from ._volume import METHODS as METHODS
+from ._volume import Estimator as Estimator
 from ._volume import VolumeResult as VolumeResult
+from ._volume import estimator as estimator
 from ._volume import volume as volume
 from ._volume import volume_result as volume_result

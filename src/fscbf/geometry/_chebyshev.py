@@ -21,7 +21,7 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._lp import LPStatus, solve_lp
-from ._status import GeometryStatus, Rows, clean_rows
+from ._status import GeometryStatus, Rows, clean_rows, finish, status_of
 
 
 class ChebyshevBall(eqx.Module):
@@ -66,25 +66,12 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     ok = lp.status == LPStatus.OPTIMAL
     y = jnp.where(ok, y, jax.lax.stop_gradient(lp.y))
     radius = y[m]
-    status = jnp.where(
-        rows.bad,
-        GeometryStatus.BAD_INPUT,
-        jnp.where(
-            rows.empty_zero_row,
-            GeometryStatus.EMPTY,
-            jnp.where(
-                lp.status == LPStatus.UNBOUNDED,
-                GeometryStatus.UNBOUNDED,
-                jnp.where(
-                    lp.status == LPStatus.NOT_CONVERGED,
-                    GeometryStatus.NOT_CONVERGED,
-                    jnp.where(radius <= 0, GeometryStatus.EMPTY, GeometryStatus.OK),
-                ),
-            ),
-        ),
-    ).astype(jnp.int32)
-    radius = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, radius)
-    radius = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, radius)
+    unbounded = lp.status == LPStatus.UNBOUNDED
+    capped = lp.status == LPStatus.NOT_CONVERGED
+    # a radius <= 0 means EMPTY only where the LP's answer stands
+    empty = rows.empty_zero_row | (~unbounded & ~capped & (radius <= 0))
+    status = status_of(rows.bad, empty, unbounded, capped)
+    radius, status = finish(radius, status, keep=True)  # inf / NaN; kept otherwise
     active = jnp.zeros(N, dtype=bool).at[jnp.where(real, basis, N)].set(True, mode="drop")
     active = active & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)
     return ChebyshevBall(center=y[:m], radius=radius, status=status, active=active)
@@ -95,11 +82,7 @@ def chebyshev_volume(P: Polytope) -> tuple[Array, Array]:
     ball = chebyshev_ball(P)
     m = P.A.shape[1]
     r = jnp.where(ball.status == GeometryStatus.OK, ball.radius, 1.0)
-    v = unit_ball_volume(m) * r**m
-    v = jnp.where(ball.status == GeometryStatus.OK, v, 0.0)
-    v = jnp.where(ball.status == GeometryStatus.UNBOUNDED, jnp.inf, v)
-    v = jnp.where(ball.status == GeometryStatus.BAD_INPUT, jnp.nan, v)
-    return v, ball.status
+    return finish(unit_ball_volume(m) * r**m, ball.status)
 
 
 @eqx.filter_jit
@@ -118,23 +101,12 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     inf = jnp.any(lps.status == LPStatus.INFEASIBLE)
     hi = jnp.where(unb[:m], jnp.inf, vals[:m])
     lo = jnp.where(unb[m:], -jnp.inf, -vals[m:])
-    status = jnp.where(
+    status = status_of(
         rows.bad,
-        GeometryStatus.BAD_INPUT,
-        jnp.where(
-            inf | rows.empty_zero_row,
-            GeometryStatus.EMPTY,
-            jnp.where(
-                jnp.any(unb),
-                GeometryStatus.UNBOUNDED,
-                jnp.where(
-                    jnp.any(lps.status == LPStatus.NOT_CONVERGED),
-                    GeometryStatus.NOT_CONVERGED,
-                    GeometryStatus.OK,
-                ),
-            ),
-        ),
-    ).astype(jnp.int32)
+        inf | rows.empty_zero_row,
+        jnp.any(unb),
+        jnp.any(lps.status == LPStatus.NOT_CONVERGED),
+    )
     return lo, hi, status
 
 
@@ -146,9 +118,5 @@ def sampling_box(P: Polytope, rows: Rows, box: Box | None) -> tuple[Array, Array
         return bounding_box(P)
     if box.dim != m:
         raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
-    status = jnp.where(
-        rows.bad,
-        GeometryStatus.BAD_INPUT,
-        jnp.where(rows.empty_zero_row, GeometryStatus.EMPTY, GeometryStatus.OK),
-    ).astype(jnp.int32)
+    status = status_of(rows.bad, rows.empty_zero_row)
     return box.lo.astype(rows.a.dtype), box.hi.astype(rows.a.dtype), status

@@ -59,9 +59,10 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from .._linalg import cholesky_solve
 from ..polytope import Polytope
 from ._chebyshev import bounding_box, unit_ball_volume
-from ._status import GeometryStatus, Rows, clean_rows
+from ._status import GeometryStatus, Rows, clean_rows, finish
 
 GAP = 1e-9  # final duality gap in log det B
 T0 = 10.0  # initial barrier parameter
@@ -160,26 +161,6 @@ def _inv_det(B: list[list[Array]], m: int) -> tuple[list[list[Array]], Array]:
     return [[C[i, j] for j in range(m)] for i in range(m)], jnp.linalg.det(Bm)
 
 
-def _chol_solve(H: list[list[Array]], r: list[Array]) -> list[Array]:
-    """Solve `H x = r` for a small SPD `H` by an unrolled Cholesky: plain scalar ops
-    that XLA fuses, far faster under `vmap` than a batched LAPACK call."""
-    n = len(r)
-    tiny = jnp.finfo(jnp.result_type(r[0])).tiny
-    L: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
-    for j in range(n):
-        dj = H[j][j] - sum(L[j][k] ** 2 for k in range(j))
-        L[j][j] = jnp.sqrt(jnp.maximum(dj, tiny))
-        for i in range(j + 1, n):
-            L[i][j] = (H[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
-    y: list[Array] = []
-    for i in range(n):
-        y.append((r[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
-    x: list[Array] = [None] * n  # type: ignore[list-item]
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
-    return x
-
-
 def _first_root(c0: Array, c1: Array, c2: Array) -> Array:
     """The smallest `h > 0` with `c0 + c1 h + c2 h^2 = 0` for `c0 > 0` (`inf` if none),
     in the cancellation-free form."""
@@ -246,7 +227,7 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
 
     def body(st: _N) -> _N:
         g, H, (B, y, s, q, det, Hld) = _newton(st.z, st.t, ac, b, live, m)
-        dz = _chol_solve(H, [-gk for gk in g])
+        dz = cholesky_solve(H, [-gk for gk in g])
         dec = -sum(gk * dk for gk, dk in zip(g, dz, strict=True))  # Newton decrement^2 of F
         dB = _mat(jnp.stack(dz), m)
         ds = -sum(ac[j] * dz[nb + j] for j in range(m))
@@ -314,7 +295,7 @@ def _bwd(res, zbar):  # type: ignore[no-untyped-def]
     nb = z.shape[0] - m
     ac = [a[:, j] for j in range(m)]
     _, H, _ = _newton(z, t, ac, b, live, m)
-    v = jnp.stack(_chol_solve(H, [zbar[k] for k in range(z.shape[0])]))
+    v = jnp.stack(cholesky_solve(H, [zbar[k] for k in range(z.shape[0])]))
     B, V = _mat(z, m), _mat(v, m)
 
     def f(a_: Array, b_: Array) -> Array:
@@ -365,7 +346,7 @@ def _phase1(  # type: ignore[no-untyped-def]
                 if k == l and k < m:
                     h = h + t * rho
                 H[k][l] = H[l][k] = h
-        dx = _chol_solve(H, [-gk for gk in g])
+        dx = cholesky_solve(H, [-gk for gk in g])
         dec = -sum(gk * dk for gk, dk in zip(g, dx, strict=True))
         dsig = sum(cs[k] * dx[k] for k in range(m + 1))
         neg = live & (dsig < 0)
@@ -474,12 +455,10 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
 
 
 def ellipsoid_volume(P: Polytope) -> tuple[Array, Array]:
-    """`(kappa_m det B, status)`; 0 when empty, `inf` when unbounded."""
+    """`(kappa_m det B, status)`; 0 when empty, `inf` when unbounded; the last iterate's
+    volume when `NOT_CONVERGED`."""
     E = inscribed_ellipsoid(P)
     m = P.A.shape[1]
     good = (E.status == GeometryStatus.OK) | (E.status == GeometryStatus.NOT_CONVERGED)
     Bs = jnp.where(good, E.B, jnp.eye(m, dtype=E.B.dtype))
-    v = jnp.where(good, unit_ball_volume(m) * jnp.linalg.det(Bs), 0.0)
-    v = jnp.where(E.status == GeometryStatus.UNBOUNDED, jnp.inf, v)
-    v = jnp.where(E.status == GeometryStatus.BAD_INPUT, jnp.nan, v)
-    return v, E.status
+    return finish(unit_ball_volume(m) * jnp.linalg.det(Bs), E.status, keep=good)

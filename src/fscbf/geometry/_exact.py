@@ -27,9 +27,10 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Polytope
-from ._status import GeometryStatus, clean_rows
+from ._status import clean_rows, finish, status_of
 
-MAX_DIM = 3
+#: the dimensions `m` the facet recursion supports
+DIMS = (1, 2, 3)
 
 
 class _Measure(eqx.Module):
@@ -152,31 +153,14 @@ _with_facet_gradient.defvjp(_facet_fwd, _facet_bwd)
 
 
 def exact_volume(P: Polytope) -> tuple[Array, Array]:
-    """`(volume, status)`: the exact `m`-volume of `P` for `m <= 3`; 0 when empty, `inf`
-    when unbounded, NaN for bad input. Differentiable in `P.A`, `P.b` (analytic)."""
+    """`(volume, status)`: the exact `m`-volume of `P` for `m <= 3` (`m` is checked by the
+    estimator registry, `DIMS`); 0 when empty, `inf` when unbounded, NaN for bad input.
+    Differentiable in `P.A`, `P.b` (analytic)."""
     m = P.A.shape[1]
-    if not 1 <= m <= MAX_DIM:
-        raise ValueError(
-            f'volume(..., method="exact") supports m = 1, 2 or 3 controls; got m = {m} '
-            f'(`P.A` has shape {P.A.shape}). Use method="ellipsoid", "chebyshev", '
-            f'"smooth" or "monte_carlo" for larger m.'
-        )
     rows = clean_rows(P)
     meas = jax.lax.stop_gradient(_measure(rows.a, rows.b, rows.live, m))
     ok = ~meas.unbounded
     F, S = jnp.where(ok, meas.F, 0.0), jnp.where(ok, meas.S, 0.0)
     v = _with_facet_gradient(rows.a, rows.b, meas.vol, F, S)
     empty = rows.empty_zero_row | ~meas.nonempty
-    status = jnp.where(
-        rows.bad,
-        GeometryStatus.BAD_INPUT,
-        jnp.where(
-            empty,
-            GeometryStatus.EMPTY,
-            jnp.where(meas.unbounded, GeometryStatus.UNBOUNDED, GeometryStatus.OK),
-        ),
-    ).astype(jnp.int32)
-    v = jnp.where(status == GeometryStatus.OK, v, 0.0)
-    v = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, v)
-    v = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, v)
-    return v, status
+    return finish(v, status_of(rows.bad, empty, meas.unbounded))

@@ -17,16 +17,15 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows
+from ._status import GeometryStatus, clean_rows, finish
 
 
 def monte_carlo_volume(
     P: Polytope, key: Array, samples: int = 4096, box: Box | None = None
 ) -> tuple[Array, Array, Array]:
     """`(volume, standard error, status)` from `samples` uniform draws in `box` (default:
-    the bounding box of `P`, by LPs). `key` is a `jax.random` key; record it with results."""
-    if key is None:
-        raise ValueError('volume(..., method="monte_carlo") needs `key=jax.random.key(seed)`.')
+    the bounding box of `P`, by LPs). `key` is a `jax.random` key (required, checked by
+    the estimator registry); record it with results."""
     rows = clean_rows(P)
     m = P.A.shape[1]
     lo, hi, status = sampling_box(P, rows, box)
@@ -39,8 +38,5 @@ def monte_carlo_volume(
     box_vol = jnp.prod(hi_s - lo_s)
     v = box_vol * q
     se = box_vol * jnp.sqrt(q * (1 - q) / samples)
-    status = jnp.where(ok & (q == 0), GeometryStatus.EMPTY, status).astype(jnp.int32)
-    v = jnp.where(ok, v, 0.0)
-    v = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, v)
-    v = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, v)
+    v, status = finish(v, jnp.where(ok & (q == 0), GeometryStatus.EMPTY, status), keep=ok)
     return jax.lax.stop_gradient(v), jax.lax.stop_gradient(jnp.where(ok, se, 0.0)), status

@@ -24,7 +24,7 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows
+from ._status import GeometryStatus, clean_rows, finish
 
 DEFAULT_RESOLUTION = {1: 512, 2: 96, 3: 32}
 
@@ -63,8 +63,4 @@ def smooth_volume(
     Hs = jnp.where(rows.live[None, :], _step(y, k, step), 1.0)
     cell = jnp.prod(hi - lo) / G**m
     v = cell * jnp.sum(jnp.prod(Hs, axis=1))
-    status = jnp.where(ok & (v <= 0), GeometryStatus.EMPTY, status).astype(jnp.int32)
-    v = jnp.where(ok, v, 0.0)
-    v = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, v)
-    v = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, v)
-    return v, status
+    return finish(v, jnp.where(ok & (v <= 0), GeometryStatus.EMPTY, status), keep=ok)

@@ -1,4 +1,5 @@
-"""Status codes of the geometry routines and the input clean-up they share."""
+"""Status codes of the geometry routines, the input clean-up they share, and the one
+rule that turns an estimator's raw value and status into the reported volume."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-from ..polytope import Polytope
+from ..polytope import Polytope, normalize_rows
 
 
 class GeometryStatus(enum.IntEnum):
@@ -46,11 +47,48 @@ def clean_rows(P: Polytope) -> Rows:
     bad = jnp.any(mask & ~finite)
     A = jnp.where(mask[:, None] & finite[:, None], A, 0.0)
     b = jnp.where(mask & finite, b, 1.0)
-    sq = jnp.sum(A * A, axis=1)
-    nz = sq > 0
-    norm = jnp.sqrt(jnp.where(nz, sq, 1.0))  # safe for gradients at zero rows
+    a_unit, b_unit, _, nz = normalize_rows(A, b)
     empty_zero_row = jnp.any(mask & finite & ~nz & (b < 0))
     live = mask & finite & nz
-    a_hat = jnp.where(live[:, None], A / norm[:, None], 0.0)
-    b_hat = jnp.where(live, b / norm, 1.0)
+    a_hat = jnp.where(live[:, None], a_unit, 0.0)
+    b_hat = jnp.where(live, b_unit, 1.0)
     return Rows(a=a_hat, b=b_hat, live=live, bad=bad, empty_zero_row=empty_zero_row)
+
+
+def status_of(
+    bad: Array | bool,
+    empty: Array | bool,
+    unbounded: Array | bool = False,
+    not_converged: Array | bool = False,
+) -> Array:
+    """The :class:`GeometryStatus` of a set of flags (all `()` bool): the first that holds
+    of `BAD_INPUT`, `EMPTY`, `UNBOUNDED`, `NOT_CONVERGED`, else `OK`; `()` int32."""
+    return jnp.where(
+        bad,
+        GeometryStatus.BAD_INPUT,
+        jnp.where(
+            empty,
+            GeometryStatus.EMPTY,
+            jnp.where(
+                unbounded,
+                GeometryStatus.UNBOUNDED,
+                jnp.where(not_converged, GeometryStatus.NOT_CONVERGED, GeometryStatus.OK),
+            ),
+        ),
+    ).astype(jnp.int32)
+
+
+def finish(value: Array, status: Array, keep: Array | bool | None = None) -> tuple[Array, Array]:
+    """`(volume, status)`: what every estimator reports for its raw `value: ()` and its
+    `status: ()` (a :class:`GeometryStatus`).
+
+    The volume is `value` where `keep` (default: `status == OK`) and 0 elsewhere (so
+    `EMPTY` gives 0 with gradient 0), then `inf` where `UNBOUNDED` and NaN where
+    `BAD_INPUT`. `value` should already be finite wherever it is not kept, or its
+    gradient is NaN. The status comes back as `int32`.
+    """
+    status = jnp.asarray(status).astype(jnp.int32)
+    v = jnp.where(status == GeometryStatus.OK if keep is None else keep, value, 0.0)
+    v = jnp.where(status == GeometryStatus.UNBOUNDED, jnp.inf, v)
+    v = jnp.where(status == GeometryStatus.BAD_INPUT, jnp.nan, v)
+    return v, status

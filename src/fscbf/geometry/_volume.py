@@ -1,7 +1,18 @@
-"""`volume(P, method)`: one entry point for the five estimators."""
+"""`volume(P, method)`: one entry point for the five estimators, and their registry.
+
+Each estimator is an :class:`Estimator` that knows its name, whether its gradient is
+informative, the control dimensions it supports and the options it accepts;
+:func:`estimator` looks one up by name. :func:`volume_result` checks the method and
+its options there, before anything is traced or computed.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
+import types
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import equinox as eqx
@@ -10,11 +21,10 @@ from jax import Array
 from ..polytope import Polytope
 from ._chebyshev import chebyshev_volume
 from ._ellipsoid import ellipsoid_volume
+from ._exact import DIMS as EXACT_DIMS
 from ._exact import exact_volume
 from ._monte_carlo import monte_carlo_volume
 from ._smooth import smooth_volume
-
-METHODS = ("exact", "monte_carlo", "chebyshev", "ellipsoid", "smooth")
 
 
 class VolumeResult(eqx.Module):
@@ -26,23 +36,124 @@ class VolumeResult(eqx.Module):
     stderr: Array | float = 0.0
 
 
+@dataclasses.dataclass(frozen=True)
+class Estimator:
+    """A volume estimator and its properties (static: plain Python values).
+
+    - `name`: its `method` string for :func:`volume`;
+    - `differentiable`: whether its gradient in `A` and `b` is informative (Monte Carlo's
+      is zero almost everywhere, so it is not);
+    - `dims`: the control dimensions `m` it supports, `None` for any;
+    - `options`: the keyword options it accepts;
+    - `required`: those of `options` that must be given, and not as `None`;
+    - `fn`: `fn(P, **options) -> VolumeResult`, unchecked (use the estimator itself,
+      `estimator(P, **options)`, or :func:`volume_result`).
+    """
+
+    name: str
+    differentiable: bool
+    dims: tuple[int, ...] | None
+    options: frozenset[str]
+    required: tuple[str, ...]
+    fn: Callable[..., VolumeResult] = dataclasses.field(repr=False, compare=False)
+
+    def supports(self, m: int) -> bool:
+        """Whether the estimator works in `m` control dimensions."""
+        return self.dims is None or m in self.dims
+
+    def check(self, options: Iterable[str] | Mapping[str, Any] = (), m: int | None = None) -> None:
+        """Raise `ValueError` for an unknown option name, a missing (or `None`) required
+        option, or an unsupported dimension `m`. `options` are names, or a mapping of
+        name -> value (then a required option given as `None` counts as missing)."""
+        given = dict(options) if isinstance(options, Mapping) else dict.fromkeys(options, True)
+        call = f'volume(..., method="{self.name}")'
+        for k in given:
+            if k not in self.options:
+                accepts = ", ".join(f"`{o}`" for o in sorted(self.options)) or "no options"
+                raise ValueError(f"{call} got an unknown option `{k}`; it accepts {accepts}.")
+        for k in self.required:
+            if given.get(k) is None:
+                hint = " (a jax.random key: `key=jax.random.key(seed)`)" if k == "key" else ""
+                raise ValueError(f"{call} needs `{k}`{hint}.")
+        if m is not None and not self.supports(m):
+            assert self.dims is not None
+            ms = ", ".join(map(str, self.dims[:-1])) + f" or {self.dims[-1]}"
+            others = [e.name for e in ESTIMATORS.values() if e.supports(m)]
+            use = ", ".join(f'"{o}"' for o in others[:-1]) + f' or "{others[-1]}"'
+            raise ValueError(
+                f"{call} supports m = {ms} controls; got m = {m}. Use method={use} for m = {m}."
+            )
+
+    def __call__(self, P: Polytope, **options: Any) -> VolumeResult:
+        """The checked estimate of `P`'s volume (unjitted; :func:`volume_result` jits)."""
+        self.check(options, P.A.shape[1])
+        return self.fn(P, **options)
+
+
+def _register(
+    name: str,
+    raw: Callable[..., tuple[Array, ...]],
+    *,
+    differentiable: bool = True,
+    dims: tuple[int, ...] | None = None,
+    required: tuple[str, ...] = (),
+) -> Estimator:
+    """An :class:`Estimator` around `raw(P, **options)`, which returns `(volume, status)`
+    or, with a standard error, `(volume, stderr, status)`; its options are `raw`'s
+    keyword parameters."""
+    options = frozenset(inspect.signature(raw).parameters) - {"P"}
+
+    @functools.wraps(raw)
+    def fn(P: Polytope, **opts: Any) -> VolumeResult:
+        out = raw(P, **opts)
+        if len(out) == 3:
+            v, se, st = out
+            return VolumeResult(v, st, se)
+        return VolumeResult(*out)
+
+    return Estimator(name, differentiable, dims, options, required, fn)
+
+
+#: the estimators by name (read-only), in the order of :data:`METHODS`
+ESTIMATORS: Mapping[str, Estimator] = types.MappingProxyType(
+    {
+        e.name: e
+        for e in (
+            _register("exact", exact_volume, dims=EXACT_DIMS),
+            _register("monte_carlo", monte_carlo_volume, differentiable=False, required=("key",)),
+            _register("chebyshev", chebyshev_volume),
+            _register("ellipsoid", ellipsoid_volume),
+            _register("smooth", smooth_volume),
+        )
+    }
+)
+METHODS = tuple(ESTIMATORS)
+
+
+def estimator(name: str) -> Estimator:
+    """The :class:`Estimator` called `name` (one of :data:`METHODS`).
+
+    Raises `ValueError`, listing the valid names, for an unknown one. Use it to validate
+    a `method` early and to read its properties, e.g.
+    `estimator("monte_carlo").differentiable` is `False`.
+    """
+    if not isinstance(name, str) or name not in ESTIMATORS:
+        raise ValueError(f"`method` must be one of {METHODS}; got {name!r}.")
+    return ESTIMATORS[name]
+
+
 @eqx.filter_jit
+def _volume_result(P: Polytope, method: str, **options: Any) -> VolumeResult:
+    return ESTIMATORS[method].fn(P, **options)
+
+
 def volume_result(P: Polytope, method: str = "exact", **options: Any) -> VolumeResult:
-    """The volume of `P` with its status; see :func:`volume`."""
+    """The volume of `P` with its status; see :func:`volume`. Jit-compiled (once per
+    shape, method and static option)."""
     if not isinstance(P, Polytope):
         raise TypeError(f"`P` must be a fscbf.Polytope; got {type(P).__name__}.")
-    if method == "exact":
-        return VolumeResult(*exact_volume(P, **options))
-    if method == "chebyshev":
-        return VolumeResult(*chebyshev_volume(P, **options))
-    if method == "ellipsoid":
-        return VolumeResult(*ellipsoid_volume(P, **options))
-    if method == "smooth":
-        return VolumeResult(*smooth_volume(P, **options))
-    if method == "monte_carlo":
-        v, se, st = monte_carlo_volume(P, **options)
-        return VolumeResult(v, st, se)
-    raise ValueError(f"`method` must be one of {METHODS}; got {method!r}.")
+    estimator(method).check(options, P.A.shape[1])
+    return _volume_result(P, method, **options)
 
 
 def volume(P: Polytope, method: str = "exact", **options: Any) -> Array:
@@ -51,7 +162,7 @@ def volume(P: Polytope, method: str = "exact", **options: Any) -> Array:
     **Arguments:**
 
     - `P`: a :class:`~fscbf.Polytope`, `A: (N, m)`, `b: (N,)`, `mask: (N,)`.
-    - `method`:
+    - `method` (see :func:`estimator` for each one's properties):
         - `"exact"` (m = 1, 2, 3): the Lebesgue measure, analytic gradient;
         - `"monte_carlo"`: eq. (14), options `key` (required), `samples`, `box`;
         - `"chebyshev"`: volume of the Chebyshev ball, eq. (15);
@@ -61,7 +172,8 @@ def volume(P: Polytope, method: str = "exact", **options: Any) -> Array:
     **Returns:** a scalar: 0 for an empty polytope, `inf` for an unbounded one, NaN for
     NaN/inf in a live row; :func:`volume_result` also gives the status. Every method is
     jit/vmap-compatible and differentiable in `P.A` and `P.b` (Monte Carlo's gradient
-    is zero: use `"smooth"`).
+    is zero: use `"smooth"`). An unknown method, an unknown option or a missing required
+    one raises `ValueError` before anything is computed.
 
     Ordering on bounded polytopes: chebyshev <= ellipsoid <= exact <= bounding box, and
     smooth <= exact.

@@ -1,0 +1,55 @@
+"""Small dense linear algebra shared by the solvers: an unrolled Cholesky solve.
+
+The QP's active-set step (`m x m`) and the ellipsoid's Newton steps (up to
+`m (m + 1) / 2 + m` unknowns) solve tiny SPD systems inside `while_loop`s. Unrolled
+into scalar operations they trace to a handful of fused elementwise kernels, several
+times faster on CPU (and under `vmap`) than a batched LAPACK call per iteration.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+from jax import Array
+
+#: largest system that :func:`spd_solve` unrolls; larger ones go to LAPACK
+UNROLL_MAX = 6
+
+
+def cholesky_solve(H: Sequence[Sequence[Array]], r: Sequence[Array]) -> list[Array]:
+    """Solve `H x = r` for a small SPD `H` by an unrolled Cholesky factorisation.
+
+    **Arguments:** `H`, `n x n` nested sequences of scalars (only the lower triangle is
+    read); `r`, `n` scalars. Under `vmap` every scalar may carry batch dimensions.
+
+    **Returns:** `x` as a list of `n` scalars. Pivots are clamped at the dtype's
+    smallest normal number, so a singular `H` gives a finite (meaningless) `x`.
+    """
+    n = len(r)
+    tiny = jnp.finfo(jnp.result_type(r[0])).tiny
+    L: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
+    for j in range(n):
+        dj = H[j][j] - sum(L[j][k] ** 2 for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(dj, tiny))
+        for i in range(j + 1, n):
+            L[i][j] = (H[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y: list[Array] = []
+    for i in range(n):  # L y = r
+        y.append((r[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x: list[Array] = [None] * n  # type: ignore[list-item]
+    for i in reversed(range(n)):  # L^T x = y
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return x
+
+
+def spd_solve(K: Array, rhs: Array) -> Array:
+    """Solve `K y = rhs` for an SPD `K: (n, n)`, `rhs: (n,)`; returns `y: (n,)`.
+
+    Unrolled (:func:`cholesky_solve`) for `n <= UNROLL_MAX`, `jnp.linalg.solve` beyond.
+    """
+    n = K.shape[0]
+    if n > UNROLL_MAX:
+        return jnp.linalg.solve(K, rhs)
+    x = cholesky_solve([[K[i, j] for j in range(n)] for i in range(n)], [rhs[i] for i in range(n)])
+    return jnp.stack(x)
