@@ -93,7 +93,9 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=200)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    jax.block_until_ready(jax.jit(lambda a: a + 1)(jnp.ones(3)))  # JAX's own start-up
+    # JAX's and the library's one-time tracing costs, paid before the first measurement
+    for warm in scene(3)[:2]:
+        jax.block_until_ready(_step(warm, *scene(3)[2]))
     results = []
     print("| filter | K | first call (s) | warm step (us) | status |")
     print("|---|---|---|---|---|")

@@ -88,9 +88,9 @@ def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: flo
         np.testing.assert_allclose(
             np.asarray(tr.x)[: k + 1], GOLDEN[f"{key}_x"][: k + 1], atol=1e-8
         )
-    assert np.asarray(tr.status)[k:].tolist() == [StepStatus.NOT_RUN] * (len(tr.status) - k) or (
-        k < len(tr.status) and np.asarray(tr.status)[k] != StepStatus.SOLVED
-    )
+    status = np.asarray(tr.status)
+    if k < len(status):  # the failed step, then nothing run
+        assert status[k] != StepStatus.SOLVED and np.all(status[k + 1 :] == StepStatus.NOT_RUN)
 
 
 @pytest.mark.parametrize("scene", [1, 2, 3])

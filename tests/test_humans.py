@@ -179,6 +179,14 @@ def test_other_scene_groups_pass_through_the_crowd() -> None:
     rate = crowd.rate(0.0, both, x)
     assert float(jnp.abs(rate["hits"].positions).max()) == 0.0
     assert float(rate.time) == 1.0
+    # a moving group goes on at its constant velocity, in the step and in the rate
+    carts = Group(jnp.array([[1.0, 1.0]]), jnp.array([[1.0, -0.5]]))
+    scene = Env(env.time, humans=env["humans"], carts=carts)
+    moved = crowd.step(0.0, scene, x, jnp.zeros(2), 0.1)
+    np.testing.assert_allclose(np.asarray(moved["carts"].positions), [[1.1, 0.95]], rtol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(crowd.rate(0.0, scene, x)["carts"].positions), [[1.0, -0.5]]
+    )
 
 
 def test_bad_parameters_are_named() -> None:

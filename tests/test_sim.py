@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fscbf import CBFQP, FSCBFQP, HOCBF, Applied, Env, Group, StepStatus, rollout
+from fscbf import CBFQP, FSCBFQP, HOCBF, Applied, Env, Group, Polytope, StepStatus, rollout
 from fscbf.barriers import Barrier, Circle, GroupCircle, Halfspace
 from fscbf.dynamics import DoubleIntegrator2D, DynamicUnicycle, SingleIntegrator2D
 from fscbf.nominal import GoToGoal
@@ -67,6 +67,9 @@ def test_stops_at_first_infeasible_step():
     assert np.all(np.isnan(np.asarray(traj.u_applied)))
     assert float(traj.run_time) == 0.0
     np.testing.assert_array_equal(traj.x[-1], X0_DOOMED)  # held
+    # nothing of the filter's is recorded after the stop
+    assert np.all(np.isnan(np.asarray(traj.u)[1:])) and np.all(np.isnan(traj.min_slack[1:]))
+    assert not np.any(np.asarray(traj.fs.fs_row)) and np.all(np.asarray(traj.num_rows)[1:] == 0)
     res = ctrl(0.0, X0_DOOMED, env, nominal(0.0, X0_DOOMED, env))
     # the certificate: the wall row against the lower acceleration bound (row 3 + 2)
     conflict = np.flatnonzero(np.asarray(res.qp.conflict))
@@ -109,11 +112,47 @@ def test_hold_policy_reuses_the_last_applied_command():
     assert int(first.applied[0]) == Applied.BRAKE
 
 
+def test_hold_never_reapplies_a_stale_brake():
+    """Before the filter has solved once, every failed step brakes afresh at its own state:
+    a double integrator comes to rest instead of accelerating backwards."""
+    dyn = DoubleIntegrator2D()
+    # p_x >= 10 from p_x = 0 needs a_x >= 10 - p_x - 2 v_x > 1, the bound: never feasible
+    never = CBFQP(dyn, [HOCBF(Barrier(lambda t, x, env: x[0] - 10.0), (1.0, 1.0))])
+    x0 = jnp.array([0.0, 0.0, 0.05, 0.0])
+    tr = rollout(never, lambda t, x, e: jnp.zeros(2), x0, dt=0.1, steps=5, on_infeasible="hold")
+    assert np.all(np.asarray(tr.applied) == Applied.BRAKE)
+    np.testing.assert_allclose(np.asarray(tr.x)[1:, 2], 0.0, atol=1e-15)
+
+
+def test_empty_and_inactive_members_do_not_block_a_rollout():
+    """A group with no members, and inactive members with NaN positions (rays that hit
+    nothing), take no part: the eager checks skip them and the rows are masked."""
+    ctrl, nominal, _ = _unicycle_scene()
+    for humans in (
+        Group(jnp.zeros((0, 2))),
+        Group(jnp.array([[jnp.nan, jnp.nan], [2.0, 1.2]]), active=jnp.array([False, True])),
+    ):
+        tr = rollout(ctrl, nominal, X0, dt=0.01, steps=20, env=Env(0.0, humans=humans))
+        assert np.asarray(tr.solved).all()
+
+
+def test_float32_state_with_x64_enabled():
+    """A float32 `x0` runs in float32 even where the filter's parameters are float64."""
+    ctrl, nominal, env = _unicycle_scene()
+    for policy in ("stop", "hold"):
+        tr = rollout(ctrl, nominal, X0.astype(jnp.float32), dt=0.01, steps=30, env=env,
+                     on_infeasible=policy)  # fmt: skip
+        assert tr.x.dtype == jnp.float32 and np.asarray(tr.solved).all()
+
+
 def test_brake_of_acceleration_models_is_rest_in_one_step_when_possible():
     dyn = DoubleIntegrator2D()
     x = jnp.array([0.0, 0.0, 0.004, -0.5])
     np.testing.assert_allclose(dyn.brake(x, 0.01), [-0.4, 1.0])  # -v / dt, clipped to [-1, 1]
     np.testing.assert_allclose(SingleIntegrator2D().brake(x[:2], 0.01), [0.0, 0.0])
+    # a polytope input set: the brake is projected onto it (here {u_1 >= 0.5, |u| <= 2})
+    U = Polytope(jnp.array([[-1.0, 0.0], *np.eye(2), *-np.eye(2)]), jnp.array([-0.5, 2, 2, 2, 2.0]))
+    np.testing.assert_allclose(SingleIntegrator2D(input_set=U).brake(x[:2], 0.01), [0.5, 0.0])
 
 
 def test_the_filter_state_is_carried_through_the_scan():

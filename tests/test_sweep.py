@@ -74,6 +74,10 @@ def test_nice_errors():
         ParameterTable.uniform({"a": (1, 0)}, 3, seed=0)
     with pytest.raises(ValueError, match="`values`"):
         ParameterTable(("a", "b"), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="lower <= upper"):
+        ParameterTable.uniform({"a": (0, np.inf)}, 3, seed=0)
+    with pytest.raises(ValueError, match="`table` has no rows"):
+        sweep(one_run, CTRL, ParameterTable.grid(y0=[], gain=[1.0]))
     table = ParameterTable.grid(y0=[0.0], gain=[1.0])
     with pytest.raises(ValueError, match="`chunk`"):
         sweep(one_run, CTRL, table, chunk=0)

@@ -97,7 +97,18 @@ Controllers = Annotated[str, typer.Option(help="'cbf-qp', 'fs-cbf-qp' or 'both'.
 Method = Annotated[
     str | None, typer.Option(help="FS volume estimator: ellipsoid, chebyshev, exact, smooth.")
 ]
-Dt = Annotated[float | None, typer.Option(help="Time step (s); default the scenario's 0.01.")]
+
+
+def _positive(value: float | None) -> float | None:
+    if value is not None and not (value > 0 and value < float("inf")):
+        raise typer.BadParameter(f"must be a positive finite time step (s); got {value}")
+    return value
+
+
+Dt = Annotated[
+    float | None,
+    typer.Option(callback=_positive, help="Time step (s); default the scenario's 0.01."),
+]
 Scenario = Annotated[Path | None, typer.Option(help="Scenario TOML (default: built-in).")]
 
 

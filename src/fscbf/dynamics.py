@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from .polytope import Box, Polytope
+from .qp import cbf_qp
 
 __all__ = [
     "AbstractDynamics",
@@ -32,10 +33,12 @@ __all__ = [
 
 
 def _clip(input_set: Box | Polytope, u: Array) -> Array:
-    """`u` clipped to a box input set (a general polytope input set is left as is)."""
+    """`u` clipped to a box input set, or projected onto a polytope input set."""
     if isinstance(input_set, Box):
         return jnp.clip(u, input_set.lo.astype(u.dtype), input_set.hi.astype(u.dtype))
-    return u
+    # the projection argmin ||v - u|| over the input polytope
+    P = Polytope(input_set.A.astype(u.dtype), input_set.b.astype(u.dtype), input_set.mask)
+    return cbf_qp(P, u).u
 
 
 def _box(lo: tuple[float, ...], hi: tuple[float, ...]) -> Callable[[], Box]:
@@ -78,7 +81,7 @@ class AbstractDynamics(eqx.Module):
     def brake(self, x: Array, dt: Array) -> Array:
         """The fallback command of a rollout's `"brake"` policy: `(m,)`.
 
-        Default: the input closest to zero inside the input box, which stops a robot whose
+        Default: the input closest to zero inside the input set, which stops a robot whose
         inputs are velocities (single integrator, unicycle). Models whose inputs are
         accelerations override it to decelerate."""
         return _clip(self.input_set, jnp.zeros(self.m, dtype=x.dtype))
@@ -120,7 +123,7 @@ class DoubleIntegrator2D(AbstractDynamics):
         return jnp.concatenate([jnp.zeros((2, 2), dtype=x.dtype), jnp.eye(2, dtype=x.dtype)])
 
     def brake(self, x: Array, dt: Array) -> Array:
-        """Decelerate: `a = -v / dt` (rest in one step), clipped to the input box."""
+        """Decelerate: `a = -v / dt` (rest in one step), clipped to the input set."""
         return _clip(self.input_set, -x[2:4] / dt)
 
 
@@ -190,7 +193,7 @@ class DynamicUnicycle(AbstractDynamics):
 
     def brake(self, x: Array, dt: Array) -> Array:
         """Decelerate without turning: `a = -v / dt` (rest in one step), `omega = 0`,
-        clipped to the input box."""
+        clipped to the input set."""
         return _clip(self.input_set, jnp.stack([-x[3] / dt, jnp.zeros_like(x[3])]))
 
 

@@ -132,10 +132,10 @@ class Crowd(eqx.Module):
     """`K` social-force humans around one robot, as the scene dynamics of a rollout.
 
     The humans are the group `group` (default `"humans"`) of the scene, a
-    :class:`~fscbf.Env` (`positions, velocities: (K, 2)`); other groups pass through
-    untouched. This module holds what does not change: the model, the humans' `goals: (K, 2)` and
-    `desired_speed: (K,)`, the robot's `dynamics` and `robot_goal: (2,)` (the robot's
-    desired direction, seen by the humans' potentials).
+    :class:`~fscbf.Env` (`positions, velocities: (K, 2)`); other groups move on at their
+    constant velocities. This module holds what does not change: the model, the humans'
+    `goals: (K, 2)` and `desired_speed: (K,)`, the robot's `dynamics` and `robot_goal: (2,)`
+    (the robot's desired direction, seen by the humans' potentials).
 
     - `step(t, env, x, u, dt) -> env` advances the humans (the `env_step` of
       :func:`fscbf.rollout`), with the robot at `x` moving at the velocity of `u`;
@@ -213,18 +213,24 @@ class Crowd(eqx.Module):
         pos, vel, goals, speed = self._agents(env, x, u)
         p, v = self.model.step(pos, vel, goals, speed, dt)
         humans = Group(p[:-1], v[:-1], env[self.group].active)
-        return env.replace(time=env.time + dt, **{self.group: humans})
+        # every other group moves on at its constant velocity (as the barriers assume)
+        others = {
+            name: Group(g.positions + dt * g.velocities, g.velocities, g.active)
+            for name, g in env.groups.items()
+            if name != self.group
+        }
+        return env.replace(time=env.time + dt, **others, **{self.group: humans})
 
     def rate(self, t: Array, env: Env, x: Array) -> Env:
         """`d env / dt`: `time: 1`, the humans' `positions: velocities` and `velocities:
-        social force`; every other group's rate is zero (static or constant-velocity
-        points; their motion is in the barriers' explicit time dependence)."""
+        social force`; every other group moves at its constant velocity (`positions:
+        velocities`, `velocities: 0`), as in :meth:`step`."""
         acc = self.accelerations(env, x)
         humans = env[self.group]
-        zero = {
-            name: Group(jnp.zeros_like(g.positions), jnp.zeros_like(g.velocities), g.active)
+        others = {
+            name: Group(g.velocities, jnp.zeros_like(g.velocities), g.active)
             for name, g in env.groups.items()
             if name != self.group
         }
         rate = Group(humans.velocities, acc, humans.active)
-        return Env(jnp.ones_like(env.time), **zero, **{self.group: rate})
+        return Env(jnp.ones_like(env.time), **others, **{self.group: rate})

@@ -166,6 +166,8 @@ class HOCBF(eqx.Module):
         """Raise `ValueError` unless every member has relative degree `self.degree` for
         `dynamics` near `x` (see :func:`relative_degree` for the probe)."""
         name, dyn = type(self.barrier).__name__, type(dynamics).__name__
+        if not np.any(_probed(self.barrier, env)):
+            return  # no member to check here (an empty or all-inactive group): no rows
         try:
             r = relative_degree(
                 self.barrier, dynamics, t, x, env, max_degree=self.degree + 2, **kwargs
@@ -230,6 +232,19 @@ def barrier_mask(cbfs: Sequence[HOCBF], env: Any) -> Array:
     return jnp.concatenate(masks) if masks else jnp.zeros((0,), dtype=bool)
 
 
+def _probed(barrier: AbstractBarrier, env: Any) -> np.ndarray:
+    """`(K,)` bool: the members a degree probe looks at (active, finite parameters)."""
+    K = barrier.size(env)
+    if K == 0:
+        return np.zeros(0, dtype=bool)
+    use = np.asarray(barrier.active(env), dtype=bool)
+    for leaf in jax.tree_util.tree_leaves(barrier.members(env)):
+        a = np.asarray(leaf)
+        if np.issubdtype(a.dtype, np.floating):
+            use = use & np.all(np.isfinite(a.reshape(K, -1)), axis=1)
+    return use
+
+
 def relative_degree(
     barrier: AbstractBarrier | Callable,
     dynamics: AbstractDynamics,
@@ -251,8 +266,9 @@ def relative_degree(
     single states (a unicycle heading straight at an obstacle) without being zero. Runs
     eagerly; call it outside `jit`.
 
-    Raises `ValueError` naming the barrier when $L_g\psi_j$ is zero on the whole probe for
-    every `j < max_degree`, or naming the members whose degrees differ.
+    Only active members with finite parameters are probed. Raises `ValueError` naming the
+    barrier when $L_g\psi_j$ is zero on the whole probe for every `j < max_degree`, when no
+    member can be probed, or naming the members whose degrees differ.
     """
     barrier = _as_barrier(barrier)
     x = jnp.asarray(x, dtype=jnp.result_type(float))
@@ -260,16 +276,19 @@ def relative_degree(
         raise ValueError(f"`x` must have shape ({dynamics.n},) for the dynamics; got {x.shape}.")
     t = jnp.asarray(t, dtype=x.dtype)
     _check_scalar(barrier, dynamics, t, x, env)
-    K = barrier.size(env)
-    if K == 0:
+    use = _probed(barrier, env)
+    if not np.any(use):
         raise ValueError(
-            f"barrier {type(barrier).__name__} has no members in this scene, so it has no "
-            f"relative degree to find; probe it with a scene that holds at least one."
+            f"barrier {type(barrier).__name__} has no active member with finite parameters "
+            f"in this scene, so it has no relative degree to find; probe it with a scene "
+            f"that holds at least one."
         )
     noise = jax.random.normal(jax.random.key(seed), (samples, x.shape[0]), dtype=x.dtype)
     xs = jnp.concatenate([x[None], x[None] + scale * noise])
     theta = barrier.members(env)
-    degree = np.zeros(K, dtype=int)  # 0: not found yet
+    # inactive members (a ray that hit nothing, NaN) take no part, and are not probed
+    theta = jax.tree_util.tree_map(lambda a: a[np.flatnonzero(use)], theta)
+    degree = np.zeros(int(use.sum()), dtype=int)  # 0: not found yet
     for j in range(max_degree):
 
         def lg(th: Any, xi: Array, j: int = j) -> tuple[Array, Array]:

@@ -15,11 +15,12 @@ Infeasible-step policies (a step whose filter does not return `SOLVED`):
   and scene are held, later steps read `StepStatus.NOT_RUN`;
 - `"brake"`: apply `dynamics.brake(x, dt)` (rest for velocity inputs, full deceleration
   for acceleration inputs) and go on;
-- `"hold"`: re-apply the last applied command (the authors' prototype); before any
-  command was applied, brake.
+- `"hold"`: re-apply the last command the filter solved for (the authors' prototype);
+  before the filter has solved once, brake.
 
-A non-finite state always stops the rollout (status `BAD_INPUT`). What was applied is
-recorded per step (`Trajectory.applied`, an :class:`Applied`). The paper's metric, the
+A non-finite robot state always stops the rollout (status `BAD_INPUT`); a `BAD_INPUT` step
+from the scene or the nominal controller follows the policy like any failed step. What was
+applied is recorded per step (`Trajectory.applied`, an :class:`Applied`). The paper's metric, the
 time at which the filter first fails, is :attr:`Trajectory.run_time`.
 """
 
@@ -35,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ..controllers import FSInfo, StepStatus
+from ..controllers import NOT_COMPUTED, FSInfo, StepStatus
 
 __all__ = ["POLICIES", "Applied", "Trajectory", "rollout"]
 
@@ -65,16 +66,19 @@ class Trajectory(eqx.Module):
     different controllers stack and compare leaf by leaf.
 
     - `t: (T+1,)`, `x: (T+1, n)` times and states (held after a stop);
-    - `u: (T, m)` the filter's controls, `u_applied: (T, m)` the commands that moved the
-      robot (NaN where nothing was applied), `u_ref: (T, m)` the nominal controls;
+    - `u: (T, m)` the filter's controls (NaN after a stop), `u_applied: (T, m)` the
+      commands that moved the robot (NaN where nothing was applied), `u_ref: (T, m)` the
+      nominal controls;
     - `status: (T,)` int32 :class:`~fscbf.StepStatus` per step (`NOT_RUN` after a stop);
     - `applied: (T,)` int32 :class:`Applied` per step;
     - `h: (T+1, K)` barrier values, `h_mask: (T+1, K)` which were active (all `False` after
       a stop);
-    - `num_rows: (T,)` live rows of the polytope, `num_active: (T,)` rows active in the QP;
-    - `min_slack: (T,)` `min_i (b_i - a_i u)` over live rows (>= 0 when `u` is feasible);
-    - `fs`: the :class:`~fscbf.FSInfo` per step (every field `(T,)`; NaN for a filter
-      without an FS row and after a stop);
+    - `num_rows: (T,)` live rows of the polytope, `num_active: (T,)` rows active in the QP
+      (0 after a stop);
+    - `min_slack: (T,)` `min_i (b_i - a_i u)` over live rows (>= 0 when `u` is feasible;
+      NaN after a stop);
+    - `fs`: the :class:`~fscbf.FSInfo` per step (every field `(T,)`; NaN / `False` /
+      `NOT_COMPUTED` for a filter without an FS row and after a stop);
     - `A: (T, N, m)`, `b: (T, N)`, `mask: (T, N)` the polytopes, when recorded, else `None`;
     - `env`: the scene at every step (leaves stacked `(T+1, ...)`) when recorded, else `None`;
     - `dt: ()` the step.
@@ -182,12 +186,17 @@ def _has_tracer(tree: Any) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
 
 
-def _nan_unless(flag: Array, tree: Any) -> Any:
-    """Floating leaves of `tree` where `flag`, else NaN (integer and bool leaves kept)."""
-    return jax.tree_util.tree_map(
-        lambda v: jnp.where(flag, v, jnp.nan) if jnp.issubdtype(v.dtype, jnp.floating) else v,
-        tree,
-    )
+def _blank_unless(flag: Array, tree: Any) -> Any:
+    """`tree` where `flag`, else blank: NaN floats, `False` bools, `NOT_COMPUTED` ints."""
+
+    def blank(v: Array) -> Array:
+        if jnp.issubdtype(v.dtype, jnp.floating):
+            return jnp.where(flag, v, jnp.nan)
+        if v.dtype == jnp.bool_:
+            return v & flag
+        return jnp.where(flag, v, NOT_COMPUTED).astype(v.dtype)
+
+    return jax.tree_util.tree_map(blank, tree)
 
 
 @eqx.filter_jit
@@ -229,23 +238,26 @@ def _rollout(
             move = running & finite
             u_cmd = jnp.where(ok, res.u, fallback)
             how = jnp.where(ok, Applied.FILTER, why)
-        x_next = jnp.where(move, x + dt * dyn(x, u_cmd), x)
+        u_cmd = u_cmd.astype(dtype)
+        x_next = jnp.where(move, x + dt * dyn(x, u_cmd), x).astype(dtype)
         env_next = env_k if env_step is None else env_step(t, env_k, x, u_cmd, dt)
-        env_next = jax.tree_util.tree_map(lambda a, b: jnp.where(move, a, b), env_next, env_k)
+        env_next = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(move, a, b).astype(b.dtype), env_next, env_k
+        )
+        # after a stop the held state meets a scene extrapolated in time: nothing of the
+        # filter's is recorded (NaN, False, 0, NOT_COMPUTED)
         rec = {
-            "u": res.u,
+            "u": jnp.where(running, res.u, jnp.nan),
             "u_applied": jnp.where(move, u_cmd, jnp.nan),
             "u_ref": u_ref,
             "status": jnp.where(running, status, StepStatus.NOT_RUN).astype(jnp.int32),
             "applied": jnp.where(move, how, Applied.NONE).astype(jnp.int32),
             "h": res.h,
-            # after a stop the held state meets a scene extrapolated in time: not recorded
             "h_mask": res.h_mask & running,
-            "num_rows": res.num_rows,
-            "num_active": res.num_active,
-            "min_slack": res.min_slack,
-            # like h: after a stop the held state meets an extrapolated scene -> NaN
-            "fs": _nan_unless(running, res.fs),
+            "num_rows": jnp.where(running, res.num_rows, 0),
+            "num_active": jnp.where(running, res.num_active, 0),
+            "min_slack": jnp.where(running, res.min_slack, jnp.nan),
+            "fs": _blank_unless(running, res.fs),
             "x_next": x_next,
         }
         if record_polytope:
@@ -253,13 +265,17 @@ def _rollout(
             rec.update(A=P.A, b=P.b, mask=P.mask)
         if record_env:
             rec["env"] = env_k
-        # the state is always threaded: a fallback step is still a step of the filter
+        # the state is always threaded (a fallback step is still a step of the filter), in
+        # the carry's dtypes; "hold" remembers the filter's commands only, so it never
+        # re-applies a brake computed at an earlier state
+        state_next = jax.tree_util.tree_map(lambda n, o: n.astype(o.dtype), state_next, state)
+        took = move & ok
         carry_next = (
             x_next,
             env_next,
             state_next,
-            jnp.where(move, u_cmd, u_last),
-            has_last | move,
+            jnp.where(took, u_cmd, u_last),
+            has_last | took,
             running & (ok if stop else finite),
         )
         return carry_next, rec

@@ -81,7 +81,11 @@ class ParameterTable:
         names = tuple(ranges)
         lo = np.array([ranges[p][0] for p in names], float)
         hi = np.array([ranges[p][1] for p in names], float)
-        bad = [p for p, a, b in zip(names, lo, hi, strict=True) if not (np.isfinite(a) and a <= b)]
+        bad = [
+            p
+            for p, a, b in zip(names, lo, hi, strict=True)
+            if not (np.isfinite(a) and np.isfinite(b) and a <= b)
+        ]
         if bad:
             raise ValueError(f"`ranges` must have finite lower <= upper; not so for {bad}.")
         rng = np.random.default_rng([int(seed), *map(int, stream)])
@@ -213,6 +217,8 @@ def sweep(
     if not isinstance(table, ParameterTable):
         raise TypeError(f"`table` must be a ParameterTable; got {type(table).__name__}.")
     n = len(table)
+    if n < 1:
+        raise ValueError("`table` has no rows: a sweep needs at least one parameter row.")
     size = n if chunk is None else chunk
     if not isinstance(size, int | np.integer) or size < 1:
         raise ValueError(f"`chunk` must be an int >= 1; got {chunk!r}.")

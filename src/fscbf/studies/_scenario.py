@@ -376,6 +376,7 @@ class Obstacles(Section):
     safe_distance: float
 
     def validate(self) -> Iterator[Problem]:
+        yield from _nonempty(self, "centers")
         yield from positive(self, "safe_distance")
 
 
@@ -392,6 +393,7 @@ class Humans(Section):
     initial_speed: float
 
     def validate(self) -> Iterator[Problem]:
+        yield from _nonempty(self, "start")
         if len(self.goals) != len(self.start):
             yield (
                 "goals",
@@ -487,8 +489,12 @@ class Table1Scene(Section):
         for key in self.PARAMS:
             if key not in self.ranges:
                 yield f"ranges.{key}", "missing required key; expected an array of 2 numbers"
-            elif not self.ranges[key][0] <= self.ranges[key][1]:
-                yield problem(f"ranges.{key}", "[lo, hi] with lo <= hi", self.ranges[key])
+            elif not (
+                math.isfinite(self.ranges[key][0])
+                and math.isfinite(self.ranges[key][1])
+                and self.ranges[key][0] <= self.ranges[key][1]
+            ):
+                yield problem(f"ranges.{key}", "finite [lo, hi] with lo <= hi", self.ranges[key])
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -594,6 +600,7 @@ class ThreeCirclesScenario(Scenario):
     def validate(self) -> Iterator[Problem]:
         if self.steps < 1:
             yield problem("steps", "an integer >= 1", self.steps)
+        yield from _nonempty(self, "obstacles")
         yield from positive(self, "dt", "alpha", "nominal_gain", "nominal_max_speed")
         yield from increasing(self, "input_lo", "input_hi")
         yield from _times(self.snapshot_times, self.steps * self.dt)

@@ -116,7 +116,12 @@ def controller(
 
 
 def _steps(sc: CrowdScenario, dt: float) -> int:
-    """Steps that cover the horizon (the run time is then clipped to it)."""
+    """Steps that cover the horizon (the run time is then clipped to it); `dt` is checked
+    here, eagerly, since the sweeps trace it."""
+    if not (isinstance(dt, int | float) and math.isfinite(dt) and 0 < dt <= sc.horizon):
+        raise ValueError(
+            f"`dt` must be a time step in (0, horizon = {sc.horizon:g}] s; got {dt!r}."
+        )
     return max(1, math.ceil(sc.horizon / dt - 1e-9))
 
 
@@ -246,6 +251,7 @@ def table1(
     and `samples.csv` under `out` (all or none) and returns the JSON's content."""
     sc = CrowdScenario.load(scenario)
     dt = sc.dt if dt is None else float(dt)
+    _steps(sc, dt)
     setup = build(sc)
     method = method or sc.fs.method
     runs: dict[str, AbstractFilter] = {"cbf-qp": controller(setup, "cbf-qp")}
@@ -262,9 +268,10 @@ def table1(
         "scenes": [],
     }
     rows = []
+    # every draw first: a bad `samples` or `seed` fails before any computing
+    tables = [table1_draws(spec, samples, seed) for spec in sc.table1.scenes]
     start = time.perf_counter()
-    for spec in sc.table1.scenes:
-        draws = table1_draws(spec, samples, seed)
+    for spec, draws in zip(sc.table1.scenes, tables, strict=True):
         results: dict[str, SweepResult] = {
             key: sweep(_one_run, _batch(setup, ctrl, dt), draws, horizon=sc.horizon)
             for key, ctrl in runs.items()
@@ -371,6 +378,7 @@ def run(
 
     sc = CrowdScenario.load(scenario)
     dt = sc.dt if dt is None else float(dt)
+    _steps(sc, dt)
     for name in controllers:
         controller_class(name)  # unknown names fail before any computing
     setup = build(sc)
@@ -462,9 +470,10 @@ def kv_sweep(
 
     sc = CrowdScenario.load(scenario)
     dt = sc.dt if dt is None else float(dt)
+    _steps(sc, dt)
+    grid = ParameterTable.grid(k_v=k_vs)
     setup = build(sc)
     goal = np.asarray(sc.goal, float)
-    grid = ParameterTable.grid(k_v=k_vs)
     res: dict[str, Any] = {"dt": dt, "k_v": list(k_vs), "runs": []}
     paths: dict[str, dict[str, Any]] = {}
     for name in CONTROLLERS:
