@@ -222,8 +222,12 @@ def crowd_kv_sweep(
     table = Table(title="k_v sweep")
     for col in ("controller", "k_v", "run_time_s", "end"):
         table.add_column(col)
+    from .controllers import CONTROLLERS
+
     for r in res["runs"]:
-        table.add_row(r["controller"], f"{r['k_v']:g}", f"{r['run_time_s']:.2f}", r["end"])
+        table.add_row(
+            CONTROLLERS[r["controller"]].label, f"{r['k_v']:g}", f"{r['run_time_s']:.2f}", r["end"]
+        )
     console.print(table)
     console.print(f"figure: {res['figure']}")
 

@@ -15,6 +15,11 @@ FS-CBF-QP for several `alpha_V` stored as arrays) share one compilation. The tab
 chunks of `chunk` rows, each one vmapped call of one compiled function (the last chunk is
 padded to the same shape and its padding dropped), so memory stays bounded and every chunk
 is a unit a parallel backend or a resumed run can take on its own.
+
+A caution on knife-edge runs: XLA may round a vmapped computation differently for another
+batch shape, so a run whose outcome flips under a 1e-13 change of its start (a crowd run that
+fails or survives the step where `U_c` nearly vanishes) can come out differently with
+another `chunk` or table size. The same table and `chunk` give the same results.
 """
 
 from __future__ import annotations
