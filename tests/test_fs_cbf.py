@@ -3,6 +3,8 @@ the closed loop (through the humans), and its QP against cvxpy + Clarabel."""
 
 from __future__ import annotations
 
+import functools
+
 import cvxpy as cp
 import equinox as eqx
 import jax
@@ -18,8 +20,10 @@ from fscbf.studies import crowd
 SCENE = crowd.build()
 
 
+@functools.cache
 def _states(n: int = 4, steps: int = 60) -> list[tuple[float, jax.Array, object]]:
-    """`(t, x, env)` along an FS-CBF-QP rollout of the crowd scene (humans moving)."""
+    """`(t, x, env)` along an FS-CBF-QP rollout of the crowd scene (humans moving); one
+    rollout for the whole module."""
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
     tr = crowd.simulate(SCENE, ctrl, dt=0.01, record=True)
     assert int(tr.steps_run) > steps
