@@ -1,0 +1,19 @@
+"""Navigation for the hospital case study: occupancy maps and range sensing.
+
+:class:`OccupancyMap` is a 2-D occupancy grid in the ROS convention (row 0 is the BOTTOM
+row of the map, world `y` grows with the row index, `origin = (x, y, yaw)` is the pose of
+the lower-left corner of cell `(0, 0)`). :func:`load_map` reads a ROS `map_server` YAML +
+PGM/PNG map with Nav2 `map_io` semantics (plus one documented safety deviation: the
+exact ROS unknown grey 205 stays unknown); :func:`floor_plan` draws a built-in
+hospital-like plan that needs no files. Unknown space is never free.
+:func:`cast_rays` simulates a range sensor, returning :class:`RayHits`.
+"""
+
+from ._map import FLOOR_PLAN_POINTS as FLOOR_PLAN_POINTS
+from ._map import ROS_UNKNOWN_GREY as ROS_UNKNOWN_GREY
+from ._map import MapError as MapError
+from ._map import OccupancyMap as OccupancyMap
+from ._map import floor_plan as floor_plan
+from ._map import load_map as load_map
+from ._raycast import RayHits as RayHits
+from ._raycast import cast_rays as cast_rays
