@@ -7,6 +7,9 @@ PGM/PNG map with Nav2 `map_io` semantics (plus one documented safety deviation: 
 exact ROS unknown grey 205 stays unknown); :func:`floor_plan` draws a built-in
 hospital-like plan that needs no files. Unknown space is never free.
 :func:`cast_rays` simulates a range sensor, returning :class:`RayHits`.
+:func:`costmap` inflates a map into a nav2-style planning :class:`Costmap` (unknown is an
+obstacle) and :func:`plan` finds a collision-free A* :class:`Path` (`pyastar2d`) with
+simplified waypoints, raising :class:`PlanningError` for an unusable start or goal.
 """
 
 from ._map import FLOOR_PLAN_POINTS as FLOOR_PLAN_POINTS
@@ -15,5 +18,10 @@ from ._map import MapError as MapError
 from ._map import OccupancyMap as OccupancyMap
 from ._map import floor_plan as floor_plan
 from ._map import load_map as load_map
+from ._planner import Costmap as Costmap
+from ._planner import Path as Path
+from ._planner import PlanningError as PlanningError
+from ._planner import costmap as costmap
+from ._planner import plan as plan
 from ._raycast import RayHits as RayHits
 from ._raycast import cast_rays as cast_rays
