@@ -6,7 +6,9 @@ the lower-left corner of cell `(0, 0)`). :func:`load_map` reads a ROS `map_serve
 PGM/PNG map with Nav2 `map_io` semantics (plus one documented safety deviation: the
 exact ROS unknown grey 205 stays unknown); :func:`floor_plan` draws a built-in
 hospital-like plan that needs no files. Unknown space is never free.
-:func:`cast_rays` simulates a range sensor, returning :class:`RayHits`.
+:func:`cast_rays` casts rays by exact grid traversal, returning :class:`RayHits`;
+:class:`RangeSensor` observes the walls into a scene group of hit points, one barrier row
+per ray (`GroupCircle("hits", r)`).
 :func:`costmap` inflates a map into a nav2-style planning :class:`Costmap` (unknown is an
 obstacle) and :func:`plan` finds a collision-free A* :class:`Path` (`pyastar2d`) with
 simplified waypoints, raising :class:`PlanningError` for an unusable start or goal.
@@ -25,3 +27,4 @@ from ._planner import costmap as costmap
 from ._planner import plan as plan
 from ._raycast import RayHits as RayHits
 from ._raycast import cast_rays as cast_rays
+from ._sensor import RangeSensor as RangeSensor
