@@ -12,6 +12,8 @@ per ray (`GroupCircle("hits", r)`).
 :func:`costmap` inflates a map into a nav2-style planning :class:`Costmap` (unknown is an
 obstacle) and :func:`plan` finds a collision-free A* :class:`Path` (`pyastar2d`) with
 simplified waypoints, raising :class:`PlanningError` for an unusable start or goal.
+:class:`Walkers` moves robot-agnostic social-force humans along planned routes with
+:class:`WallField` wall repulsion (:func:`wall_field`).
 """
 
 from ._map import FLOOR_PLAN_POINTS as FLOOR_PLAN_POINTS
@@ -28,3 +30,6 @@ from ._planner import plan as plan
 from ._raycast import RayHits as RayHits
 from ._raycast import cast_rays as cast_rays
 from ._sensor import RangeSensor as RangeSensor
+from ._walkers import Walkers as Walkers
+from ._walkers import WallField as WallField
+from ._walkers import wall_field as wall_field

@@ -1,0 +1,178 @@
+"""Tests of the map walkers (case study 3): wall field, routes, robot-agnostic dynamics."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fscbf.navigation import floor_plan
+from fscbf.navigation._walkers import WALL_R, WALL_U0, Walkers, wall_field
+from fscbf.scene import Group
+
+
+@functools.cache
+def _plan():
+    m = floor_plan()
+    return m, wall_field(m)
+
+
+@functools.cache
+def _walkers(seed: int = 0, n: int = 8):
+    m, walls = _plan()
+    return Walkers.random(m, n, seed, walls=walls)
+
+
+def _exact_nearest(m, p: np.ndarray) -> tuple[float, np.ndarray]:
+    """Brute force: distance (m) from `p` to the union of the non-free cells' squares and
+    the nearest point of it."""
+    res = m.resolution
+    rc = np.argwhere(~np.asarray(m.free))
+    lo = rc[:, ::-1] * res  # (x, y) lower-left corners
+    q = np.clip(p[None], lo, lo + res)
+    d = np.linalg.norm(p[None] - q, axis=1)
+    k = np.argmin(d)
+    return float(d[k]), q[k]
+
+
+def test_wall_force_points_away_and_decays() -> None:
+    m, walls = _plan()
+    rng = np.random.default_rng(1)
+    free = np.argwhere(np.asarray(m.free))
+    rc = free[rng.choice(len(free), 60, replace=False)]
+    p = (rc[:, ::-1] + rng.uniform(0.0, 1.0, rc.shape)) * m.resolution  # random points
+    f = np.asarray(walls.repulsion(jnp.asarray(p)))
+    d_field = np.asarray(walls.distance(jnp.asarray(p)))
+    for k in range(len(p)):
+        d, _ = _exact_nearest(m, p[k])
+        mag = np.linalg.norm(f[k])
+        assert mag == pytest.approx(WALL_U0 / WALL_R * np.exp(-d_field[k] / WALL_R), rel=1e-9)
+        assert d <= d_field[k] + 1e-9 and d_field[k] <= d + 1.5 * m.resolution
+        # the force points from a nearest wall point: stepping back along it hits the wall
+        q = p[k] - d_field[k] * f[k] / mag
+        dq, _ = _exact_nearest(m, q)
+        assert dq < 1e-6
+        assert mag <= WALL_U0 / WALL_R * np.exp(-(d - 1.5 * m.resolution) / WALL_R)
+    # exact at cell centres
+    centres = (rc[:, ::-1] + 0.5) * m.resolution
+    dc = np.asarray(walls.distance(jnp.asarray(centres)))
+    exact = np.array([_exact_nearest(m, c)[0] for c in centres])
+    np.testing.assert_allclose(dc, exact, atol=1e-9)
+    # decay: walking east away from the main corridor's west wall (x = 8.5),
+    # along y = 5.025 (a row of cell centres)
+    xs = np.linspace(8.55, 9.9, 30)
+    line = np.stack([xs, np.full_like(xs, 5.025)], -1)
+    fl = np.asarray(walls.repulsion(jnp.asarray(line)))
+    assert np.all(fl[:, 0] > 0) and np.all(np.abs(fl[:, 1]) < 1e-12)
+    assert np.all(np.diff(fl[:, 0]) < 0)
+    np.testing.assert_allclose(fl[:, 0], WALL_U0 / WALL_R * np.exp(-(xs - 8.5) / WALL_R))
+    # off the map and inside walls: zero; jit/vmap-able
+    out = jnp.array([[-1.0, 5.0], [5.0, 0.1], [30.0, 50.0]])
+    assert np.all(np.asarray(jax.jit(lambda q: walls.repulsion(q))(out)) == 0.0)
+    vm = jax.vmap(walls.repulsion)(jnp.asarray(line)[:, None, :])[:, 0]
+    np.testing.assert_allclose(vm, fl)
+
+
+def test_long_run_stays_free_and_progresses() -> None:
+    m, walls = _plan()
+    walkers, env = _walkers(0)
+    x, u, dt = jnp.zeros(4), jnp.zeros(2), 0.02
+
+    @jax.jit
+    def run(env):
+        def body(e, _):
+            e = walkers.step(e.time, e, x, u, dt)
+            return e, (e["humans"].positions, walkers.target_index(e))
+
+        return jax.lax.scan(body, env, None, length=2000)
+
+    _, (traj, index) = run(env)
+    traj = traj.reshape(-1, 2)
+    assert bool(jnp.all(m.is_free(traj)))
+    clearance = float(jnp.min(walls.distance(traj)))
+    assert clearance > 0.05
+    advanced = np.asarray(index[-1] - walkers.target_index(env))
+    assert np.all(advanced >= 1), advanced
+    print(f"min wall clearance {clearance:.3f} m; waypoints advanced {advanced.tolist()}")
+
+
+def test_random_is_reproducible() -> None:
+    m, walls = _plan()
+    small = functools.partial(Walkers.random, m, 3, legs=2, walls=walls)
+    (a, ea), (b, eb), (c, _) = small(0), small(0), small(1)
+    assert a.seed == 0 and c.seed == 1
+    np.testing.assert_array_equal(a.routes, b.routes)
+    np.testing.assert_array_equal(ea["humans"].positions, eb["humans"].positions)
+    np.testing.assert_array_equal(ea["humans_target"].positions, eb["humans_target"].positions)
+    assert a.routes.shape != c.routes.shape or not np.array_equal(a.routes, c.routes)
+    a, ea = _walkers(0)  # the 8 humans with 4 legs of the long run
+    for i in range(a.size):
+        real = np.asarray(a.routes[i, : int(a.lengths[i])])
+        assert bool(jnp.all(m.is_free(real)))
+        assert len(real) >= 1 + 4  # a start and at least one waypoint per leg (4 legs)
+        np.testing.assert_allclose(ea["humans"].positions[i], real[0])
+    speed = np.linalg.norm(np.asarray(ea["humans"].velocities), axis=1)
+    np.testing.assert_allclose(speed, 1.0)
+
+
+def test_robot_does_not_affect_humans() -> None:
+    walkers, env = _walkers(0)
+    e1 = walkers.step(env.time, env, jnp.array([5.0, 5.0, 0.0, 1.0]), jnp.zeros(2), 0.02)
+    e2 = walkers.step(env.time, env, jnp.array([-3.0, 1.0, 2.0, 0.0]), jnp.ones(2), 0.02)
+    for name in env.names:
+        np.testing.assert_array_equal(e1[name].positions, e2[name].positions)
+        np.testing.assert_array_equal(e1[name].velocities, e2[name].velocities)
+    r1 = walkers.rate(env.time, env, jnp.array([5.0, 5.0, 0.0, 1.0]))
+    r2 = walkers.rate(env.time, env, jnp.array([-3.0, 1.0, 2.0, 0.0]))
+    np.testing.assert_array_equal(r1["humans"].velocities, r2["humans"].velocities)
+
+
+def test_rate_matches_finite_difference_and_others_pass_through() -> None:
+    walkers, env0 = _walkers(0)
+    # a few steps in, so that the humans are mid-leg (away from events)
+    x, u = jnp.zeros(4), jnp.zeros(2)
+    env = env0
+    for _ in range(10):
+        env = walkers.step(env.time, env, x, u, 0.02)
+    obst = Group(jnp.array([[1.0, 2.0], [3.0, 4.0]]), jnp.array([[0.5, -1.0], [0.0, 2.0]]))
+    env = env.replace(time=env.time)
+    env = type(env)(env.time, obstacles=obst, **env.groups)
+    dt = 1e-6
+    nxt = walkers.step(env.time, env, x, u, dt)
+    rate = walkers.rate(env.time, env, x)
+    np.testing.assert_array_equal(walkers.target_index(nxt), walkers.target_index(env))
+    h0, h1, hr = env["humans"], nxt["humans"], rate["humans"]
+    np.testing.assert_allclose((h1.positions - h0.positions) / dt, hr.positions, atol=1e-4)
+    np.testing.assert_allclose((h1.velocities - h0.velocities) / dt, hr.velocities, atol=1e-6)
+    assert float(rate.time) == 1.0 and float(nxt.time - env.time) == pytest.approx(dt)
+    np.testing.assert_allclose(
+        nxt["obstacles"].positions, obst.positions + dt * obst.velocities, rtol=0, atol=1e-15
+    )
+    np.testing.assert_array_equal(nxt["obstacles"].velocities, obst.velocities)
+    np.testing.assert_array_equal(rate["obstacles"].positions, obst.velocities)
+    np.testing.assert_array_equal(rate["obstacles"].velocities, 0.0)
+    np.testing.assert_array_equal(rate["humans_target"].positions, 0.0)
+
+
+def test_route_end_stops_and_validation() -> None:
+    _, walls = _plan()
+    routes = jnp.array(
+        [[[10.0, 5.0], [10.0, 6.0], [10.0, 7.0]], [[10.0, 30.0], [10.0, 29.0], [0, 0]]]
+    )
+    w = Walkers(walls, routes, jnp.array([3, 2]))
+    np.testing.assert_array_equal(w.routes[1, 2], [10.0, 29.0])  # padded with the last point
+    env = w.initial_env()
+    np.testing.assert_array_equal(w.target_index(env), [1, 1])
+    step = jax.jit(lambda e: w.step(e.time, e, jnp.zeros(4), jnp.zeros(2), 0.02))
+    for _ in range(400):
+        env = step(env)
+    assert not bool(jnp.any(env["humans_target"].active))
+    np.testing.assert_array_equal(env["humans"].velocities, 0.0)
+    np.testing.assert_array_equal(w.target_index(env), [2, 1])
+    d = jnp.linalg.norm(env["humans"].positions - jnp.array([[10.0, 7.0], [10.0, 29.0]]), axis=1)
+    assert bool(jnp.all(d < 0.5))
+    with pytest.raises(ValueError, match="repeats a waypoint"):
+        Walkers(walls, jnp.array([[[1.0, 1.0], [2.0, 2.0], [1.0, 1.0]]]))
