@@ -31,7 +31,10 @@ import numpy as np
 from jax import Array
 from scipy import ndimage
 
-from ..humans import SocialForce
+from ..humans import (
+    SocialForce,
+    _unit,  # the social force model's safe unit vector, shared
+)
 from ..scene import Env, Group
 from ._map import OccupancyMap
 from ._planner import PlanningError, costmap, plan
@@ -41,14 +44,6 @@ __all__ = ["Walkers", "WallField", "wall_field"]
 #: `PedSpacePotential` defaults of the `socialforce` package: strength (m^2/s^2), range (m).
 WALL_U0 = 10.0
 WALL_R = 0.2
-
-
-def _unit(v: Array) -> tuple[Array, Array]:
-    """`v / |v|` (0 where `v = 0`) and `|v|`, along the last axis."""
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    pos = n2 > 0
-    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
-    return jnp.where(pos, v / n, 0.0), jnp.where(pos, n, 0.0)[..., 0]
 
 
 class WallField(eqx.Module):
