@@ -247,3 +247,27 @@ class Linear(AbstractBarrier):
 
     def value(self, theta, t, x, env, dynamics):
         return jnp.sum(theta * x)
+
+
+def test_family_rows_in_float32():
+    """JAX's default precision: a family of discs and a scene group, all inputs float32,
+    give float32 rows that agree with float64 to float32 round-off."""
+    dyn = dynamics.DynamicUnicycle()
+    rng = np.random.default_rng(5)
+    centers, vels = rng.normal(size=(6, 2)) * 3, rng.normal(size=(6, 2))
+    x = np.array([0.2, -0.4, 0.7, 1.1])
+    out = {}
+    for dt in (jnp.float32, jnp.float64):
+        env = Env(
+            jnp.asarray(0.1, dt), humans=Group(jnp.asarray(centers, dt), jnp.asarray(vels, dt))
+        )
+        cbfs = [
+            HOCBF(Circle(jnp.asarray(centers, dt), jnp.asarray(0.5, dt)), (2.0, 6.0)),
+            HOCBF(GroupCircle("humans", 0.5), (2.0, 6.0)),
+        ]
+        P = fscbf.CBFQP(dyn, cbfs).constraints(jnp.asarray(0.3, dt), jnp.asarray(x, dt), env)
+        out[dt] = P
+    assert out[jnp.float32].A.dtype == jnp.float32 and out[jnp.float32].b.dtype == jnp.float32
+    scale = np.abs(np.asarray(out[jnp.float64].b)).max()
+    np.testing.assert_allclose(out[jnp.float32].A, out[jnp.float64].A, rtol=1e-5, atol=1e-5 * scale)
+    np.testing.assert_allclose(out[jnp.float32].b, out[jnp.float64].b, rtol=1e-5, atol=1e-5 * scale)

@@ -77,7 +77,7 @@ def test_ray_barriers_keep_the_robot_off_the_walls():
         xy = np.asarray(blind.x)[:, :2]
         inside = np.all((xy > 0.2) & (xy < [19.8, 39.8]), axis=1)
         rc = np.asarray(PLAN.world_to_cell(jnp.asarray(xy[inside])))
-        assert clearance[rc[:, 0], rc[:, 1]].min() < 0.18 or not inside.all(), heading
+        assert clearance[rc[:, 0], rc[:, 1]].min() < 0.18, heading
 
 
 def test_nice_errors():
