@@ -251,3 +251,172 @@ def three_circles_cmd(
     for k, v in summary.items():
         table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
     console.print(table)
+
+
+hospital_app = typer.Typer(
+    help="Paper case study 3: a turtlebot-size robot across a hospital floor among humans.",
+    no_args_is_help=True,
+)
+app.add_typer(hospital_app, name="hospital")
+
+MapPath = Annotated[
+    Path | None,
+    typer.Option(
+        "--map", help="map_server YAML (e.g. the AWS hospital); default: built-in floor plan."
+    ),
+]
+Point = Annotated[tuple[float, float] | None, typer.Option(help="X Y in m (map frame).")]
+Humans = Annotated[
+    int | None, typer.Option(min=1, help="Number of walking humans (default: scenario's 20).")
+]
+HospitalDt = Annotated[
+    float | None,
+    typer.Option(callback=_positive, help="Time step (s); default the scenario's 0.05."),
+]
+Horizon = Annotated[
+    float | None,
+    typer.Option(
+        callback=_positive, help="Simulated time (s); default 2x the planned length / max speed."
+    ),
+]
+
+
+def _kinds(controller: str) -> tuple[str, ...]:
+    from .controllers import CONTROLLERS
+
+    kinds = {"both": tuple(CONTROLLERS), **{name: (name,) for name in CONTROLLERS}}
+    if controller not in kinds:
+        raise typer.BadParameter(
+            f"must be one of {sorted(kinds)}; got {controller!r}", param_hint="--controller"
+        )
+    return kinds[controller]
+
+
+def _hospital_call(fn: Any, **kwargs: Any) -> Any:
+    """Run a hospital study function; a bad map, start, goal or option is a usage error."""
+    from .navigation import MapError, PlanningError
+
+    try:
+        return fn(**kwargs)
+    except MapError as err:
+        raise typer.BadParameter(str(err), param_hint="--map") from None
+    except PlanningError as err:
+        raise typer.BadParameter(str(err), param_hint="--start/--goal") from None
+
+
+@hospital_app.command("run")
+def hospital_run(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/hospital"),
+    map_path: MapPath = None,
+    start: Point = None,
+    goal: Point = None,
+    humans: Humans = None,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the humans' routes.")] = 0,
+    controller: Controllers = "both",
+    method: Method = None,
+    dt: HospitalDt = None,
+    horizon: Horizon = None,
+    animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
+    scenario: Scenario = None,
+) -> None:
+    """One scene per controller: Fig. 2b-like figure, volume over time, animations and
+    metrics.json (collisions by true geometry, infeasible steps, time to goal)."""
+    from .studies import HospitalScenario
+    from .studies import hospital as study
+
+    kinds = _kinds(controller)
+    _scenario(HospitalScenario, scenario)
+    _x64(True)
+    res = _hospital_call(
+        study.run,
+        out=out,
+        controllers=kinds,
+        map_path=map_path,
+        start=start,
+        goal=goal,
+        humans=humans,
+        seed=seed,
+        method=method,
+        dt=dt,
+        horizon=horizon,
+        animate=animate,
+        scenario=scenario,
+        progress=lambda s: console.print(s),
+    )
+    from .controllers import CONTROLLERS
+
+    cols = (
+        "reached_goal",
+        "time_to_goal",
+        "infeasible_steps",
+        "first_infeasible_time",
+        "collisions_humans",
+        "collisions_walls",
+        "min_human_gap",
+        "min_wall_clearance",
+        "wall_s_per_sim_s",
+    )
+    table = Table(title=f"hospital run: {res['map']}, {res['humans']} humans, seed {seed}")
+    table.add_column("metric")
+    for name in res["controllers"]:
+        table.add_column(CONTROLLERS[name].label, justify="right")
+    for c in cols:
+        vals = [res["controllers"][n][c] for n in res["controllers"]]
+        table.add_row(c, *(f"{v:.4g}" if isinstance(v, float) else str(v) for v in vals))
+    console.print(table)
+    for k, v in res["figures"].items():
+        console.print(f"{k}: {v}")
+    console.print(f"metrics: {out / 'metrics.json'}")
+
+
+@hospital_app.command("compare")
+def hospital_compare(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/hospital_compare"),
+    runs: Annotated[int, typer.Option(min=1, help="Number of seeds (scenes).")] = 20,
+    seed: Annotated[int, typer.Option(min=0, help="First seed; runs use seed .. seed+R-1.")] = 0,
+    map_path: MapPath = None,
+    start: Point = None,
+    goal: Point = None,
+    humans: Humans = None,
+    method: Method = None,
+    dt: HospitalDt = None,
+    horizon: Horizon = None,
+    chunk: Annotated[int, typer.Option(min=1, help="Runs per vmapped batch.")] = 4,
+    scenario: Scenario = None,
+) -> None:
+    """Both controllers over R seeds (the sweep module): the metrics table (mean, spread,
+    counts) as compare.json and compare.md."""
+    from rich.progress import Progress
+
+    from .studies import HospitalScenario
+    from .studies import hospital as study
+
+    _scenario(HospitalScenario, scenario)
+    _x64(True)
+    with Progress(console=console) as bar:
+        tasks: dict[str, Any] = {}
+
+        def tick(what: str, done: int, total: int) -> None:
+            if what not in tasks:
+                label = "planning humans" if what == "humans" else what
+                tasks[what] = bar.add_task(label, total=total)
+            bar.update(tasks[what], completed=done)
+
+        _hospital_call(
+            study.compare,
+            out=out,
+            runs=runs,
+            seed=seed,
+            map_path=map_path,
+            start=start,
+            goal=goal,
+            humans=humans,
+            method=method,
+            dt=dt,
+            horizon=horizon,
+            chunk=chunk,
+            scenario=scenario,
+            progress=tick,
+        )
+    console.print((out / "compare.md").read_text())
+    console.print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}")

@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-__all__ = ["GoToGoal", "UnicycleToGoal", "wrap_angle"]
+__all__ = ["GoToGoal", "UnicycleToGoal", "WaypointFollower", "wrap_angle"]
 
 
 class GoToGoal(eqx.Module):
@@ -55,8 +55,40 @@ class UnicycleToGoal(eqx.Module):
     k_v: float | Array = 1.5
 
     def __call__(self, t: Array, x: Array, env: Any = None) -> Array:
-        g = jnp.asarray(self.goal, dtype=x.dtype)
-        d = g - x[:2]
-        psi_e = wrap_angle(x[2] - jnp.arctan2(d[1], d[0]))
-        v_ref = self.k_x * jnp.sqrt(jnp.sum(d**2)) * jnp.cos(psi_e)
-        return jnp.stack([self.k_v * (v_ref - x[3]), -self.k_omega * psi_e])
+        return _unicycle_law(self.goal, x, self.k_omega, self.k_x, self.k_v)
+
+
+def _unicycle_law(
+    goal: Array, x: Array, k_omega: Any, k_x: Any, k_v: Any, max_speed: Any = None
+) -> Array:
+    """The law of :class:`UnicycleToGoal` towards `goal`, `v_ref` clipped to
+    `[-max_speed, max_speed]` when given."""
+    g = jnp.asarray(goal, dtype=x.dtype)
+    d = g - x[:2]
+    psi_e = wrap_angle(x[2] - jnp.arctan2(d[1], d[0]))
+    v_ref = k_x * jnp.sqrt(jnp.sum(d**2)) * jnp.cos(psi_e)
+    if max_speed is not None:
+        v_ref = jnp.clip(v_ref, -max_speed, max_speed)
+    return jnp.stack([k_v * (v_ref - x[3]), -k_omega * psi_e])
+
+
+class WaypointFollower(eqx.Module):
+    r"""The :class:`UnicycleToGoal` law towards the current target waypoint of a route
+    whose progress rides in the scene (a :class:`~fscbf.navigation.Route`'s group
+    `group`, advanced by the scene step), with the speed reference clipped:
+    $v_{ref} = \mathrm{clip}(k_x \|p - w\| \cos\psi_e, \pm v_{max})$ (a long leg would
+    otherwise ask for many m/s).
+
+    **Arguments:** `group` (the route's progress group, static), gains `k_omega`, `k_x`,
+    `k_v` (1/s), `max_speed` $v_{max}$ (m/s).
+    """
+
+    k_omega: float | Array
+    k_x: float | Array
+    k_v: float | Array
+    max_speed: float | Array
+    group: str = eqx.field(static=True, default="route")
+
+    def __call__(self, t: Array, x: Array, env: Any) -> Array:
+        target = env[self.group].positions[0]
+        return _unicycle_law(target, x, self.k_omega, self.k_x, self.k_v, self.max_speed)

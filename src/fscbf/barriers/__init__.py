@@ -9,7 +9,8 @@ position from the dynamics (`dynamics.position(x)`).
 - class-K functions: :class:`Linear`, :class:`ClassK` (`_class_k.py`);
 - the family interface and a wrapper for plain functions: :class:`AbstractBarrier`,
   :class:`Barrier` (`_base.py`);
-- shapes: :class:`Circle`, :class:`GroupCircle`, :class:`Halfspace` (`_shapes.py`);
+- shapes: :class:`Circle`, :class:`GroupCircle`, :class:`Halfspace`,
+  :class:`StateBounds` (`_shapes.py`);
 - HOCBF rows of any relative degree: :class:`HOCBF`, :func:`hocbf_rows`,
   :func:`relative_degree` (`_hocbf.py`).
 """
@@ -28,3 +29,4 @@ from ._hocbf import relative_degree as relative_degree
 from ._shapes import Circle as Circle
 from ._shapes import GroupCircle as GroupCircle
 from ._shapes import Halfspace as Halfspace
+from ._shapes import StateBounds as StateBounds

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -139,3 +140,36 @@ class Halfspace(AbstractBarrier):
     def value(self, theta: Any, t: Array, x: Array, env: Any, dynamics: AbstractDynamics) -> Array:
         n, o = theta
         return jnp.sum(n * dynamics.position(x)) - o
+
+
+class StateBounds(AbstractBarrier):
+    r"""Bounds on one state coordinate: $h_0 = x_i - \ell$, $h_1 = u_b - x_i$ (two
+    members), e.g. a robot's speed limits (`index=3` of the dynamic unicycle; relative
+    degree 1 there, as the acceleration input acts on `v` directly).
+
+    **Arguments:** `index` (static, the state coordinate), `lower` $\ell$ < `upper` $u_b$
+    (the coordinate's units).
+    """
+
+    lower: Array
+    upper: Array
+    index: int = eqx.field(static=True)
+
+    def __init__(self, index: int, lower: float | Array, upper: float | Array):
+        if not (isinstance(index, int) and index >= 0):
+            raise ValueError(f"`index` must be an int >= 0; got {index!r}.")
+        lo, hi = jnp.asarray(lower), jnp.asarray(upper)
+        if lo.shape != () or hi.shape != ():
+            raise ValueError(f"`lower`, `upper` must be scalars; got {lo.shape}, {hi.shape}.")
+        traced = isinstance(lo, jax.core.Tracer) or isinstance(hi, jax.core.Tracer)
+        if not traced and not float(lo) < float(hi):
+            raise ValueError(f"need `lower` < `upper`; got {float(lo)}, {float(hi)}.")
+        self.lower, self.upper, self.index = lo, hi, index
+
+    def members(self, env: Any) -> tuple[Array, Array]:
+        sign = jnp.array([1.0, -1.0], dtype=jnp.result_type(self.lower, float))
+        return sign, jnp.stack([self.lower, self.upper]).astype(sign.dtype)
+
+    def value(self, theta: Any, t: Array, x: Array, env: Any, dynamics: AbstractDynamics) -> Array:
+        sign, bound = theta
+        return sign * (x[self.index] - bound)

@@ -13,9 +13,12 @@ per ray (`GroupCircle("hits", r)`).
 obstacle) and :func:`plan` finds a collision-free A* :class:`Path` (`pyastar2d`) with
 simplified waypoints, raising :class:`PlanningError` for an unusable start or goal.
 :class:`Walkers` moves robot-agnostic social-force humans along planned routes with
-:class:`WallField` wall repulsion (:func:`wall_field`).
+:class:`WallField` wall repulsion (:func:`wall_field`); both advance along routes by one
+rule (:func:`advance`; :class:`Route` is one follower's route, progress in the scene).
+:func:`clearance` measures the exact distance from points to occupied cells (metrics).
 """
 
+from ._clearance import clearance as clearance
 from ._map import FLOOR_PLAN_POINTS as FLOOR_PLAN_POINTS
 from ._map import ROS_UNKNOWN_GREY as ROS_UNKNOWN_GREY
 from ._map import MapError as MapError
@@ -29,6 +32,8 @@ from ._planner import costmap as costmap
 from ._planner import plan as plan
 from ._raycast import RayHits as RayHits
 from ._raycast import cast_rays as cast_rays
+from ._route import Route as Route
+from ._route import advance as advance
 from ._sensor import RangeSensor as RangeSensor
 from ._walkers import Walkers as Walkers
 from ._walkers import WallField as WallField

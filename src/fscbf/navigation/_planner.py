@@ -47,8 +47,8 @@ from ._map import OccupancyMap
 
 __all__ = ["Costmap", "Path", "PlanningError", "costmap", "plan"]
 
-_LOS_STEP = 0.05  # line-of-sight sample spacing (cells)
-_LOS_PAD = 0.05  # half-width (cells) of the box checked around each sample
+_LOS_STEP = 0.2  # line-of-sight sample spacing (cells)
+_LOS_PAD = 0.1  # half-width (cells) of the box checked around each sample (>= step / 2, < 1 / 2)
 _REFINE_PASSES = 8  # at most this many shortcutting passes over the cell path
 
 
@@ -201,18 +201,16 @@ def _clear(lethal: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
     (or off-grid) cell: samples every `_LOS_STEP` cells, each checked with a box of
     half-width `_LOS_PAD` cells, so every cell the segment crosses is checked."""
     n = max(2, math.ceil(float(np.hypot(*(b - a))) / _LOS_STEP) + 1)
-    t = np.linspace(0.0, 1.0, n)[:, None]
-    pts = a + t * (b - a)
+    pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+    lo = np.floor(pts - _LOS_PAD).astype(np.int64)
+    hi = np.floor(pts + _LOS_PAD).astype(np.int64)
     h, w = lethal.shape
-    for dr in (-_LOS_PAD, _LOS_PAD):
-        for dc in (-_LOS_PAD, _LOS_PAD):
-            r = np.floor(pts[:, 0] + dr).astype(np.int64)
-            c = np.floor(pts[:, 1] + dc).astype(np.int64)
-            if np.any((r < 0) | (r >= h) | (c < 0) | (c >= w)):
-                return False
-            if lethal[r, c].any():
-                return False
-    return True
+    # floor is monotone: the box corners' extremes bound every corner
+    if lo.min() < 0 or hi[:, 0].max() >= h or hi[:, 1].max() >= w:
+        return False
+    r = np.concatenate([lo[:, 0], lo[:, 0], hi[:, 0], hi[:, 0]])
+    c = np.concatenate([lo[:, 1], hi[:, 1], lo[:, 1], hi[:, 1]])
+    return not lethal[r, c].any()
 
 
 def _dda(a: np.ndarray, b: np.ndarray) -> np.ndarray:

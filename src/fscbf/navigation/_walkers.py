@@ -38,6 +38,7 @@ from ..humans import (
 from ..scene import Env, Group
 from ._map import OccupancyMap
 from ._planner import PlanningError, costmap, plan
+from ._route import advance, nearest_index
 
 __all__ = ["Walkers", "WallField", "wall_field"]
 
@@ -276,21 +277,11 @@ class Walkers(eqx.Module):
 
     def target_index(self, env: Env) -> Array:
         """`(N,)` int: the index of each human's current target waypoint in its route."""
-        target = env[self.target_group].positions
-        d2 = jnp.sum((self.routes - target[:, None, :]) ** 2, axis=-1)
-        return jnp.argmin(d2, axis=1)
+        return nearest_index(self.routes, env[self.target_group].positions)
 
     def _advance(self, pos: Array, index: Array) -> tuple[Array, Array]:
-        """`(index+, walking)`: skip the consecutive waypoints from `index` within `reach`
-        of `pos: (N, 2)`; `walking: (N,)` False once the final waypoint is reached."""
-        big_l = self.routes.shape[1]
-        last = self.lengths - 1
-        near = jnp.sum((self.routes - pos[:, None, :]) ** 2, axis=-1) < self.reach**2
-        ls = jnp.arange(big_l)[None, :]
-        blocked = (ls >= index[:, None]) & (ls <= last[:, None]) & ~near
-        first = jnp.argmax(blocked, axis=1)  # first waypoint from `index` not yet reached
-        new = jnp.where(jnp.any(blocked, axis=1), first, last)
-        return new, jnp.any(blocked, axis=1)
+        """`(index+, walking)` (:func:`~fscbf.navigation.advance`)."""
+        return advance(self.routes, self.lengths, pos, index, self.reach)
 
     def _targets(self, index: Array) -> Array:
         return jnp.take_along_axis(self.routes, index[:, None, None], axis=1)[:, 0]
@@ -392,6 +383,7 @@ class Walkers(eqx.Module):
         walls: WallField | None = None,
         reach: float = 0.5,
         group: str = "humans",
+        avoid: tuple[tuple[tuple[float, float], float], ...] = (),
     ) -> tuple[Walkers, Env]:
         """`n` humans with random routes on `map`, and their initial scene.
 
@@ -403,7 +395,8 @@ class Walkers(eqx.Module):
         The route is the legs' waypoints concatenated (shared leg ends once; a point that
         would repeat an earlier waypoint exactly is nudged by 1e-6 m so the route
         waypoints stay distinct). The humans start at their starts walking at `speed`
-        (m/s) towards their first target.
+        (m/s) towards their first target. `avoid`: `((point, radius), ...)` (m), discs no
+        human starts in (e.g. the robot's start).
 
         **Returns:** `(walkers, env)`; `walkers.seed == seed`.
         """
@@ -426,9 +419,18 @@ class Walkers(eqx.Module):
                 [map.origin[0] + cos * lx - sin * ly, map.origin[1] + sin * lx + cos * ly]
             )
 
+        def start() -> np.ndarray:
+            for _ in range(max_tries):
+                p = draw()
+                if all(np.hypot(*(p - np.asarray(c))) >= r for c, r in avoid):
+                    return p
+            raise RuntimeError(
+                f"Walkers.random: no start clear of {avoid} in {max_tries} draws (seed {seed})"
+            )
+
         routes = []
         for i in range(n):
-            point = draw()
+            point = start()
             route = [point[None]]
             for leg in range(legs):
                 for _ in range(max_tries):

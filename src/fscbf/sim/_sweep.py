@@ -42,6 +42,7 @@ from ._rollout import Trajectory
 __all__ = ["ParameterTable", "SweepResult", "sweep"]
 
 Metric = Callable[[Trajectory], Array]
+Measure = Callable[[Any, Trajectory], dict[str, Array]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,12 +164,14 @@ def min_barrier(tr: Trajectory) -> Array:
     return jnp.min(jnp.where(tr.h_mask & upto[:, None], tr.h, jnp.inf))
 
 
-def _summary(tr: Trajectory, horizon: Array | None, metrics: tuple) -> tuple[Any, ...]:
+def _summary(
+    tr: Trajectory, horizon: Array | None, metrics: tuple, measured: dict[str, Array]
+) -> tuple[Any, ...]:
     steps = tr.status.shape[0]
     k = tr.steps_run
     end = jnp.where(k < steps, tr.status[jnp.minimum(k, steps - 1)], StepStatus.NOT_RUN)
     T = tr.run_time if horizon is None else jnp.minimum(tr.run_time, horizon)
-    return T, end.astype(jnp.int32), k, {name: fn(tr) for name, fn in metrics}
+    return T, end.astype(jnp.int32), k, {**measured, **{name: fn(tr) for name, fn in metrics}}
 
 
 @eqx.filter_jit
@@ -179,10 +182,12 @@ def _chunk(
     values: Array,
     horizon: Array | None,
     metrics: tuple[tuple[str, Metric], ...],
+    measure: Measure | None,
 ) -> tuple[Any, ...]:
     def one(row: Array) -> tuple[Any, ...]:
         params = {p: row[i] for i, p in enumerate(names)}
-        return _summary(one_run(model, params), horizon, metrics)
+        tr = one_run(model, params)
+        return _summary(tr, horizon, metrics, {} if measure is None else measure(model, tr))
 
     return jax.vmap(one)(values)
 
@@ -201,6 +206,7 @@ def sweep(
     metrics: Mapping[str, Metric] | None = None,
     chunk: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    measure: Measure | None = None,
 ) -> SweepResult:
     """Run `one_run(model, params)` for every row of `table`, as chunked vmapped batches.
 
@@ -214,6 +220,9 @@ def sweep(
     - `horizon`: clip `T` to it (s); default: no clip.
     - `metrics`: `{name: fn(Trajectory) -> array}` (module-level functions), each stacked
       to `(S, ...)`; `min_h` is always added.
+    - `measure`: a module-level `measure(model, trajectory) -> {name: array}` for metrics
+      that need the model too (e.g. true-geometry collisions against a map); merged into
+      `metrics` (a name in `metrics` wins).
     - `chunk`: rows per vmapped call (default: all rows in one call).
     - `progress`: called as `progress(rows_done, rows_total)` after each chunk.
 
@@ -238,7 +247,7 @@ def sweep(
         if hi - lo < size and n > size:  # pad to the compiled shape; padding dropped below
             block = np.concatenate([block, np.repeat(block[-1:], size - (hi - lo), axis=0)])
         vals = jnp.asarray(block, dtype=jnp.result_type(float))
-        out = jax.device_get(_chunk(one_run, model, table.names, vals, hz, all_metrics))
+        out = jax.device_get(_chunk(one_run, model, table.names, vals, hz, all_metrics, measure))
         parts.append(jax.tree_util.tree_map(lambda a, m=hi - lo: np.asarray(a)[:m], out))
         if progress is not None:
             progress(hi, n)

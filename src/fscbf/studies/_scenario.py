@@ -20,7 +20,8 @@ section's path. :func:`positive`, :func:`increasing` and :func:`one_of` cover th
 cases.
 
 The schemas of the studies: :class:`CrowdScenario` (``scenarios/crowd.toml``) and
-:class:`ThreeCirclesScenario` (``scenarios/three_circles.toml``); each has
+:class:`ThreeCirclesScenario` (``scenarios/three_circles.toml``) and :class:`HospitalScenario`
+(``scenarios/hospital.toml``); each has
 ``Schema.load(path=None)`` reading its built-in file by default (``Schema.DEFAULT``).
 """
 
@@ -41,11 +42,16 @@ __all__ = [
     "CircleObstacle",
     "CrowdScenario",
     "FSParams",
+    "FollowerGains",
+    "HospitalScenario",
     "Humans",
+    "MapSpec",
     "NominalGains",
     "Obstacles",
     "PaperTimes",
+    "PlannerParams",
     "Problem",
+    "Robot",
     "Scenario",
     "ScenarioError",
     "Section",
@@ -53,6 +59,8 @@ __all__ = [
     "Table1",
     "Table1Scene",
     "ThreeCirclesScenario",
+    "WalkerParams",
+    "Walls",
     "increasing",
     "load",
     "one_of",
@@ -604,3 +612,155 @@ class ThreeCirclesScenario(Scenario):
         yield from positive(self, "dt", "alpha", "nominal_gain", "nominal_max_speed")
         yield from increasing(self, "input_lo", "input_hi")
         yield from _times(self.snapshot_times, self.steps * self.dt)
+
+
+# ---------------------------------------------------------------- hospital (paper V-C)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class MapSpec(Section):
+    """The floor: a map_server YAML `path` (relative to the working directory; ``""``: the
+    built-in :func:`fscbf.navigation.floor_plan`), the robot's `start` and `goal` (m), and
+    optional `occupied_thresh` / `free_thresh` overriding the YAML's."""
+
+    path: str
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    occupied_thresh: float | None = None
+    free_thresh: float | None = None
+
+    def validate(self) -> Iterator[Problem]:
+        for name in ("occupied_thresh", "free_thresh"):
+            v = getattr(self, name)
+            if v is not None and not 0 <= v <= 1:
+                yield problem(name, "a number in [0, 1]", v)
+        for name in ("start", "goal"):
+            if not all(math.isfinite(v) for v in getattr(self, name)):
+                yield problem(name, "finite coordinates (m)", getattr(self, name))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Robot(Section):
+    """The turtlebot-size dynamic unicycle: disc `radius` (m), input box `input_lo`,
+    `input_hi` ``(a, omega)`` (m/s^2, rad/s), speed limit `max_speed` (m/s; two CBFs
+    ``v +- max_speed`` with class-K gain `speed_alpha`, 1/s)."""
+
+    radius: float
+    input_lo: tuple[float, float]
+    input_hi: tuple[float, float]
+    max_speed: float
+    speed_alpha: float
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "radius", "max_speed", "speed_alpha")
+        yield from increasing(self, "input_lo", "input_hi")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PlannerParams(Section):
+    """The global planner (:func:`fscbf.navigation.plan`): inflation `margin` beyond the
+    robot radius (m) and the waypoints' maximal `spacing` (m)."""
+
+    margin: float
+    spacing: float
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "margin", allow_zero=True)
+        yield from positive(self, "spacing")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FollowerGains(Section):
+    """The waypoint follower (:class:`fscbf.nominal.WaypointFollower`): gains `k_omega`,
+    `k_x`, `k_v` (1/s); waypoints nearer than `reach` (m) are skipped."""
+
+    k_omega: float
+    k_x: float
+    k_v: float
+    reach: float
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "k_omega", "k_x", "k_v", "reach")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Walls(Section):
+    """The ray-cast wall CBFs (:class:`fscbf.navigation.RangeSensor`): `num_rays` world-frame
+    directions, sensing `max_range` (m), safe distance robot radius + `margin` (m), HOCBF
+    gains `alphas` (1/s)."""
+
+    num_rays: int
+    max_range: float
+    margin: float
+    alphas: tuple[float, ...]
+
+    def validate(self) -> Iterator[Problem]:
+        if self.num_rays < 1:
+            yield problem("num_rays", "an integer >= 1", self.num_rays)
+        yield from positive(self, "max_range", "alphas")
+        yield from positive(self, "margin", allow_zero=True)
+        yield from _nonempty(self, "alphas")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class WalkerParams(Section):
+    """The walking humans (:meth:`fscbf.navigation.Walkers.random`): `count`, disc `radius`
+    (m), the CBF's extra `margin` (m), `sensing_range` (m) within which a human adds a CBF
+    row, HOCBF `alphas`, `desired_speed` (m/s), random route `legs`, waypoint `clearance`
+    from walls (m) and `start_clearance` from the robot's start (m)."""
+
+    count: int
+    radius: float
+    margin: float
+    sensing_range: float
+    alphas: tuple[float, ...]
+    desired_speed: float
+    legs: int
+    clearance: float
+    start_clearance: float
+
+    def validate(self) -> Iterator[Problem]:
+        if self.count < 1:
+            yield problem("count", "an integer >= 1", self.count)
+        if self.legs < 1:
+            yield problem("legs", "an integer >= 1", self.legs)
+        yield from positive(self, "radius", "sensing_range", "alphas", "desired_speed")
+        yield from positive(self, "margin", "clearance", "start_clearance", allow_zero=True)
+        yield from _nonempty(self, "alphas")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class HospitalScenario(Scenario):
+    """Paper case study 3 (section V-C, Fig. 2): a robot on a planned route across a
+    hospital floor among walking humans. Step `dt` (s); `horizon` (s; absent: `time_factor`
+    times the planned length over `robot.max_speed`); `goal_tolerance` (m); the rollout's
+    `on_infeasible` policy; `snapshot_times` (fractions of the run in [0, 1]) of the
+    figure's obstacle points."""
+
+    DEFAULT: ClassVar[Path] = _SCENARIOS / "hospital.toml"
+    POLICIES: ClassVar[tuple[str, ...]] = ("brake", "hold")
+
+    name: str
+    dt: float
+    goal_tolerance: float
+    on_infeasible: str
+    snapshot_times: tuple[float, ...]
+    map: MapSpec
+    robot: Robot
+    planner: PlannerParams
+    nominal: FollowerGains
+    walls: Walls
+    humans: WalkerParams
+    social_force: SocialForceParams
+    fs: FSParams
+    horizon: float | None = None
+    time_factor: float = 2.0
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "dt", "goal_tolerance", "time_factor")
+        if self.horizon is not None:
+            yield from positive(self, "horizon")
+        yield from one_of(self, "on_infeasible", self.POLICIES)
+        for i, t in enumerate(self.snapshot_times):
+            if not 0 <= t <= 1:
+                yield problem(f"snapshot_times[{i}]", "a fraction of the run in [0, 1]", t)
