@@ -271,3 +271,31 @@ def test_family_rows_in_float32():
     scale = np.abs(np.asarray(out[jnp.float64].b)).max()
     np.testing.assert_allclose(out[jnp.float32].A, out[jnp.float64].A, rtol=1e-5, atol=1e-5 * scale)
     np.testing.assert_allclose(out[jnp.float32].b, out[jnp.float64].b, rtol=1e-5, atol=1e-5 * scale)
+
+
+def test_state_bounds_speed_limits_are_relative_degree_one():
+    dyn = dynamics.DynamicUnicycle()
+    cbf = HOCBF(fscbf.barriers.StateBounds(3, -0.26, 0.26), 2.0)
+    x = jnp.array([0.3, -0.2, 0.7, 0.1])
+    assert relative_degree(cbf.barrier, dyn, 0.0, x) == 1
+    P = hocbf_rows(cbf, dyn, 0.0, x, None)
+    # v >= -0.26: -a <= 2 (v + 0.26); v <= 0.26: a <= 2 (0.26 - v)
+    np.testing.assert_allclose(P.A, [[-1.0, 0.0], [1.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(P.b, [2 * (0.1 + 0.26), 2 * (0.26 - 0.1)], atol=1e-12)
+    with pytest.raises(ValueError, match="lower"):
+        fscbf.barriers.StateBounds(3, 1.0, 0.5)
+    with pytest.raises(ValueError, match="index"):
+        fscbf.barriers.StateBounds(-1, 0.0, 1.0)
+
+
+def test_waypoint_follower_is_the_unicycle_law_towards_the_target_clipped():
+    from fscbf.nominal import UnicycleToGoal, WaypointFollower
+
+    target = jnp.array([[3.0, 1.0]])
+    env = Env(0.0, route=Group(target, jnp.zeros((1, 2))))
+    x = jnp.array([0.0, 0.0, 0.3, 0.1])
+    free = UnicycleToGoal(target[0], 2.0, 1.5, 3.0)(0.0, x)
+    fol = WaypointFollower(2.0, 1.5, 3.0, max_speed=100.0)(0.0, x, env)
+    np.testing.assert_allclose(fol, free, atol=1e-12)  # no clipping when the cap is far
+    capped = WaypointFollower(2.0, 1.5, 3.0, max_speed=0.26)(0.0, x, env)
+    np.testing.assert_allclose(capped, [3.0 * (0.26 - 0.1), free[1]], atol=1e-12)

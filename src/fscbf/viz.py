@@ -407,7 +407,7 @@ def plot_hospital(
     grid: Any,
     planned: np.ndarray,
     trajs: dict[str, Any],
-    snapshots: Sequence[int],
+    snapshots: dict[str, Sequence[int]],
     goal: Sequence[float],
     *,
     robot_radius: float = 0.18,
@@ -415,7 +415,7 @@ def plot_hospital(
     """Paper Fig. 2b-like: one panel per controller (`{registry name: Trajectory}` with
     `env` recorded: groups `"humans"` and `"hits"`), each with the map, the planned path
     (green), the driven path, the humans' tracks (blue) and, at the step indices
-    `snapshots`, the robot and its active ray hits, the nearest obstacle points (red).
+    `snapshots[name]`, the robot and its active ray hits, the nearest obstacle points (red).
     Orange crosses mark steps where the filter was infeasible."""
     plt = _plt()
     n = len(trajs)
@@ -436,7 +436,7 @@ def plot_hospital(
             ax.plot(x[bad, 0], x[bad, 1], "x", color="tab:orange", ms=4, label="infeasible")
         hits = np.asarray(tr.env["hits"].positions)
         act = np.asarray(tr.env["hits"].active)
-        for i, k in enumerate(snapshots):
+        for i, k in enumerate(snapshots[name]):
             k = min(int(k), len(x) - 1)
             pts = hits[k][act[k]]
             ax.plot(

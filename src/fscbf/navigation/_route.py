@@ -26,26 +26,39 @@ __all__ = ["Route", "advance"]
 
 
 def advance(
-    routes: Array, lengths: Array, pos: Array, index: Array, reach: float | Array
+    routes: Array,
+    lengths: Array,
+    pos: Array,
+    index: Array,
+    reach: float | Array,
+    loop: bool = False,
 ) -> tuple[Array, Array]:
     """Skip, from each follower's `index`, the consecutive waypoints within `reach` (m).
 
     **Arguments:** `routes: (N, L, 2)` (m; padded past `lengths` with the last real
     waypoint), `lengths: (N,)` int, the real waypoints, `pos: (N, 2)` (m), `index: (N,)`
-    int, the current targets.
+    int, the current targets; `loop` (static): the routes are closed, the last real
+    waypoint leads back to the first.
 
     **Returns:** `(index+, going)`: `index+: (N,)` the first waypoint from `index` not
-    within `reach` (the last real one when all are), `going: (N,)` False where every
-    remaining waypoint, the last included, is within `reach` (the route is done).
+    within `reach`; past the last real one, the last (open routes, `going` False: the route
+    is done) or, with `loop`, the first from waypoint 0 on (`going` stays True unless every
+    waypoint is within `reach`).
     """
     big_l = routes.shape[1]
     last = lengths - 1
     near = jnp.sum((routes - pos[:, None, :]) ** 2, axis=-1) < reach**2
     ls = jnp.arange(big_l)[None, :]
-    blocked = (ls >= index[:, None]) & (ls <= last[:, None]) & ~near
+    real = ls <= last[:, None]
+    blocked = (ls >= index[:, None]) & real & ~near
     going = jnp.any(blocked, axis=1)
     first = jnp.argmax(blocked, axis=1)
-    return jnp.where(going, first, last), going
+    if not loop:
+        return jnp.where(going, first, last), going
+    again = real & ~near  # wrapped around: the first waypoint from 0 not within reach
+    wrapped = jnp.any(again, axis=1)
+    new = jnp.where(going, first, jnp.where(wrapped, jnp.argmax(again, axis=1), last))
+    return new, going | wrapped
 
 
 def nearest_index(routes: Array, target: Array) -> Array:

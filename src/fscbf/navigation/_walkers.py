@@ -192,7 +192,8 @@ class Walkers(eqx.Module):
 
     **A step** (`dt`, s): (1) advance each target past every consecutive waypoint within
     `reach` (m) of the human; a human within `reach` of its *final* waypoint stops for
-    good (no looping); (2) semi-implicit Euler as in :meth:`SocialForce.step`:
+    good, unless `loop` (static: closed routes, the target wraps to the first waypoint
+    and the humans walk on for ever); (2) semi-implicit Euler as in :meth:`SocialForce.step`:
     $v^+ = \mathrm{cap}(v + \Delta t\,(F_\text{social} + F_\text{wall}))$, the speed capped
     at `model.max_speed_factor * desired_speed`, $v^+ = 0$ for stopped humans,
     $r^+ = r + \Delta t\, v^+$. (`model.goal_radius` is not used: the route logic decides
@@ -201,7 +202,8 @@ class Walkers(eqx.Module):
 
     **Fields:** `model`; `walls` (:class:`WallField`); `routes: (N, L, 2)` (m);
     `lengths: (N,)` int, the number of real waypoints; `desired_speed: (N,)` (m/s);
-    `reach` (m); `group` (static); `seed` (the seed of :meth:`random`, else `None`).
+    `reach` (m); `group` (static); `seed` (the seed of :meth:`random`, else `None`);
+    `loop` (static).
     """
 
     model: SocialForce
@@ -212,6 +214,7 @@ class Walkers(eqx.Module):
     reach: float
     group: str = eqx.field(static=True)
     seed: int | None = eqx.field(static=True)
+    loop: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -223,6 +226,7 @@ class Walkers(eqx.Module):
         reach: float = 0.5,
         group: str = "humans",
         seed: int | None = None,
+        loop: bool = False,
     ):
         routes = jnp.asarray(routes, dtype=jnp.result_type(float))
         if routes.ndim != 3 or routes.shape[2] != 2 or routes.shape[1] < 1:
@@ -262,6 +266,7 @@ class Walkers(eqx.Module):
         self.reach = float(reach)
         self.group = group
         self.seed = seed
+        self.loop = bool(loop)
 
     @property
     def size(self) -> int:
@@ -281,7 +286,7 @@ class Walkers(eqx.Module):
 
     def _advance(self, pos: Array, index: Array) -> tuple[Array, Array]:
         """`(index+, walking)` (:func:`~fscbf.navigation.advance`)."""
-        return advance(self.routes, self.lengths, pos, index, self.reach)
+        return advance(self.routes, self.lengths, pos, index, self.reach, self.loop)
 
     def _targets(self, index: Array) -> Array:
         return jnp.take_along_axis(self.routes, index[:, None, None], axis=1)[:, 0]
@@ -384,6 +389,7 @@ class Walkers(eqx.Module):
         reach: float = 0.5,
         group: str = "humans",
         avoid: tuple[tuple[tuple[float, float], float], ...] = (),
+        loop: bool = False,
     ) -> tuple[Walkers, Env]:
         """`n` humans with random routes on `map`, and their initial scene.
 
@@ -396,7 +402,9 @@ class Walkers(eqx.Module):
         would repeat an earlier waypoint exactly is nudged by 1e-6 m so the route
         waypoints stay distinct). The humans start at their starts walking at `speed`
         (m/s) towards their first target. `avoid`: `((point, radius), ...)` (m), discs no
-        human starts in (e.g. the robot's start).
+        human starts in (e.g. the robot's start). With `loop`, a last leg is planned back
+        to the start (its final point dropped: it is waypoint 0) and the humans walk their
+        closed routes for ever.
 
         **Returns:** `(walkers, env)`; `walkers.seed == seed`.
         """
@@ -449,6 +457,13 @@ class Walkers(eqx.Module):
                     )
                 route.append(path.waypoints[1:])
                 point = goal
+            if loop:
+                try:
+                    back = plan(cm, point, route[0][0], spacing=1.0)
+                except PlanningError:  # one-way reachability: walk it open instead
+                    back = None
+                if back is not None and len(back.waypoints) > 2:
+                    route.append(back.waypoints[1:-1])
             pts = np.concatenate(route)
             for k in range(1, len(pts)):  # keep the waypoints pairwise distinct
                 while np.any(np.all(pts[:k] == pts[k], axis=-1)):
@@ -467,5 +482,6 @@ class Walkers(eqx.Module):
             reach=reach,
             group=group,
             seed=seed,
+            loop=loop,
         )
         return walkers, walkers.initial_env()

@@ -734,7 +734,8 @@ class HospitalScenario(Scenario):
     """Paper case study 3 (section V-C, Fig. 2): a robot on a planned route across a
     hospital floor among walking humans. Step `dt` (s); `horizon` (s; absent: `time_factor`
     times the planned length over `robot.max_speed`); `goal_tolerance` (m); the rollout's
-    `on_infeasible` policy; `snapshot_times` (fractions of the run in [0, 1]) of the
+    `on_infeasible` policy; `snapshot_times` (fractions of the time to the goal, or of the
+    run, in [0, 1]) of the
     figure's obstacle points."""
 
     DEFAULT: ClassVar[Path] = _SCENARIOS / "hospital.toml"

@@ -90,7 +90,7 @@ class Scene(eqx.Module):
         p = self.dynamics.position(x)
         env = self.route.observe(env, p)
         h = env[HUMANS]
-        near = jnp.sum((h.positions - p) ** 2, axis=-1) <= self.sensing_range**2
+        near = jnp.sum((h.positions - p[None]) ** 2, axis=-1) <= self.sensing_range**2
         return env.replace(**{HUMANS: Group(h.positions, h.velocities, near)})
 
     def step(self, t: Array, env: Env, x: Array, u: Array, dt: Array) -> Env:
@@ -171,6 +171,7 @@ def _walkers(
         clearance=h.clearance,
         model=SocialForce(**dataclasses.asdict(sc.social_force)),
         avoid=(((float(start[0]), float(start[1])), h.start_clearance),),
+        loop=True,  # the humans walk for the whole run, as the paper's Gazebo actors
     )
 
 
@@ -342,7 +343,7 @@ def measure(m: _Batch, tr: Trajectory) -> dict[str, Array]:
     """
     p = tr.x[:, :2]
     steps = tr.status.shape[0]
-    dgoal = jnp.sqrt(jnp.sum((p - m.goal) ** 2, axis=-1))
+    dgoal = jnp.sqrt(jnp.sum((p - m.goal[None]) ** 2, axis=-1))
     at_goal = dgoal <= m.goal_tolerance
     reached = jnp.any(at_goal)
     k_goal = jnp.where(reached, jnp.argmax(at_goal), steps)
@@ -521,9 +522,12 @@ def run(
     files: dict[Path, Any] = {}
     figs = {"map": out / "hospital.png", "volume": out / "volume.png"}
     planned = np.asarray(setup.path.points)
-    frac = [min(setup.steps, round(f * setup.steps)) for f in sc.snapshot_times]
+    snaps = {}
+    for name, d in res["controllers"].items():  # fractions of the way to the goal
+        end = setup.steps if d["time_to_goal"] is None else round(d["time_to_goal"] / sc.dt)
+        snaps[name] = [min(setup.steps, round(f * end)) for f in sc.snapshot_times]
     viz.plot_hospital(
-        str(figs["map"]), setup.map, planned, trajs, frac, setup.goal, robot_radius=sc.robot.radius
+        str(figs["map"]), setup.map, planned, trajs, snaps, setup.goal, robot_radius=sc.robot.radius
     )
     series = []
     for name, d in res["controllers"].items():

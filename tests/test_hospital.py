@@ -1,0 +1,140 @@
+"""Case study 3 (paper V-C) on a short route of the built-in floor plan: the study's files,
+true-geometry metrics against a brute-force reference, the comparison over seeds against
+single runs, and errors before computing."""
+
+from __future__ import annotations
+
+import functools
+import json
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fscbf.cli import app
+from fscbf.navigation import PlanningError
+from fscbf.studies import hospital
+
+# out of the south-west ward through its door into the main corridor (about 10 m)
+SHORT = dict(start=(5.0, 3.2), goal=(10.0, 9.0), humans=3, dt=0.1, horizon=60.0)
+
+
+@functools.cache
+def _setup(seed: int = 0):
+    return hospital._setup_for(None, None, SHORT["start"], SHORT["goal"], 3, seed, 0.1, 60.0)
+
+
+@functools.cache
+def _run(tmp: str):
+    return hospital.run(tmp, seed=0, animate=False, **SHORT)
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hospital")
+    return out, _run(str(out))
+
+
+def test_run_writes_metrics_and_figures(ran) -> None:
+    out, _ = ran
+    on_disk = json.loads((out / "metrics.json").read_text())
+    assert on_disk["controllers"].keys() == {"cbf-qp", "fs-cbf-qp"}
+    for name, d in on_disk["controllers"].items():
+        assert d["reached_goal"], name
+        assert 0 < d["time_to_goal"] < 60.0
+        assert d["collisions_walls"] == 0 and d["min_wall_clearance"] > 0
+        assert d["path_length"] >= np.hypot(5.0, 5.8) - 0.3
+        assert d["wall_s_per_sim_s"] > 0
+        assert len(d["volume_exact"]["t"]) == len(d["volume_exact"]["value"]) > 10
+    assert on_disk["controllers"]["fs-cbf-qp"]["method"] == "chebyshev"
+    for f in ("hospital.png", "volume.png"):
+        assert (out / f).stat().st_size > 10_000
+
+
+def _reference(setup, tr) -> dict:
+    """The metrics by brute force in numpy: every occupied cell's square, every human."""
+    x = np.asarray(tr.x)[:, :2]
+    r, rh = setup.sc.robot.radius, setup.sc.humans.radius
+    at = np.linalg.norm(x - setup.goal[None], axis=1) <= setup.sc.goal_tolerance
+    k = int(np.argmax(at)) if at.any() else len(x) - 1
+    x = x[: k + 1]
+    res = setup.map.resolution
+    rc = np.argwhere(np.asarray(setup.map.occupied))
+    lo = rc[:, ::-1] * res + np.asarray(setup.map.origin[:2])[None]
+    wall = np.empty(len(x))
+    for i, p in enumerate(x):
+        q = np.clip(p[None], lo, lo + res)
+        wall[i] = np.min(np.linalg.norm(p[None] - q, axis=1))
+    hp = np.asarray(tr.env["humans"].positions)[: k + 1]
+    gap = np.linalg.norm(x[:, None] - hp, axis=2) - (r + rh)
+
+    def events(hit):
+        return int(hit[0].sum() + (hit[1:] & ~hit[:-1]).sum())
+
+    return {
+        "reached_goal": bool(at.any()),
+        "collisions_walls": events(wall < r),
+        "collisions_humans": events(gap < 0),
+        "min_wall_clearance": min(wall.min(), hospital.CLEARANCE_CAP) - r,
+        "min_human_gap": gap.min(),
+        "path_length": np.sum(np.linalg.norm(np.diff(x, axis=0), axis=1)),
+    }
+
+
+def test_measure_matches_brute_force_geometry() -> None:
+    setup = _setup()
+    # a closer human margin than the barrier's makes contacts likely: walk through them
+    ctrl = hospital.controller(setup, "cbf-qp")
+    tr = hospital.simulate(setup, ctrl)
+    got = hospital._scalars(hospital._measure(hospital._batch(setup, ctrl, True), tr))
+    ref = _reference(setup, tr)
+    for key, v in ref.items():
+        if isinstance(v, bool | int):
+            assert got[key] == v, key
+        else:
+            np.testing.assert_allclose(got[key], v, atol=1e-9, err_msg=key)
+    # humans drive into the robot sometimes (they ignore it): a made-up contact is counted
+    hp = np.array(tr.env["humans"].positions)
+    hp[5:9, 0] = np.asarray(tr.x)[5:9, :2]  # human 0 on the robot for 4 states
+    tr2 = eqx.tree_at(lambda t: t.env.groups["humans"].positions, tr, jnp.asarray(hp))
+    got2 = hospital._scalars(hospital._measure(hospital._batch(setup, ctrl, True), tr2))
+    assert got2["collisions_humans"] == _reference(setup, tr2)["collisions_humans"] >= 1
+
+
+def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
+    _, single = ran
+    res = hospital.compare(tmp_path, runs=2, seed=0, chunk=2, **SHORT)
+    assert (tmp_path / "compare.md").read_text().startswith("# Hospital comparison")
+    on_disk = json.loads((tmp_path / "compare.json").read_text())
+    assert on_disk["seeds"] == [0, 1]
+    for name in ("cbf-qp", "fs-cbf-qp"):
+        first = res["controllers"][name]["runs"][0]
+        one = single["controllers"][name]
+        for key in ("reached_goal", "infeasible_steps", "collisions_humans", "collisions_walls"):
+            assert first[key] == one[key], (name, key)
+        for key in ("time_to_goal", "path_length", "min_human_gap", "min_wall_clearance"):
+            np.testing.assert_allclose(first[key], one[key], rtol=1e-6, err_msg=key)
+        table = res["controllers"][name]["table"]
+        assert table["reached_goal"]["n"] == 2
+
+
+def test_bad_input_is_named_before_computing(tmp_path) -> None:
+    with pytest.raises(PlanningError, match=r"start .* (inside an obstacle|lethal)"):
+        hospital.run(tmp_path, start=(0.05, 0.05), goal=(10.0, 9.0), humans=1)
+    with pytest.raises(PlanningError, match=r"goal .* outside the map"):
+        hospital.run(tmp_path, start=(5.0, 3.2), goal=(50.0, 9.0), humans=1)
+    with pytest.raises(ValueError, match="humans"):
+        hospital.build(humans=0)
+    with pytest.raises(ValueError, match="seed"):
+        hospital.build(seed=-1)
+    with pytest.raises(ValueError, match=r"cbf|controller|unknown"):
+        hospital.run(tmp_path, controllers=("nonsense",))
+    assert not any(tmp_path.iterdir())
+    r = CliRunner().invoke(
+        app, ["hospital", "run", "--start", "0.05", "0.05", "--out", str(tmp_path)]
+    )
+    assert r.exit_code == 2 and "start" in r.output
+    r = CliRunner().invoke(app, ["hospital", "run", "--map", str(tmp_path / "none.yaml")])
+    assert r.exit_code == 2 and "none.yaml" in r.output
