@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_geometry.py
 	$(BIN)/python benchmarks/bench_fs.py
 	$(BIN)/python benchmarks/bench_compile.py --json results/bench/compile.json
+	$(BIN)/python benchmarks/bench_hospital.py --json results/bench/hospital.json
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

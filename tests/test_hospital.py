@@ -138,3 +138,17 @@ def test_bad_input_is_named_before_computing(tmp_path) -> None:
     assert r.exit_code == 2 and "start" in r.output
     r = CliRunner().invoke(app, ["hospital", "run", "--map", str(tmp_path / "none.yaml")])
     assert r.exit_code == 2 and "none.yaml" in r.output
+
+
+def test_animation_frames(tmp_path) -> None:
+    from PIL import Image
+
+    from fscbf import viz
+
+    setup = _setup()
+    tr = hospital._np(hospital.simulate(setup, hospital.controller(setup, "fs-cbf-qp")))
+    gif = tmp_path / "a.gif"
+    planned = np.asarray(setup.path.points)
+    viz.animate_hospital(str(gif), setup.map, planned, tr, setup.goal, title="t", max_frames=4)
+    with Image.open(gif) as im:
+        assert im.n_frames == 4

@@ -65,8 +65,10 @@ def test_route_progress_in_the_scene() -> None:
 
 
 def test_closed_routes_are_walked_for_ever() -> None:
+    """With the hospital scenario's wall repulsion (U0 = 5, R = 0.1) the humans walk
+    through the 1.2 m ward doors lap after lap and never leave the free space."""
     m = floor_plan()
-    walls = wall_field(m)
+    walls = wall_field(m, 5.0, 0.1)
     w, env = Walkers.random(m, 3, 5, legs=1, walls=walls, loop=True, avoid=(((10.0, 20.0), 3.0),))
     assert w.loop
     assert bool(
@@ -81,6 +83,7 @@ def test_closed_routes_are_walked_for_ever() -> None:
         idx = np.asarray(w.target_index(env))
         wrapped |= idx < prev
         prev = idx
+        assert np.all(m.is_free(np.asarray(env["humans"].positions)))
         assert bool(jnp.all(env["humans_target"].active))
     assert wrapped.all()  # every human came back to its start and walked on
     assert bool(jnp.all(jnp.linalg.norm(env["humans"].velocities, axis=1) > 0.1))

@@ -707,7 +707,9 @@ class WalkerParams(Section):
     """The walking humans (:meth:`fscbf.navigation.Walkers.random`): `count`, disc `radius`
     (m), the CBF's extra `margin` (m), `sensing_range` (m) within which a human adds a CBF
     row, HOCBF `alphas`, `desired_speed` (m/s), random route `legs`, waypoint `clearance`
-    from walls (m) and `start_clearance` from the robot's start (m)."""
+    from walls (m) and `start_clearance` from the robot's start (m); the wall repulsion
+    `wall_u0 exp(-d / wall_range)` (:func:`fscbf.navigation.wall_field`: strength in
+    m^2/s^2, range in m)."""
 
     count: int
     radius: float
@@ -718,8 +720,11 @@ class WalkerParams(Section):
     legs: int
     clearance: float
     start_clearance: float
+    wall_u0: float
+    wall_range: float
 
     def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "wall_u0", "wall_range")
         if self.count < 1:
             yield problem("count", "an integer >= 1", self.count)
         if self.legs < 1:

@@ -51,6 +51,7 @@ from ..navigation import (
     floor_plan,
     load_map,
     plan,
+    wall_field,
 )
 from ..navigation import Path as PlannedPath
 from ..nominal import WaypointFollower
@@ -171,6 +172,7 @@ def _walkers(
         clearance=h.clearance,
         model=SocialForce(**dataclasses.asdict(sc.social_force)),
         avoid=(((float(start[0]), float(start[1])), h.start_clearance),),
+        walls=wall_field(grid, h.wall_u0, h.wall_range),
         loop=True,  # the humans walk for the whole run, as the paper's Gazebo actors
     )
 
