@@ -8,6 +8,7 @@ import functools
 import json
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -103,19 +104,46 @@ def test_measure_matches_brute_force_geometry() -> None:
     assert got2["collisions_humans"] == _reference(setup, tr2)["collisions_humans"] >= 1
 
 
+def test_stacked_scenes_are_the_runs_scenes() -> None:
+    setups = [_setup(0), _setup(1)]
+    walkers, env = hospital._stack_scenes(setups)
+    for i, s in enumerate(setups):
+        w = jax.tree_util.tree_map(lambda a, i=i: a[i], walkers)
+        ref = s.scene.walkers
+        assert (w.loop, w.group, w.reach) == (ref.loop, ref.group, ref.reach)
+        n = ref.routes.shape[1]
+        np.testing.assert_array_equal(w.routes[:, :n], ref.routes)
+        np.testing.assert_array_equal(
+            w.routes[:, n:], np.repeat(ref.routes[:, -1:], w.routes.shape[1] - n, 1)
+        )
+        np.testing.assert_array_equal(w.lengths, ref.lengths)
+        e = jax.tree_util.tree_map(lambda a, i=i: a[i], env)
+        for name in s.env.names:
+            np.testing.assert_array_equal(e[name].positions, s.env[name].positions)
+
+
 def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
-    _, single = ran
+    _, single0 = ran
+    single1 = hospital.run(tmp_path / "one", seed=1, animate=False, **SHORT)
     res = hospital.compare(tmp_path, runs=2, seed=0, chunk=2, **SHORT)
     assert (tmp_path / "compare.md").read_text().startswith("# Hospital comparison")
     on_disk = json.loads((tmp_path / "compare.json").read_text())
     assert on_disk["seeds"] == [0, 1]
     for name in ("cbf-qp", "fs-cbf-qp"):
-        first = res["controllers"][name]["runs"][0]
-        one = single["controllers"][name]
-        for key in ("reached_goal", "infeasible_steps", "collisions_humans", "collisions_walls"):
-            assert first[key] == one[key], (name, key)
-        for key in ("time_to_goal", "path_length", "min_human_gap", "min_wall_clearance"):
-            np.testing.assert_allclose(first[key], one[key], rtol=1e-6, err_msg=key)
+        for i, single in enumerate((single0, single1)):
+            got = res["controllers"][name]["runs"][i]
+            one = single["controllers"][name]
+            for key in (
+                "reached_goal",
+                "infeasible_steps",
+                "collisions_humans",
+                "collisions_walls",
+            ):
+                assert got[key] == one[key], (name, i, key)
+            for key in ("time_to_goal", "path_length", "min_human_gap", "min_wall_clearance"):
+                np.testing.assert_allclose(
+                    got[key], one[key], rtol=1e-6, err_msg=f"{name} {i} {key}"
+                )
         table = res["controllers"][name]["table"]
         assert table["reached_goal"]["n"] == 2
 

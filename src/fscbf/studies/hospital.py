@@ -569,6 +569,8 @@ def _one_run(m: _Batch, p: dict[str, Array]) -> Trajectory:
     walkers = jax.tree_util.tree_map(lambda a: a[i], m.scene.walkers)
     env = jax.tree_util.tree_map(lambda a: a[i], m.env)
     m = eqx.tree_at(lambda b: (b.scene.walkers, b.env), m, (walkers, env))
+    if isinstance(m.ctrl, FSCBFQP):  # the FS row's scene rate: this run's humans
+        m = eqx.tree_at(lambda b: b.ctrl.env_rate, m, m.scene.rate)
     return _simulate(m)
 
 
@@ -581,7 +583,19 @@ def _stack_scenes(setups: Sequence[Setup]) -> tuple[Walkers, Env]:
         w = s.scene.walkers
         routes = np.asarray(w.routes)
         routes = np.concatenate([routes, np.repeat(routes[:, -1:], big_l - routes.shape[1], 1)], 1)
-        ws.append(Walkers(w.walls, routes, w.lengths, w.desired_speed, w.model, w.reach, w.group))
+        # every field but the seed (static, and different per run: it would split the tree)
+        ws.append(
+            Walkers(
+                w.walls,
+                routes,
+                w.lengths,
+                desired_speed=w.desired_speed,
+                model=w.model,
+                reach=w.reach,
+                group=w.group,
+                loop=w.loop,
+            )
+        )
     stack = lambda *a: jnp.stack([jnp.asarray(v) for v in a])  # noqa: E731
     return jax.tree_util.tree_map(stack, *ws), jax.tree_util.tree_map(
         stack, *[s.env for s in setups]
