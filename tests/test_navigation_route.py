@@ -74,18 +74,17 @@ def test_closed_routes_are_walked_for_ever() -> None:
     assert bool(
         jnp.all(jnp.linalg.norm(env["humans"].positions - jnp.array([[10.0, 20.0]]), axis=1) >= 3.0)
     )
-    step = jax.jit(lambda e: w.step(e.time, e, jnp.zeros(4), jnp.zeros(2), 0.05))
-    first = w.target_index(env)
-    wrapped = np.zeros(3, bool)
-    prev = np.asarray(first)
-    for _ in range(3000):  # 150 s: longer than one lap of a one-leg closed route
-        env = step(env)
-        idx = np.asarray(w.target_index(env))
-        wrapped |= idx < prev
-        prev = idx
-        assert np.all(m.is_free(np.asarray(env["humans"].positions)))
-        assert bool(jnp.all(env["humans_target"].active))
-    assert wrapped.all()  # every human came back to its start and walked on
+
+    def body(e, _):
+        e = w.step(e.time, e, jnp.zeros(4), jnp.zeros(2), 0.05)
+        return e, (w.target_index(e), e["humans"].positions, e["humans_target"].active)
+
+    # 150 s: longer than one lap of a one-leg closed route
+    env, (idx, pos, going) = jax.jit(lambda e: jax.lax.scan(body, e, None, length=3000))(env)
+    idx = np.asarray(idx)
+    assert np.all(np.asarray(going))
+    assert np.all(np.any(idx[1:] < idx[:-1], axis=0))  # every human came back and walked on
+    assert np.all(m.is_free(np.asarray(pos)))
     assert bool(jnp.all(jnp.linalg.norm(env["humans"].velocities, axis=1) > 0.1))
 
 

@@ -204,7 +204,10 @@ def test_property_verdict_and_solution(m, N, seed, scale):
     b = rng.normal(size=N) * scale
     u = rng.normal(size=m)
     res = padded_cbf_qp(A, b, u)
-    x, feasible = _daqp(np.eye(m), -u, A, b)
+    # the same QP with unit rows: daqp's absolute primal tolerance (1e-6) would otherwise
+    # accept violations of ~1e-6 / |a_i| at scale 1e-3 (found: m=1, N=3, seed=2**31-1)
+    nrm = np.linalg.norm(A, axis=1)
+    x, feasible = _daqp(np.eye(m), -u, A / nrm[:, None], b / nrm)
     assert (int(res.status) == QPStatus.SOLVED) == feasible
     if feasible:
         np.testing.assert_allclose(res.u, x, atol=1e-6 * max(1.0, np.abs(x).max()))
