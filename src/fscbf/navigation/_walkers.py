@@ -457,13 +457,9 @@ class Walkers(eqx.Module):
                     )
                 route.append(path.waypoints[1:])
                 point = goal
-            if loop:
-                try:
-                    back = plan(cm, point, route[0][0], spacing=1.0)
-                except PlanningError:  # one-way reachability: walk it open instead
-                    back = None
-                if back is not None and len(back.waypoints) > 2:
-                    route.append(back.waypoints[1:-1])
+            if loop:  # the way back exists: the grid's moves are symmetric
+                back = plan(cm, point, route[0][0], spacing=1.0)
+                route.append(back.waypoints[1:-1])
             pts = np.concatenate(route)
             for k in range(1, len(pts)):  # keep the waypoints pairwise distinct
                 while np.any(np.all(pts[:k] == pts[k], axis=-1)):

@@ -56,7 +56,7 @@ from ..navigation import (
 from ..navigation import Path as PlannedPath
 from ..nominal import WaypointFollower
 from ..scene import Env, Group
-from ..sim import ParameterTable, SweepResult, Trajectory, sweep
+from ..sim import Applied, ParameterTable, SweepResult, Trajectory, sweep
 from ._results import write_all
 from ._scenario import HospitalScenario
 
@@ -369,7 +369,7 @@ def measure(m: _Batch, tr: Trajectory) -> dict[str, Array]:
         "final_distance_to_goal": dgoal[jnp.minimum(k_goal, steps)],
         "infeasible_steps": jnp.sum(bad),
         "first_infeasible_time": jnp.where(jnp.any(bad), first_bad * m.dt, nan),
-        "fallback_steps": jnp.sum((tr.applied != 0) & counted),
+        "fallback_steps": jnp.sum((tr.applied != Applied.FILTER) & counted),
         "collisions_walls": _events(wall_hit),
         "collisions_humans": _events(human_hit),
         "collision_steps_walls": jnp.sum(wall_hit),
