@@ -108,3 +108,42 @@ def test_a_broken_scenario_is_refused_before_computing(tmp_path):
         assert res.exit_code != 0
         assert "fs.alpha_vv" in res.output and "alpha_v" in res.output
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (["crowd", "run", "--dt", "10"], "--dt"),
+        (["crowd", "run", "--dt", "0"], "--dt"),
+        (["crowd", "run", "--dt", "nan"], "--dt"),
+        (["crowd", "run", "--seed", "-1", "--table-scene", "1"], "--seed"),
+        (["crowd", "run", "--table-scene", "7"], "--table-scene"),
+        (["crowd", "run", "--time", "-1"], "--time"),
+        (["crowd", "run", "--time", "8"], "--time"),
+        (["crowd", "run", "--method", "nonsense"], "--method"),
+        (["crowd", "run", "--alpha-v", "-1"], "--alpha-v"),
+        (["crowd", "run", "--k-v", "inf"], "--k-v"),
+        (["crowd", "run", "--scenario", "/nonexistent.toml"], "--scenario"),
+        (["crowd", "table1", "--method", "nonsense"], "--method"),
+        (["crowd", "table1", "--dt", "10"], "--dt"),
+        (["crowd", "table1", "--seed", "-1"], "--seed"),
+        (["crowd", "kv-sweep", "--k-v", "-1"], "--k-v"),
+        (["hospital", "run", "--dt", "1", "--horizon", "0.5"], "--dt"),
+        (["hospital", "run", "--humans", "0"], "--humans"),
+        (["hospital", "compare", "--runs", "0"], "--runs"),
+    ],
+)
+def test_bad_options_are_named_before_computing(tmp_path, args, names):
+    out = tmp_path / "out"
+    res = runner.invoke(app, [*args, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert names in res.output and "Traceback" not in res.output
+    assert not out.exists()  # refused before anything was made
+
+
+def test_a_bad_output_folder_is_named(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    for cmd in (["three-circles"], ["crowd", "run"], ["hospital", "run"]):
+        res = runner.invoke(app, [*cmd, "--out", str(f)])
+        assert res.exit_code == 2 and "existing file" in res.output, res.output

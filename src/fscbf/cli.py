@@ -27,13 +27,62 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
+_DEBUG = {"on": False}
+
+
 @app.callback()
 def main(
     version: Annotated[
         bool, typer.Option("--version", callback=_version, is_eager=True, help="Show version.")
     ] = False,
+    debug: Annotated[
+        bool, typer.Option("--debug", help="Show the full traceback of an error.")
+    ] = False,
 ) -> None:
     """fscbf command line."""
+    _DEBUG["on"] = debug
+
+
+def _fail(hint: str, message: str) -> typer.BadParameter:
+    return typer.BadParameter(message, param_hint=hint)
+
+
+def _guarded(fn: Any) -> Any:
+    """A command whose library errors (bad values the studies refuse before computing)
+    end in a one-line message and exit code 2, not a traceback (`--debug` shows it)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        from .studies import ScenarioError
+
+        try:
+            return fn(*args, **kwargs)
+        except (typer.Exit, typer.Abort, typer.BadParameter):
+            raise
+        except (ValueError, ScenarioError) as err:
+            if _DEBUG["on"]:
+                raise
+            console.print(f"[red]Error:[/red] {err}", highlight=False)
+            raise typer.Exit(2) from None
+
+    return run
+
+
+def _out(value: Path) -> Path:
+    """`--out`: a folder that can be created and written, checked before any computing."""
+    from .studies._results import check_out
+
+    try:
+        return check_out(value, create=False)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+
+
+def _in_horizon(hint: str, values: Any, horizon: float) -> None:
+    for v in values or ():
+        if not 0 <= v <= horizon:
+            raise _fail(hint, f"must be a time in [0, {horizon:g}] s (the horizon); got {v}")
 
 
 def _x64(enable: bool) -> None:
@@ -75,8 +124,9 @@ def _print_summary(title: str, summary: dict) -> None:
 
 
 @app.command()
+@_guarded
 def demo(
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/demo"),
+    out: Out = Path("results/demo"),
     animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
 ) -> None:
     """The crowd scene (paper Fig. 5) for k_v = 2.5 under the CBF-QP and the FS-CBF-QP:
@@ -94,9 +144,32 @@ crowd_app = typer.Typer(
 app.add_typer(crowd_app, name="crowd")
 
 Controllers = Annotated[str, typer.Option(help="'cbf-qp', 'fs-cbf-qp' or 'both'.")]
+FS_METHODS = ("ellipsoid", "chebyshev", "exact", "smooth")
+
+
+def _method(value: str | None) -> str | None:
+    if value is not None and value not in FS_METHODS:
+        raise typer.BadParameter(f"must be one of {', '.join(FS_METHODS)}; got {value!r}")
+    return value
+
+
 Method = Annotated[
-    str | None, typer.Option(help="FS volume estimator: ellipsoid, chebyshev, exact, smooth.")
+    str | None,
+    typer.Option(
+        callback=_method, help="FS volume estimator: ellipsoid, chebyshev, exact or smooth."
+    ),
 ]
+
+
+def _gain(value: float | None) -> float | None:
+    if value is not None and not (0 < value < float("inf")):
+        raise typer.BadParameter(f"must be a positive finite number; got {value}")
+    return value
+
+
+Gain = Annotated[float | None, typer.Option(callback=_gain)]
+Out = Annotated[Path, typer.Option(callback=_out, help="Output folder (created).")]
+Seed = Annotated[int, typer.Option(min=0, help="Seed of the random draws (>= 0).")]
 
 
 def _positive(value: float | None) -> float | None:
@@ -112,19 +185,31 @@ Dt = Annotated[
 Scenario = Annotated[Path | None, typer.Option(help="Scenario TOML (default: built-in).")]
 
 
+def _crowd_dt(dt: float | None, horizon: float) -> None:
+    if dt is not None and dt > horizon:
+        raise _fail("--dt", f"must be at most the horizon, {horizon:g} s; got {dt}")
+
+
 @crowd_app.command("run")
+@_guarded
 def crowd_run(
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/crowd"),
+    out: Out = Path("results/crowd"),
     controller: Controllers = "both",
-    k_v: Annotated[float | None, typer.Option(help="Nominal speed gain k_v.")] = None,
-    k_x: Annotated[float | None, typer.Option(help="Nominal position gain k_x.")] = None,
-    alpha_v: Annotated[float | None, typer.Option(help="FS barrier gain alpha_V.")] = None,
+    k_v: Annotated[
+        float | None, typer.Option(callback=_gain, help="Nominal speed gain k_v.")
+    ] = None,
+    k_x: Annotated[
+        float | None, typer.Option(callback=_gain, help="Nominal position gain k_x.")
+    ] = None,
+    alpha_v: Annotated[
+        float | None, typer.Option(callback=_gain, help="FS barrier gain alpha_V (1/s).")
+    ] = None,
     method: Method = None,
     dt: Dt = None,
     table_scene: Annotated[
         int | None, typer.Option(help="Draw start and gains from this Table 1 scene (1-3).")
     ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the --table-scene draw.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the --table-scene draw.")] = 0,
     animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
     time: Annotated[
         list[float] | None, typer.Option(help="Times of the polygon panels (repeatable).")
@@ -140,7 +225,12 @@ def crowd_run(
         raise typer.BadParameter(
             f"must be one of {sorted(kinds)}; got {controller!r}", param_hint="--controller"
         )
-    _scenario(CrowdScenario, scenario)
+    sc = _scenario(CrowdScenario, scenario)
+    _crowd_dt(dt, sc.horizon)
+    _in_horizon("--time", time, sc.horizon)
+    if table_scene is not None and table_scene not in {t.scene for t in sc.table1.scenes}:
+        scenes = sorted(t.scene for t in sc.table1.scenes)
+        raise _fail("--table-scene", f"must be one of {scenes}; got {table_scene}")
     _x64(True)
     summary = study.run(
         out,
@@ -160,10 +250,11 @@ def crowd_run(
 
 
 @crowd_app.command("table1")
+@_guarded
 def crowd_table1(
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/table1"),
+    out: Out = Path("results/table1"),
     samples: Annotated[int, typer.Option(min=1, help="Samples per scene.")] = 100,
-    seed: Annotated[int, typer.Option(help="Seed of the samples.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the samples.")] = 0,
     method: Method = None,
     dt: Dt = None,
     scenario: Scenario = None,
@@ -174,9 +265,10 @@ def crowd_table1(
 
     from .studies import crowd as study
 
+    sc = _scenario(CrowdScenario, scenario)
+    _crowd_dt(dt, sc.horizon)
     _x64(True)
     with Progress(console=console) as bar:
-        sc = _scenario(CrowdScenario, scenario)
         task = bar.add_task("Table 1", total=len(sc.table1.scenes))
 
         def tick(msg: str) -> None:
@@ -200,8 +292,9 @@ def crowd_table1(
 
 
 @crowd_app.command("kv-sweep")
+@_guarded
 def crowd_kv_sweep(
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/kv_sweep"),
+    out: Out = Path("results/kv_sweep"),
     k_v: Annotated[list[float] | None, typer.Option(help="Gains (repeatable).")] = None,
     method: Method = None,
     dt: Dt = None,
@@ -210,7 +303,11 @@ def crowd_kv_sweep(
     """Fig. 5 a-b: both controllers for k_v in {1, 1.5, 2.5} (or the given ones)."""
     from .studies import crowd as study
 
-    _scenario(CrowdScenario, scenario)
+    sc = _scenario(CrowdScenario, scenario)
+    _crowd_dt(dt, sc.horizon)
+    for v in k_v or ():
+        if not (0 < v < float("inf")):
+            raise _fail("--k-v", f"must be positive finite gains; got {v}")
     _x64(True)
     res = study.kv_sweep(
         out,
@@ -233,8 +330,9 @@ def crowd_kv_sweep(
 
 
 @app.command("three-circles")
+@_guarded
 def three_circles_cmd(
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/three_circles"),
+    out: Out = Path("results/three_circles"),
     scenario: Annotated[
         Path | None, typer.Option(help="Scenario TOML (default: built-in three circles).")
     ] = None,
@@ -305,8 +403,9 @@ def _hospital_call(fn: Any, **kwargs: Any) -> Any:
 
 
 @hospital_app.command("run")
+@_guarded
 def hospital_run(
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/hospital"),
+    out: Out = Path("results/hospital"),
     map_path: MapPath = None,
     start: Point = None,
     goal: Point = None,
@@ -326,6 +425,8 @@ def hospital_run(
 
     kinds = _kinds(controller)
     _scenario(HospitalScenario, scenario)
+    if dt is not None and horizon is not None and dt > horizon:
+        raise _fail("--dt", f"must be at most --horizon, {horizon:g} s; got {dt}")
     _x64(True)
     res = _hospital_call(
         study.run,
@@ -370,8 +471,9 @@ def hospital_run(
 
 
 @hospital_app.command("compare")
+@_guarded
 def hospital_compare(
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/hospital_compare"),
+    out: Out = Path("results/hospital_compare"),
     runs: Annotated[int, typer.Option(min=1, help="Number of seeds (scenes).")] = 20,
     seed: Annotated[int, typer.Option(min=0, help="First seed; runs use seed .. seed+R-1.")] = 0,
     map_path: MapPath = None,
@@ -392,6 +494,8 @@ def hospital_compare(
     from .studies import hospital as study
 
     _scenario(HospitalScenario, scenario)
+    if dt is not None and horizon is not None and dt > horizon:
+        raise _fail("--dt", f"must be at most --horizon, {horizon:g} s; got {dt}")
     _x64(True)
     with Progress(console=console) as bar:
         tasks: dict[str, Any] = {}

@@ -34,7 +34,7 @@ from ..humans import Crowd, SocialForce
 from ..nominal import UnicycleToGoal
 from ..scene import Env
 from ..sim import ParameterTable, SweepResult, Trajectory, sweep
-from ._results import write_all
+from ._results import check_out, result_set, write_text
 from ._scenario import CrowdScenario, PaperTimes, Table1Scene
 
 #: the sampled quantities of Table 1, in column order
@@ -252,6 +252,7 @@ def table1(
     sc = CrowdScenario.load(scenario)
     dt = sc.dt if dt is None else float(dt)
     _steps(sc, dt)
+    check_out(out)
     setup = build(sc)
     method = method or sc.fs.method
     runs: dict[str, AbstractFilter] = {"cbf-qp": controller(setup, "cbf-qp")}
@@ -310,15 +311,10 @@ def table1(
     w = csv.writer(buf)
     w.writerow(["scene", "sample", *PARAMS, "controller", "alpha_v", "T", "end", "min_h"])
     w.writerows(rows)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_all(
-        {
-            out / "table1.json": json.dumps(res, indent=2),
-            out / "table1.md": _table1_markdown(res, [s.paper for s in sc.table1.scenes]),
-            out / "samples.csv": buf.getvalue(),
-        }
-    )
+    with result_set(out) as stage:
+        write_text(stage / "table1.json", json.dumps(res, indent=2))
+        write_text(stage / "table1.md", _table1_markdown(res, [s.paper for s in sc.table1.scenes]))
+        write_text(stage / "samples.csv", buf.getvalue())
     return res
 
 
@@ -393,8 +389,7 @@ def run(
         x0 = x0.copy()
         x0[[0, 1, 3]] = drawn[:3]
         kx, kv = drawn[3], drawn[4]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out(out)
     goal = np.asarray(sc.goal, float)
     trajs: dict[str, Any] = {}
     summary: dict[str, Any] = {
@@ -421,38 +416,39 @@ def run(
         summary["controllers"][name] = d
         trajs[name] = _np(tr)
     zones = [(c, sc.obstacles.safe_distance) for c in sc.obstacles.centers]
-    figs = {
-        "paths": out / "paths.png",
-        "polygons": out / "polygons.png",
-        "volume": out / "volume.png",
-    }
-    viz.plot_crowd_paths(
-        str(figs["paths"]),
-        trajs,
-        zones,
-        goal,
-        title=f"k_v = {float(kv):.2f}, k_x = {float(kx):.2f}",
-    )
-    viz.plot_polygon_grid(str(figs["polygons"]), trajs, times or sc.snapshot_times)
-    series = []
-    for name, tr in trajs.items():
-        k = int(tr.steps_run)
-        t = np.asarray(tr.t)[:k]
-        series.append((name, "exact", t, _exact_area(tr)[:k]))
-        if CONTROLLERS[name] is FSCBFQP:
-            est = f"{method or sc.fs.method} estimate"
-            series.append((name, est, t, np.asarray(tr.fs.volume)[:k]))
-    viz.plot_volume_series(str(figs["volume"]), series)
+    names = {"paths": "paths.png", "polygons": "polygons.png", "volume": "volume.png"}
     if animate:
+        names.update({f"animation {n}": f"crowd_{n}.gif" for n in trajs})
+    with result_set(out) as stage:
+        viz.plot_crowd_paths(
+            str(stage / names["paths"]),
+            trajs,
+            zones,
+            goal,
+            title=f"k_v = {float(kv):.2f}, k_x = {float(kx):.2f}",
+        )
+        viz.plot_polygon_grid(str(stage / names["polygons"]), trajs, times or sc.snapshot_times)
+        series = []
         for name, tr in trajs.items():
-            path = out / f"crowd_{name}.gif"
-            label = CONTROLLERS[name].label
-            viz.animate_crowd(
-                str(path), tr, zones, goal, title=label, safe_distance=sc.humans.safe_distance
-            )
-            figs[f"animation {name}"] = path
-    summary["figures"] = {k: str(v) for k, v in figs.items()}
-    write_all({out / "summary.json": json.dumps(summary, indent=2)})
+            k = int(tr.steps_run)
+            t = np.asarray(tr.t)[:k]
+            series.append((name, "exact", t, _exact_area(tr)[:k]))
+            if CONTROLLERS[name] is FSCBFQP:
+                est = f"{method or sc.fs.method} estimate"
+                series.append((name, est, t, np.asarray(tr.fs.volume)[:k]))
+        viz.plot_volume_series(str(stage / names["volume"]), series)
+        if animate:
+            for name, tr in trajs.items():
+                viz.animate_crowd(
+                    str(stage / names[f"animation {name}"]),
+                    tr,
+                    zones,
+                    goal,
+                    title=CONTROLLERS[name].label,
+                    safe_distance=sc.humans.safe_distance,
+                )
+        summary["figures"] = {k: str(out / v) for k, v in names.items()}
+        write_text(stage / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 
@@ -472,6 +468,7 @@ def kv_sweep(
     dt = sc.dt if dt is None else float(dt)
     _steps(sc, dt)
     grid = ParameterTable.grid(k_v=k_vs)
+    check_out(out)
     setup = build(sc)
     goal = np.asarray(sc.goal, float)
     res: dict[str, Any] = {"dt": dt, "k_v": list(k_vs), "runs": []}
@@ -494,11 +491,9 @@ def kv_sweep(
                     "min_barrier_value": float(r.metrics["min_h"][i]),
                 }
             )
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     zones = [(c, sc.obstacles.safe_distance) for c in sc.obstacles.centers]
-    png = out / "kv_sweep.png"
-    viz.plot_kv_sweep(str(png), paths, zones, goal)
-    res["figure"] = str(png)
-    write_all({out / "kv_sweep.json": json.dumps(res, indent=2)})
+    with result_set(out) as stage:
+        viz.plot_kv_sweep(str(stage / "kv_sweep.png"), paths, zones, goal)
+        res["figure"] = str(Path(out) / "kv_sweep.png")
+        write_text(stage / "kv_sweep.json", json.dumps(res, indent=2))
     return res

@@ -57,7 +57,7 @@ from ..navigation import Path as PlannedPath
 from ..nominal import WaypointFollower
 from ..scene import Env, Group
 from ..sim import Applied, ParameterTable, SweepResult, Trajectory, sweep
-from ._results import write_all
+from ._results import check_out, result_set, write_text
 from ._scenario import HospitalScenario
 
 __all__ = ["Scene", "Setup", "build", "compare", "controller", "measure", "run", "simulate"]
@@ -467,6 +467,7 @@ def run(
         from ..geometry import estimator
 
         estimator(method)
+    check_out(out)
     setup = _setup_for(scenario, map_path, start, goal, humans, seed, dt, horizon)
     sc = setup.sc
     say = progress or (lambda s: None)
@@ -519,18 +520,14 @@ def run(
             f" collisions humans/walls={d['collisions_humans']}/{d['collisions_walls']}"
             f" ({d['wall_s_per_sim_s']:.3f} s wall per s simulated)"
         )
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    files: dict[Path, Any] = {}
-    figs = {"map": out / "hospital.png", "volume": out / "volume.png"}
     planned = np.asarray(setup.path.points)
     snaps = {}
     for name, d in res["controllers"].items():  # fractions of the way to the goal
         end = setup.steps if d["time_to_goal"] is None else round(d["time_to_goal"] / sc.dt)
         snaps[name] = [min(setup.steps, round(f * end)) for f in sc.snapshot_times]
-    viz.plot_hospital(
-        str(figs["map"]), setup.map, planned, trajs, snaps, setup.goal, robot_radius=sc.robot.radius
-    )
+    names = {"map": "hospital.png", "volume": "volume.png"}
+    if animate:
+        names.update({f"animation {n}": f"hospital_{n}.gif" for n in trajs})
     series = []
     for name, d in res["controllers"].items():
         v = d["volume_exact"]
@@ -539,24 +536,31 @@ def run(
             e = d["volume_estimate"]
             est = np.asarray(e["value"], dtype=float)
             series.append((name, f"{d['method']} estimate", np.asarray(e["t"]), est))
-    viz.plot_volume_series(str(figs["volume"]), series)
-    if animate:
-        for name, tr in trajs.items():
-            path = out / f"hospital_{name}.gif"
-            viz.animate_hospital(
-                str(path),
-                setup.map,
-                planned,
-                tr,
-                setup.goal,
-                title=CONTROLLERS[name].label,
-                robot_radius=sc.robot.radius,
-                human_radius=sc.humans.radius,
-            )
-            figs[f"animation {name}"] = path
-    res["figures"] = {k: str(v) for k, v in figs.items()}
-    files[out / "metrics.json"] = json.dumps(res, indent=2)
-    write_all(files)
+    with result_set(out) as stage:
+        viz.plot_hospital(
+            str(stage / names["map"]),
+            setup.map,
+            planned,
+            trajs,
+            snaps,
+            setup.goal,
+            robot_radius=sc.robot.radius,
+        )
+        viz.plot_volume_series(str(stage / names["volume"]), series)
+        if animate:
+            for name, tr in trajs.items():
+                viz.animate_hospital(
+                    str(stage / names[f"animation {name}"]),
+                    setup.map,
+                    planned,
+                    tr,
+                    setup.goal,
+                    title=CONTROLLERS[name].label,
+                    robot_radius=sc.robot.radius,
+                    human_radius=sc.humans.radius,
+                )
+        res["figures"] = {k: str(Path(out) / v) for k, v in names.items()}
+        write_text(stage / "metrics.json", json.dumps(res, indent=2))
     return res
 
 
@@ -718,6 +722,7 @@ def compare(
 
         estimator(method)
     say = progress or (lambda s, i, n: None)
+    check_out(out)
     first = _setup_for(scenario, map_path, start, goal, humans, seed, dt, horizon)
     setups = [first]
     for s in range(seed + 1, seed + runs):
@@ -777,12 +782,7 @@ def compare(
         if isinstance(ctrl, FSCBFQP):
             entry.update(method=ctrl.method, alpha_v=float(ctrl.alpha_v))
         res["controllers"][name] = entry
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_all(
-        {
-            out / "compare.json": json.dumps(res, indent=2),
-            out / "compare.md": _compare_markdown(res),
-        }
-    )
+    with result_set(out) as stage:
+        write_text(stage / "compare.json", json.dumps(res, indent=2))
+        write_text(stage / "compare.md", _compare_markdown(res))
     return res

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
@@ -16,7 +15,7 @@ from ..barriers import Circle
 from ..dynamics import SingleIntegrator2D
 from ..nominal import GoToGoal
 from ..sim import Trajectory
-from ._results import write_all
+from ._results import check_out, result_set, write_text
 from ._scenario import ThreeCirclesScenario
 
 __all__ = ["build", "run", "simulate"]
@@ -46,8 +45,7 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike | None = None) -> di
     from ..viz import plot_trajectory_figure
 
     sc = ThreeCirclesScenario.load(scenario)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out(out)
     t_start = time.perf_counter()
     traj = simulate(sc)
     traj.x.block_until_ready()
@@ -68,15 +66,6 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike | None = None) -> di
                 "u": np.asarray(traj.u[k]),
             }
         )
-    png = out / "trajectory.png"
-    plot_trajectory_figure(
-        str(png),
-        x,
-        [(o.center, o.radius) for o in sc.obstacles],
-        sc.goal,
-        snaps,
-        title="CBF-QP: single integrator, three circles",
-    )
     solved = status == StepStatus.SOLVED
     summary = {
         "scenario": sc.name,
@@ -89,7 +78,16 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike | None = None) -> di
         "min_barrier_value": float(h.min()),
         "max_active_rows": int(np.asarray(traj.num_active).max()),
         "rollout_wall_s_incl_compile": wall,
-        "figure": str(png),
+        "figure": str(out / "trajectory.png"),
     }
-    write_all({out / "summary.json": json.dumps(summary, indent=2)})
+    with result_set(out) as stage:
+        plot_trajectory_figure(
+            str(stage / "trajectory.png"),
+            x,
+            [(o.center, o.radius) for o in sc.obstacles],
+            sc.goal,
+            snaps,
+            title="CBF-QP: single integrator, three circles",
+        )
+        write_text(stage / "summary.json", json.dumps(summary, indent=2))
     return summary
