@@ -397,3 +397,24 @@ def test_estimator_registry():
     assert isinstance(out, fscbf.geometry.VolumeResult) and out.volume.shape == ()
     with pytest.raises(ValueError, match="unknown option"):
         estimator("exact")(P, box=None)
+
+
+def test_no_live_rows_is_the_whole_space():
+    """No rows at all (N = 0; padded to one masked row, so the all-masked path too):
+    unbounded, for every method and the geometry routines, never a crash (N = 0 used to
+    fail in a max over no rows)."""
+    rows = 0
+    from fscbf.geometry import bounding_box, chebyshev_ball, diagnose, inscribed_ellipsoid
+
+    P = Polytope(jnp.ones((rows, 2)), jnp.ones(rows), jnp.zeros(rows, bool))
+    for method in METHODS:
+        opts = {"key": jax.random.key(0)} if method == "monte_carlo" else {}
+        r = fscbf.volume_result(P, method, **opts)
+        assert int(r.status) == GeometryStatus.UNBOUNDED and float(r.volume) == np.inf, method
+    assert int(chebyshev_ball(P).status) == GeometryStatus.UNBOUNDED
+    assert int(inscribed_ellipsoid(P).status) == GeometryStatus.UNBOUNDED
+    assert int(bounding_box(P)[2]) == GeometryStatus.UNBOUNDED
+    d = diagnose(P)
+    assert not bool(d.empty) and d.conflict.shape == (rows,)
+    res = fscbf.cbf_qp(P, jnp.array([0.3, -0.2]))
+    np.testing.assert_allclose(res.u, [0.3, -0.2])

@@ -97,6 +97,20 @@ class Polytope(eqx.Module):
         """Whether `u: (m,)` satisfies every live row to within `tol`; a bool scalar."""
         return jnp.all(self.residual(u) <= tol)
 
+    def padded(self, rows: int) -> Polytope:
+        """The same set with masked zero rows appended up to `rows` rows (unchanged when it
+        has as many): a fixed shape for batching, and at least one row for the geometry
+        routines (no rows at all is the whole space: unbounded)."""
+        extra = rows - self.num_rows
+        if extra <= 0:
+            return self
+        pad = jnp.zeros((extra, self.dim), self.A.dtype)
+        return Polytope(
+            jnp.concatenate([self.A, pad]),
+            jnp.concatenate([self.b, jnp.zeros(extra, self.b.dtype)]),
+            jnp.concatenate([self.mask, jnp.zeros(extra, bool)]),
+        )
+
     def normalized(self) -> Polytope:
         """The same set with each row scaled to unit norm (zero rows kept as they are)."""
         A, b, _, _ = normalize_rows(self.A, self.b)

@@ -51,6 +51,7 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     LP's optimum: the largest `r` with `a_i c + ||a_i|| r <= b_i`). Differentiable in
     `P.A` and `P.b`.
     """
+    P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
     rows = clean_rows(P)
     N, m = P.A.shape
     G = jnp.concatenate([rows.a, jnp.ones((N, 1), rows.a.dtype)], axis=1)
@@ -92,6 +93,7 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     `status` is `EMPTY` (bounds NaN-free but meaningless: `lo > hi` is not guaranteed),
     `UNBOUNDED` (some bound infinite), `OK`, or `BAD_INPUT`. Not differentiated.
     """
+    P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
     rows = clean_rows(jax.lax.stop_gradient(P))
     m = P.A.shape[1]
     dirs = jnp.concatenate([jnp.eye(m, dtype=rows.a.dtype), -jnp.eye(m, dtype=rows.a.dtype)])

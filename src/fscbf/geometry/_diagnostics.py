@@ -35,6 +35,8 @@ class Diagnostics(eqx.Module):
 @eqx.filter_jit
 def diagnose(P: Polytope) -> Diagnostics:
     """Compatibility diagnostics of the polytope `P` (`A: (N, m)`, `b: (N,)`)."""
+    n = P.num_rows
+    P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
     rows = clean_rows(P)
     ball = chebyshev_ball(P)
     zero_conflict = P.mask & (jnp.sum(P.A * P.A, axis=1) == 0) & (P.b < 0)
@@ -46,5 +48,5 @@ def diagnose(P: Polytope) -> Diagnostics:
     )
     margin = jnp.where(rows.empty_zero_row, -jnp.inf, ball.radius)
     return Diagnostics(
-        empty=empty, margin=margin, center=ball.center, conflict=conflict, status=ball.status
+        empty=empty, margin=margin, center=ball.center, conflict=conflict[:n], status=ball.status
     )

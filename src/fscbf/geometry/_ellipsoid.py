@@ -400,6 +400,7 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     least-violating centre; 0 for bad input). `iterations` counts the Newton steps of
     both phases. Differentiable in `P.A`, `P.b` by implicit differentiation.
     """
+    P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
     N, m = P.A.shape
     rows_d = clean_rows(P)  # differentiable: phase II and its VJP
     rows = jax.lax.stop_gradient(rows_d)

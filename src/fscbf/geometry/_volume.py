@@ -153,7 +153,8 @@ def volume_result(P: Polytope, method: str = "exact", **options: Any) -> VolumeR
     if not isinstance(P, Polytope):
         raise TypeError(f"`P` must be a fscbf.Polytope; got {type(P).__name__}.")
     estimator(method).check(options, P.A.shape[1])
-    return _volume_result(P, method, **options)
+    # no rows: the whole space (unbounded), not a crash
+    return _volume_result(P.padded(1), method, **options)
 
 
 def volume(P: Polytope, method: str = "exact", **options: Any) -> Array:
