@@ -418,3 +418,29 @@ def test_no_live_rows_is_the_whole_space():
     assert not bool(d.empty) and d.conflict.shape == (rows,)
     res = fscbf.cbf_qp(P, jnp.array([0.3, -0.2]))
     np.testing.assert_allclose(res.u, [0.3, -0.2])
+
+
+def test_ellipsoid_in_float32_converges_and_matches_float64():
+    """float32 tolerances (duality gap 1e-4, final decrement 1e-3): the unit square and
+    random bounded polygons converge with OK to within 1e-4 of float64, and the gradient is
+    finite; where float32 cannot finish, the status says NOT_CONVERGED, never OK with a
+    wrong value. (It used to be NOT_CONVERGED even on the unit square.)"""
+    sq = Polytope(jnp.asarray(np.r_[np.eye(2), -np.eye(2)], jnp.float32), jnp.ones(4, jnp.float32))
+    r = fscbf.volume_result(sq, "ellipsoid")
+    assert int(r.status) == GeometryStatus.OK and r.volume.dtype == jnp.float32
+    assert abs(float(r.volume) / np.pi - 1) < 1e-4
+    g = jax.grad(lambda b: fscbf.volume(Polytope(sq.A, b), "ellipsoid"))(sq.b)
+    np.testing.assert_allclose(np.asarray(g), np.pi / 2, rtol=1e-3)
+    rng = np.random.default_rng(0)
+    ok = 0
+    for _ in range(60):
+        A, b = random_polytope(rng, 2, 8)
+        r64 = fscbf.volume_result(Polytope(jnp.asarray(A), jnp.asarray(b)), "ellipsoid")
+        P32 = Polytope(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32))
+        r32 = fscbf.volume_result(P32, "ellipsoid")
+        assert int(r64.status) == GeometryStatus.OK
+        assert int(r32.status) in (GeometryStatus.OK, GeometryStatus.NOT_CONVERGED)
+        if int(r32.status) == GeometryStatus.OK:
+            ok += 1
+            assert abs(float(r32.volume) / float(r64.volume) - 1) < 1e-4
+    assert ok >= 55

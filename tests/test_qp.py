@@ -211,3 +211,36 @@ def test_property_verdict_and_solution(m, N, seed, scale):
     assert (int(res.status) == QPStatus.SOLVED) == feasible
     if feasible:
         np.testing.assert_allclose(res.u, x, atol=1e-6 * max(1.0, np.abs(x).max()))
+
+
+def test_float32_long_step_on_nearly_dependent_rows_is_feasible():
+    """The FS-CBF-QP's lifted QP at the crowd scene's first step, in float32: a long step
+    (slack z_3 ~ -813) on active rows that are nearly dependent (the FS row is within 3e-3
+    of the span of two box rows). The step-by-step updates drifted 0.78 off the box row
+    omega <= 2 with status SOLVED; the final working-set solve puts it back, and a wrong
+    answer would read NOT_CONVERGED, never SOLVED."""
+    rows = [[4.0000005, 4.1599994], [2.0000002, 4.1599998], [3.9999998, -3.1200006],
+            [1.9999998, -3.1200004], [5.4000001, 1.2999994], [5.4000001, -0.7800004],
+            [6.4000001, 1.5599993], [6.4000001, -1.0400006], [6.4000001, 2.3399992],
+            [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]  # fmt: skip
+    b = [37.500004, 22.299997, 24.060007, 8.860003, -1.299995, -3.006791, 17.020004,
+         14.620003, 22.420013, 2.0, 2.0, 2.0, 2.0]  # fmt: skip
+    lgv, drift, V, u_ref = (
+        np.array([-20.430433, 0.934964]),
+        -72.88176,
+        4.442077,
+        [6.750002, 0.927294],
+    )
+    A = np.c_[np.array(rows), np.zeros(len(rows))]
+    A = np.r_[A, [[-lgv[0], -lgv[1], 1 / np.sqrt(1000.0)]]]
+    b = np.r_[b, drift + (V - 0.01)]
+    z_ref = np.r_[u_ref, 0.0]
+    ref, feasible = _daqp(
+        np.eye(3), -z_ref, A / np.linalg.norm(A, axis=1)[:, None], b / np.linalg.norm(A, axis=1)
+    )
+    assert feasible
+    P = Polytope(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32))
+    res = cbf_qp(P, jnp.asarray(z_ref, jnp.float32))
+    assert int(res.status) == QPStatus.SOLVED
+    assert float(jnp.max(P.residual(res.u) / jnp.linalg.norm(P.A, axis=1))) <= 1e-4
+    np.testing.assert_allclose(np.asarray(res.u), ref, rtol=1e-5, atol=1e-4)

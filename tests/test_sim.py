@@ -240,3 +240,27 @@ def test_nan_midway_gives_status_not_crash(policy):
     assert status[first] == StepStatus.BAD_INPUT
     assert np.all(np.isfinite(np.asarray(traj.x)))
     assert float(traj.run_time) == pytest.approx(first * 0.1)
+
+
+def test_fs_rows_dropped_are_counted_and_warned(monkeypatch):
+    """A step that solves without its FS row (the volume not OK) is a plain CBF-QP step:
+    counted by `Trajectory.fs_dropped` and warned about once, never silent. (A one-step cap
+    on the ellipsoid's Newton loop makes every volume NOT_CONVERGED; seven obstacles give a
+    shape no other test compiles, so the patched constant is traced.)"""
+    import fscbf.geometry._ellipsoid as ellipsoid
+    import fscbf.sim._rollout as rollout_module
+    from fscbf import Box, GeometryStatus
+
+    monkeypatch.setattr(ellipsoid, "MAX_NEWTON", 1)
+    monkeypatch.setattr(rollout_module, "_WARNED", set())
+    dyn = SingleIntegrator2D(input_set=Box(-jnp.ones(2), jnp.ones(2)))
+    centers = jnp.stack([jnp.array([3.0 + k, 2.0 + 0.1 * k]) for k in range(7)])
+    cbfs = (HOCBF(Circle(centers, 0.4), 1.0),)
+    ctrl = FSCBFQP(dyn, cbfs, method="ellipsoid", alpha_v=1.0)
+    nominal = GoToGoal(jnp.array([5.0, 0.0]))
+    with pytest.warns(RuntimeWarning, match="without the feasible-space row"):
+        tr = rollout(ctrl, nominal, jnp.zeros(2), dt=0.05, steps=20)
+    assert int(tr.steps_run) == 20 and int(tr.fs_dropped) == 20
+    assert np.all(np.asarray(tr.fs.volume_status) == GeometryStatus.NOT_CONVERGED)
+    cbf = rollout(CBFQP(dyn, cbfs), nominal, jnp.zeros(2), dt=0.05, steps=20)
+    assert int(cbf.fs_dropped) == 0

@@ -186,6 +186,28 @@ def _projection_dual(
     return jax.lax.while_loop(cond, body, init)
 
 
+#: refinement passes of the float32 final working-set projection (see _polish)
+POLISH_STEPS = 3
+
+
+def _polish(G: Array, h: Array, z0: Array, s: _State) -> Array:
+    """The solution recomputed from the final working set: the projection of `z0` onto
+    `{z | G_W z = h_W}`, `z = z0 - G_W^T K^{-1} (G_W z0 - h_W)`, `K = G_W G_W^T`, with
+    iterative refinement. Goldfarb-Idnani updates `z` step by step; a long step (a large
+    FS slack) on nearly dependent active rows drifts off the active rows, by up to ~0.1 in
+    float32 and ~1e-8 in float64, which this removes."""
+    valid = s.W >= 0
+    Wi = jnp.where(valid, s.W, 0)
+    GW = jnp.where(valid[:, None], G[Wi], 0.0)
+    hW = jnp.where(valid, h[Wi], 0.0)
+    K = GW @ GW.T + jnp.diag(jnp.where(valid, 0.0, 1.0))
+    z = z0
+    for _ in range(POLISH_STEPS + 1):
+        res = jnp.where(valid, GW @ z - hW, 0.0)
+        z = z - GW.T @ jnp.where(valid, spd_solve(K, res), 0.0)
+    return z
+
+
 @functools.partial(jax.jit, static_argnames=("max_iter", "tol", "identity"))
 def solve_qp(
     H: Array,
@@ -251,6 +273,17 @@ def solve_qp(
     if N == 0:  # no rows: the unconstrained minimiser (static shape, decided at trace time)
         G, h, live = jnp.zeros((1, m), dtype), jnp.ones(1, dtype), jnp.zeros(1, dtype=bool)
     s = _projection_dual(G, h, live, z0, max_iter, feas_tol, dep_tol)
+    low = jnp.finfo(dtype).eps > 1e-10
+    if low:  # float32: re-solve on the final working set (see _polish)
+        z = _polish(G, h, z0, s)
+        s = eqx.tree_at(lambda s: s.z, s, jnp.where(s.status == QPStatus.SOLVED, z, s.z))
+    # never a wrong answer with status SOLVED: every live row must hold at the end (to
+    # 1e-4 in float32; float64 keeps its ~1e-9 round-off drift, flagged beyond 1e-6)
+    viol = jnp.max(jnp.where(live, G @ s.z - h - feas_tol * (1.0 + jnp.abs(h)), -jnp.inf))
+    wrong = (s.status == QPStatus.SOLVED) & (viol > (10.0 * feas_tol if low else 1e-6))
+    s = eqx.tree_at(
+        lambda s: s.status, s, jnp.where(wrong, QPStatus.NOT_CONVERGED, s.status).astype(jnp.int32)
+    )
     s = eqx.tree_at(lambda s: (s.lam, s.conflict), s, (s.lam[:N], s.conflict[:N]))
     scale = scale[:N]
     u = s.z if identity else jax.scipy.linalg.solve_triangular(L.T, s.z, lower=False)

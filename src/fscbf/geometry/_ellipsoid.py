@@ -64,7 +64,7 @@ from ..polytope import Polytope
 from ._chebyshev import bounding_box, unit_ball_volume
 from ._status import GeometryStatus, Rows, clean_rows, finish
 
-GAP = 1e-9  # final duality gap in log det B
+GAP = 1e-9  # final duality gap in log det B (float64; see _tolerances)
 T0 = 10.0  # initial barrier parameter
 MU = 30.0  # barrier parameter growth per centring
 MAX_NEWTON = 200
@@ -72,6 +72,23 @@ CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
 CENTRED_FINAL = 1e-8  # ... and the last one (t phi_t within 1e-8 of its minimum)
 FLOOR = 1e-6  # ... or below this if a step no longer halves it (round-off floor at large t)
 FRAC = 0.75  # fraction of the step to the boundary of the domain
+# float32 (eps 1.2e-7) cannot centre to 1e-8 at t ~ 1e10: its gap, final decrement and
+# round-off floor, chosen so that the volume is still within ~1e-4 (relative) of float64's
+GAP32, CENTRED_FINAL32, FLOOR32 = 1e-4, 1e-3, 1e-1
+
+
+def _low(dtype: jnp.dtype) -> bool:
+    """Whether `dtype` is float32 or coarser."""
+    return bool(jnp.finfo(dtype).eps > 1e-10)
+
+
+def _tolerances(dtype: jnp.dtype) -> tuple[float, float, float]:
+    """`(gap, centred_final, floor)` for the dtype: float64's constants, float32's above."""
+    if _low(dtype):
+        return GAP32, CENTRED_FINAL32, FLOOR32
+    return GAP, CENTRED_FINAL, FLOOR
+
+
 EMPTY_RTOL = 1e-10  # phase I: EMPTY once the Chebyshev radius is <= this * max|b_i|
 MU_I = 30.0  # phase-I barrier parameter growth per centring
 CENTRED_I = 1.0  # phase-I Newton decrement^2 that counts as centred
@@ -79,6 +96,7 @@ START_FRAC = 0.25  # phase II starts once the margin r >= this * (r + nu_I / t)
 MAX_PHASE1 = 100
 START_B = 0.7  # phase II starts from B = START_B * r * I
 RHO = 1e-6  # phase-I proximal weight (relative to 1 / max|b_i|), with a recession direction
+RHO32 = 1e-3  # ... in float32 (1e-6 puts the proximal optimum ~1e6 out: round-off)
 RECESSION_TOL = 1e-12  # |a_j . rot90(a_i)| below this counts as parallel (m = 2)
 
 
@@ -223,7 +241,8 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
     nb = nz - m
     ac = [a[:, j] for j in range(m)]
     nu = m + 2.0 * jnp.sum(live)
-    t_max = jnp.asarray(nu / GAP, a.dtype)
+    gap, centred_final, floor = _tolerances(a.dtype)
+    t_max = jnp.asarray(nu / gap, a.dtype)
 
     def body(st: _N) -> _N:
         g, H, (B, y, s, q, det, Hld) = _newton(st.z, st.t, ac, b, live, m)
@@ -254,8 +273,8 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
         last = st.t >= t_max
         # Newton converges quadratically until round-off: at t ~ 1e10 the decrement can
         # stall just above CENTRED_FINAL, which is as centred as float64 gets
-        stalled = last & (dec < FLOOR) & (dec > 0.5 * st.dec)
-        centred = (dec < jnp.where(last, CENTRED_FINAL, CENTRED)) | stalled
+        stalled = last & (dec < floor) & (dec > 0.5 * st.dec)
+        centred = (dec < jnp.where(last, centred_final, CENTRED)) | stalled
         t = jnp.where(centred & ~last, jnp.minimum(st.t * MU, t_max), st.t)
         it = st.it + 1
         conv = centred & last
@@ -431,7 +450,9 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     )
     run1 = pre == GeometryStatus.OK
     a1, b1, live1 = substitute(run1, rows)
-    c0, r0, empty, it1, capped = _phase1(a1, b1, live1, jnp.where(run1 & rec, RHO, 0.0), m)
+    c0, r0, empty, it1, capped = _phase1(
+        a1, b1, live1, jnp.where(run1 & rec, RHO32 if _low(a1.dtype) else RHO, 0.0), m
+    )
     status = jnp.where(
         ~run1,
         pre,

@@ -27,6 +27,7 @@ time at which the filter first fails, is :attr:`Trajectory.run_time`.
 from __future__ import annotations
 
 import enum
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -114,6 +115,15 @@ class Trajectory(eqx.Module):
         return jnp.sum(jnp.cumprod(self.solved, axis=-1), axis=-1)
 
     @property
+    def fs_dropped(self) -> Array:
+        """Steps that solved *without* their feasible-space row: the FS-CBF-QP could not
+        measure `U_c` (volume status not OK, e.g. `NOT_CONVERGED`), so the step was a
+        plain CBF-QP step (int; 0 for a filter without an FS row). :func:`rollout` warns
+        once when an eager rollout has any."""
+        has_fs = self.fs.volume_status != NOT_COMPUTED
+        return jnp.sum(self.solved & has_fs & ~self.fs.fs_row, axis=-1)
+
+    @property
     def run_time(self) -> Array:
         """`steps_run * dt`: the time of the first failed step, or the simulated time when
         none failed (paper Table 1's T, clipped to the horizon by the caller), seconds."""
@@ -167,7 +177,7 @@ def rollout(
     x0 = jnp.asarray(x0)
     if not isinstance(x0, jax.core.Tracer) and not _has_tracer(env):
         controller.check(t0, x0, env)
-    return _rollout(
+    tr = _rollout(
         controller,
         nominal,
         x0,
@@ -180,6 +190,29 @@ def rollout(
         record_polytope,
         record_env,
     )
+    if not _has_tracer(tr.fs.fs_row):
+        _warn_dropped(controller, tr)
+    return tr
+
+
+_WARNED: set[tuple[str, str]] = set()
+
+
+def _warn_dropped(controller: Any, tr: Trajectory) -> None:
+    """Warn once per (method, dtype) when steps solved without their FS row."""
+    n = int(np.max(np.asarray(tr.fs_dropped)))
+    key = (str(getattr(controller, "method", "")), str(tr.x.dtype))
+    if n and key not in _WARNED:
+        _WARNED.add(key)
+        warnings.warn(
+            f"{type(controller).__name__}: {n} step(s) solved without the feasible-space "
+            f"row (the `{key[0]}` volume in {key[1]} was not OK, see "
+            "Trajectory.fs.volume_status); those steps were plain CBF-QP steps. Count them "
+            "with Trajectory.fs_dropped; in float32 prefer 'chebyshev' or 'exact', or "
+            "enable float64.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def _has_tracer(tree: Any) -> bool:
