@@ -43,7 +43,9 @@ def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: 
     return float(ctrl.volume(t + h, x + h * SCENE.dynamics(x, u), env_h)[0])
 
 
-@pytest.mark.parametrize("method", ["exact", "ellipsoid", "chebyshev"])
+@pytest.mark.parametrize(
+    "method", [pytest.param("exact", marks=pytest.mark.slow), "ellipsoid", "chebyshev"]
+)  # exact (28 s) runs with `make test-slow`: the same rate code as the other two
 def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> None:
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method=method, compute_radius=False)
     rng = np.random.default_rng(0)

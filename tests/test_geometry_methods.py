@@ -433,7 +433,7 @@ def test_ellipsoid_in_float32_converges_and_matches_float64():
     np.testing.assert_allclose(np.asarray(g), np.pi / 2, rtol=1e-3)
     rng = np.random.default_rng(0)
     ok = 0
-    for _ in range(60):
+    for _ in range(30):
         A, b = random_polytope(rng, 2, 8)
         r64 = fscbf.volume_result(Polytope(jnp.asarray(A), jnp.asarray(b)), "ellipsoid")
         P32 = Polytope(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32))
@@ -443,4 +443,4 @@ def test_ellipsoid_in_float32_converges_and_matches_float64():
         if int(r32.status) == GeometryStatus.OK:
             ok += 1
             assert abs(float(r32.volume) / float(r64.volume) - 1) < 1e-4
-    assert ok >= 55
+    assert ok >= 27

@@ -124,12 +124,14 @@ def test_stacked_scenes_are_the_runs_scenes() -> None:
 
 def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
     _, single0 = ran
-    single1 = hospital.run(tmp_path / "one", seed=1, animate=False, **SHORT)
-    res = hospital.compare(tmp_path, runs=2, seed=0, chunk=2, **SHORT)
+    # the FS-CBF-QP only: it reads the scene twice (the rollout and its env_rate row)
+    fs = ("fs-cbf-qp",)
+    single1 = hospital.run(tmp_path / "one", seed=1, animate=False, controllers=fs, **SHORT)
+    res = hospital.compare(tmp_path, runs=2, seed=0, chunk=2, controllers=fs, **SHORT)
     assert (tmp_path / "compare.md").read_text().startswith("# Hospital comparison")
     on_disk = json.loads((tmp_path / "compare.json").read_text())
     assert on_disk["seeds"] == [0, 1]
-    for name in ("cbf-qp", "fs-cbf-qp"):
+    for name in fs:
         for i, single in enumerate((single0, single1)):
             got = res["controllers"][name]["runs"][i]
             one = single["controllers"][name]
