@@ -166,7 +166,8 @@ def test_bad_input_is_named_before_computing(tmp_path) -> None:
         app, ["hospital", "run", "--start", "0.05", "0.05", "--out", str(tmp_path)]
     )
     assert r.exit_code == 2 and "start" in r.output
-    r = CliRunner().invoke(app, ["hospital", "run", "--map", str(tmp_path / "none.yaml")])
+    wide = {"COLUMNS": "400"}  # a long temporary path must not wrap inside the error panel
+    r = CliRunner().invoke(app, ["hospital", "run", "--map", str(tmp_path / "none.yaml")], env=wide)
     assert r.exit_code == 2 and "none.yaml" in r.output
 
 
