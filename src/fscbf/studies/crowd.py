@@ -34,6 +34,7 @@ from ..humans import Crowd, SocialForce
 from ..nominal import UnicycleToGoal
 from ..scene import Env
 from ..sim import ParameterTable, SweepResult, Trajectory, sweep
+from ._filters import make_filter
 from ._results import check_out, result_set, write_text
 from ._scenario import CrowdScenario, PaperTimes, Table1Scene
 
@@ -99,18 +100,14 @@ def controller(
     """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`) over the scene; the
     FS-CBF-QP with the scenario's `[fs]` settings (`alpha_v`, `method` override them).
     `alpha_v` is stored as an array so that one compiled rollout serves every value."""
-    if controller_class(name) is CBFQP:
-        return CBFQP(setup.dynamics, setup.cbfs)
-    fs = setup.sc.fs
-    return FSCBFQP(
+    return make_filter(
+        name,
+        setup.sc.fs,
         setup.dynamics,
         setup.cbfs,
-        method=method or fs.method,
-        alpha_v=jnp.asarray(fs.alpha_v if alpha_v is None else alpha_v, dtype=float),
-        epsilon=jnp.asarray(fs.epsilon, dtype=float),
-        penalty=jnp.asarray(fs.penalty, dtype=float),
-        barrier=fs.barrier,
         env_rate=setup.crowd.rate,
+        method=method,
+        alpha_v=alpha_v,
         compute_radius=compute_radius,
     )
 

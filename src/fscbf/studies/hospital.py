@@ -57,6 +57,7 @@ from ..navigation import Path as PlannedPath
 from ..nominal import WaypointFollower
 from ..scene import Env, Group
 from ..sim import Applied, ParameterTable, SweepResult, Trajectory, sweep
+from ._filters import make_filter
 from ._results import check_out, result_set, write_text
 from ._scenario import HospitalScenario
 
@@ -240,18 +241,14 @@ def controller(
     """The filter registered as `name` over the scene; the FS-CBF-QP with the scenario's
     `[fs]` settings (`method`, `alpha_v` override them) and the humans' motion as its
     `env_rate`."""
-    if controller_class(name) is CBFQP:
-        return CBFQP(setup.dynamics, setup.cbfs)
-    fs = setup.sc.fs
-    return FSCBFQP(
+    return make_filter(
+        name,
+        setup.sc.fs,
         setup.dynamics,
         setup.cbfs,
-        method=method or fs.method,
-        alpha_v=jnp.asarray(fs.alpha_v if alpha_v is None else alpha_v, dtype=float),
-        epsilon=jnp.asarray(fs.epsilon, dtype=float),
-        penalty=jnp.asarray(fs.penalty, dtype=float),
-        barrier=fs.barrier,
         env_rate=setup.scene.rate,
+        method=method,
+        alpha_v=alpha_v,
         compute_radius=False,
     )
 
@@ -417,6 +414,19 @@ def _every(values: np.ndarray, t: np.ndarray, n: int = 400) -> dict[str, list]:
     }
 
 
+def _header(setup: Setup, map_path: str | os.PathLike | None) -> dict[str, Any]:
+    """What every result file says of the scene."""
+    sc = setup.sc
+    return {
+        "scenario": sc.name,
+        "map": os.fspath(map_path) if map_path else (sc.map.path or "built-in floor plan"),
+        "start": [float(v) for v in np.asarray(setup.x0)[:2]],
+        "goal": setup.goal.tolist(),
+        "planned_length_m": float(setup.path.length),
+        "humans": setup.scene.walkers.size,
+    }
+
+
 def _setup_for(
     scenario: str | os.PathLike | None,
     map_path: str | os.PathLike | None,
@@ -473,12 +483,7 @@ def run(
     say = progress or (lambda s: None)
     say(f"planned {float(setup.path.length):.1f} m, horizon {setup.horizon:.1f} s")
     res: dict[str, Any] = {
-        "scenario": sc.name,
-        "map": os.fspath(map_path) if map_path else (sc.map.path or "built-in floor plan"),
-        "start": [float(v) for v in np.asarray(setup.x0)[:2]],
-        "goal": setup.goal.tolist(),
-        "planned_length_m": float(setup.path.length),
-        "humans": setup.scene.walkers.size,
+        **_header(setup, map_path),
         "seed": setup.seed,
         "dt": sc.dt,
         "horizon": setup.horizon,
@@ -743,12 +748,7 @@ def compare(
     sc = first.sc
     table = ParameterTable.grid(run=np.arange(runs))
     res: dict[str, Any] = {
-        "scenario": sc.name,
-        "map": os.fspath(map_path) if map_path else (sc.map.path or "built-in floor plan"),
-        "start": [float(v) for v in np.asarray(first.x0)[:2]],
-        "goal": first.goal.tolist(),
-        "planned_length_m": float(first.path.length),
-        "humans": first.scene.walkers.size,
+        **_header(first, map_path),
         "runs": runs,
         "seeds": list(range(seed, seed + runs)),
         "dt": sc.dt,
