@@ -217,14 +217,9 @@ def crowd_run(
     scenario: Scenario = None,
 ) -> None:
     """One rollout per controller: paths, feasible polygons, volume, animation."""
-    from .controllers import CONTROLLERS
     from .studies import crowd as study
 
-    kinds = {"both": tuple(CONTROLLERS), **{name: (name,) for name in CONTROLLERS}}
-    if controller not in kinds:
-        raise typer.BadParameter(
-            f"must be one of {sorted(kinds)}; got {controller!r}", param_hint="--controller"
-        )
+    names = _kinds(controller)
     sc = _scenario(CrowdScenario, scenario)
     _crowd_dt(dt, sc.horizon)
     _in_horizon("--time", time, sc.horizon)
@@ -234,7 +229,7 @@ def crowd_run(
     _x64(True)
     summary = study.run(
         out,
-        controllers=kinds[controller],
+        controllers=names,
         k_v=k_v,
         k_x=k_x,
         method=method,
@@ -363,7 +358,10 @@ MapPath = Annotated[
         "--map", help="map_server YAML (e.g. the AWS hospital); default: built-in floor plan."
     ),
 ]
-Point = Annotated[tuple[float, float] | None, typer.Option(help="X Y in m (map frame).")]
+Point = Annotated[
+    tuple[float, float] | None,
+    typer.Option(help="X Y in m (map frame); default: the scenario's (built-in floor plan)."),
+]
 Humans = Annotated[
     int | None, typer.Option(min=1, help="Number of walking humans (default: scenario's 20).")
 ]
