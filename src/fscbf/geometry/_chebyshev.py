@@ -21,7 +21,7 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._lp import LPStatus, solve_lp
-from ._status import GeometryStatus, Rows, clean_rows, finish, status_of
+from ._status import GeometryStatus, Rows, clean_rows, finish, flat_tol, rescaled, status_of
 
 
 class ChebyshevBall(eqx.Module):
@@ -48,10 +48,13 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
 
     **Returns:** a :class:`ChebyshevBall`; `radius` is `+inf` with status `UNBOUNDED` when
     balls of any size fit, and negative with status `EMPTY` when `P` is empty (the relaxed
-    LP's optimum: the largest `r` with `a_i c + ||a_i|| r <= b_i`). Differentiable in
-    `P.A` and `P.b`.
+    LP's optimum: the largest `r` with `a_i c + ||a_i|| r <= b_i`). Within
+    `+-flat_tol(dtype) * s` of 0 (`s = max_i |b_i| / ||a_i||`, the scale it solves in) the
+    status is `DEGENERATE`: a point, a segment or a sliver, nonempty with no resolvable
+    interior. Differentiable in `P.A` and `P.b`.
     """
     P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
+    P, s = rescaled(P)
     rows = clean_rows(P)
     N, m = P.A.shape
     G = jnp.concatenate([rows.a, jnp.ones((N, 1), rows.a.dtype)], axis=1)
@@ -69,13 +72,16 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     radius = y[m]
     unbounded = lp.status == LPStatus.UNBOUNDED
     capped = lp.status == LPStatus.NOT_CONVERGED
-    # a radius <= 0 means EMPTY only where the LP's answer stands
-    empty = rows.empty_zero_row | (~unbounded & ~capped & (radius <= 0))
-    status = status_of(rows.bad, empty, unbounded, capped)
-    radius, status = finish(radius, status, keep=True)  # inf / NaN; kept otherwise
+    # the radius decides only where the LP's answer stands: EMPTY below -flat_tol,
+    # DEGENERATE within it (offsets are in units of the scale s here)
+    stands = ~unbounded & ~capped
+    tol = flat_tol(rows.a.dtype)
+    empty = rows.empty_zero_row | (stands & (radius < -tol))
+    status = status_of(rows.bad, empty, unbounded, capped, stands & (radius <= tol))
+    radius, status = finish(radius * s, status, keep=True)  # inf / NaN; kept otherwise
     active = jnp.zeros(N, dtype=bool).at[jnp.where(real, basis, N)].set(True, mode="drop")
     active = active & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)
-    return ChebyshevBall(center=y[:m], radius=radius, status=status, active=active)
+    return ChebyshevBall(center=y[:m] * s, radius=radius, status=status, active=active)
 
 
 def chebyshev_volume(P: Polytope) -> tuple[Array, Array]:
@@ -94,7 +100,8 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     `UNBOUNDED` (some bound infinite), `OK`, or `BAD_INPUT`. Not differentiated.
     """
     P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
-    rows = clean_rows(jax.lax.stop_gradient(P))
+    P, s = rescaled(jax.lax.stop_gradient(P))
+    rows = clean_rows(P)
     m = P.A.shape[1]
     dirs = jnp.concatenate([jnp.eye(m, dtype=rows.a.dtype), -jnp.eye(m, dtype=rows.a.dtype)])
     lps = jax.vmap(lambda c: solve_lp(rows.a, rows.b, rows.live, c))(dirs)
@@ -109,7 +116,7 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
         jnp.any(unb),
         jnp.any(lps.status == LPStatus.NOT_CONVERGED),
     )
-    return lo, hi, status
+    return lo * s, hi * s, status
 
 
 def sampling_box(P: Polytope, rows: Rows, box: Box | None) -> tuple[Array, Array, Array]:

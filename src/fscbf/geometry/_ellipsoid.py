@@ -19,11 +19,13 @@ $s = \max_i(-b_i) + \beta$, $\beta = \max_i |b_i|$ (1 if all $b_i = 0$), with
 $t_0 = \sum_i 1/\sigma_i$; the same fraction-to-boundary step (each $\sigma_i$ is linear
 in the step), $t \leftarrow 30t$ once $\lambda^2 < 1$. At each such centred point, with
 the central-path gap estimate $g = N_{\text{live}} / t$ (so $r \le r^\star \lesssim r + g$):
-phase II starts once $r \ge \tfrac14 (r + g)$ (then $r > 0$); the polytope is `EMPTY`
-once $r + 2g \le \epsilon\,\beta$, $\epsilon = \max(10^{-10}, 100\,\varepsilon_{\text{mach}})$,
-i.e. when the Chebyshev radius is (up to the centring error) at most $10^{-10}$ times
-the largest normalised offset $\max_i |b_i|$ -- so a polytope thinner than that counts
-as empty, and one with $r^\star$ near the threshold may go either way. After 100
+phase II starts once $r \ge \tfrac14 (r + g)$ (then $r > 0$); phase I stops without
+one once $r + 2g \le \epsilon\,\beta$ ($\epsilon$ = `flat_tol(dtype)`: $10^{-9}$ in float64,
+$10^{-5}$ in float32), i.e. when the Chebyshev radius is (up to the centring error) at
+most $\epsilon$ times the largest normalised offset $\beta = \max_i |b_i|$: the polytope
+is `EMPTY` when even $r + g < -\epsilon\beta$, else `DEGENERATE` (thinner than
+$\epsilon\beta$; near the threshold it may go either way). The problem is solved in units
+of $\beta$ (offsets in $[-1, 1]$, see `rescaled`), so $\beta = 1$ there. After 100
 phase-I steps: `NOT_CONVERGED`. For $m = 2$ a closed-form test finds a recession
 direction first (for other $m$, the bounding-box LPs decide `EMPTY` / `UNBOUNDED`);
 with one, phase I adds $\tfrac{\rho}{2}\|d\|^2$ to the objective
@@ -62,7 +64,7 @@ from jax import Array
 from .._linalg import cholesky_solve
 from ..polytope import Polytope
 from ._chebyshev import bounding_box, unit_ball_volume
-from ._status import GeometryStatus, Rows, clean_rows, finish
+from ._status import GeometryStatus, Rows, clean_rows, finish, flat_tol, rescaled
 
 GAP = 1e-9  # final duality gap in log det B (float64; see _tolerances)
 T0 = 10.0  # initial barrier parameter
@@ -89,7 +91,6 @@ def _tolerances(dtype: jnp.dtype) -> tuple[float, float, float]:
     return GAP, CENTRED_FINAL, FLOOR
 
 
-EMPTY_RTOL = 1e-10  # phase I: EMPTY once the Chebyshev radius is <= this * max|b_i|
 MU_I = 30.0  # phase-I barrier parameter growth per centring
 CENTRED_I = 1.0  # phase-I Newton decrement^2 that counts as centred
 START_FRAC = 0.25  # phase II starts once the margin r >= this * (r + nu_I / t)
@@ -341,12 +342,12 @@ def _phase1(  # type: ignore[no-untyped-def]
     """Phase I: barrier Newton on `x = (d, s)` for the Chebyshev problem in the form
     `min s + rho/2 |d|^2` s.t. `sigma_i = b_i - a_i d + s > 0` (unit rows; the margin is
     `r = -s`), from `d = 0`, `s = max_i(-b_i) + scale`, `t0 = sum_i 1/sigma_i`. Returns
-    `(d, r, empty, iterations, capped)`."""
+    `(d, r, r_hi, empty, iterations, capped)`, `r <= r* <= r_hi` at a centred point."""
     ac = [a[:, j] for j in range(m)]
     n1 = jnp.sum(live).astype(a.dtype)
     scale = jnp.max(jnp.where(live, jnp.abs(b), 0.0))
     scale = jnp.where(scale > 0, scale, 1.0)
-    tol = jnp.maximum(EMPTY_RTOL, 100.0 * jnp.finfo(a.dtype).eps) * scale
+    tol = flat_tol(a.dtype) * scale
     s0 = jnp.max(jnp.where(live, -b, -jnp.inf)) + scale
     t0 = jnp.sum(jnp.where(live, 1.0 / jnp.where(live, b + s0, 1.0), 0.0))
     rho = rho / scale
@@ -392,7 +393,7 @@ def _phase1(  # type: ignore[no-untyped-def]
         done=jnp.asarray(False),
     )
     out = jax.lax.while_loop(lambda s: ~s.done, body, init)
-    return out.x[:m], -out.x[m], out.empty, out.it, ~out.stop
+    return out.x[:m], -out.x[m], -out.x[m] + n1 / out.t, out.empty, out.it, ~out.stop
 
 
 def _recession(rows: Rows) -> Array:
@@ -420,6 +421,7 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     both phases. Differentiable in `P.A`, `P.b` by implicit differentiation.
     """
     P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
+    P, scale = rescaled(P)
     N, m = P.A.shape
     rows_d = clean_rows(P)  # differentiable: phase II and its VJP
     rows = jax.lax.stop_gradient(rows_d)
@@ -450,7 +452,7 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     )
     run1 = pre == GeometryStatus.OK
     a1, b1, live1 = substitute(run1, rows)
-    c0, r0, empty, it1, capped = _phase1(
+    c0, r0, r_hi, empty, it1, capped = _phase1(
         a1, b1, live1, jnp.where(run1 & rec, RHO32 if _low(a1.dtype) else RHO, 0.0), m
     )
     status = jnp.where(
@@ -458,7 +460,8 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
         pre,
         jnp.where(
             empty,
-            GeometryStatus.EMPTY,
+            # r* <= flat_tol: EMPTY where even its upper bound is below -flat_tol
+            jnp.where(r_hi < -flat_tol(a1.dtype), GeometryStatus.EMPTY, GeometryStatus.DEGENERATE),
             jnp.where(
                 capped, GeometryStatus.NOT_CONVERGED, jnp.where(rec, GeometryStatus.UNBOUNDED, pre)
             ),
@@ -473,7 +476,9 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     status = jnp.where(~conv & ok, GeometryStatus.NOT_CONVERGED, status)
     B = jnp.where(ok, B, 0.0)
     d = jnp.where(ok, d, jnp.where(status == GeometryStatus.BAD_INPUT, 0.0, c0))
-    return Ellipsoid(B=B, d=d, status=status.astype(jnp.int32), iterations=it1 + it2)
+    return Ellipsoid(
+        B=B * scale, d=d * scale, status=status.astype(jnp.int32), iterations=it1 + it2
+    )
 
 
 def ellipsoid_volume(P: Polytope) -> tuple[Array, Array]:

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Polytope
-from ._status import clean_rows, finish, status_of
+from ._status import clean_rows, finish, flat_tol, rescaled, status_of
 
 #: the dimensions `m` the facet recursion supports
 DIMS = (1, 2, 3)
@@ -80,10 +80,15 @@ def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
     """Volume, first moment, facets of `{u in R^d | a_j u <= b_j, live j}`, unit rows."""
     if d == 1:
         return _interval(a[:, 0], b, live)
+    if d == 2:
+        return _polygon(a, b, live)
     N = a.shape[0]
     idx = jnp.arange(N)
     scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(b), 0.0))
-    eps_a = 1e3 * jnp.finfo(a.dtype).eps
+    # rows within sqrt(eps) of parallel to row i count as parallel to it: the sliver so
+    # ignored is of that relative size, and the trace of a row at angle theta, computed
+    # separately in both facets, is off by eps / theta -- the two balance at sqrt(eps)
+    eps_a = jnp.sqrt(jnp.finfo(a.dtype).eps)
     eps_b = 1e3 * jnp.finfo(a.dtype).eps * scale
 
     def facet(i: Array) -> tuple[Array, Array, Array, Array]:
@@ -94,8 +99,12 @@ def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
         n2 = jnp.linalg.norm(a2, axis=1)
         par = n2 <= eps_a
         other = idx != i
-        coincident = par & (jnp.abs(b2) <= eps_b) & (a @ a[i] > 0)
-        kill = live & other & par & ((b2 < -eps_b) | (coincident & (idx < i)))
+        same = a @ a[i] > 0
+        # same direction: the tighter offset wins (ties: the lower index), decided on the
+        # offsets themselves so that exactly one of the two facets survives; opposite: they
+        # conflict when b_i + b_j < 0
+        tighter = (b < b[i] - eps_b) | ((jnp.abs(b - b[i]) <= eps_b) & (idx < i))
+        kill = live & other & par & jnp.where(same, tighter, b2 < -eps_b)
         empty = jnp.any(kill) | ~live[i]
         live2 = live & other & ~par
         n2s = jnp.where(par, 1.0, n2)
@@ -105,32 +114,75 @@ def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
         return F, S, sub.unbounded & ~empty, sub.nonempty & ~empty
 
     F, S, unb, ne = jax.vmap(facet)(idx)
-    vol = _shoelace(a, b, live, F) if d == 2 else jnp.sum(b * F) / d
+    vol = jnp.sum(b * F) / d
     moment = jnp.sum(b[:, None] * S, axis=0) / (d + 1)
     no_rows = ~jnp.any(live)
     return _Measure(vol, moment, jnp.any(unb) | no_rows, jnp.any(ne) | no_rows, F, S)
 
 
-def _shoelace(a: Array, b: Array, live: Array, F: Array) -> Array:
-    """Polygon area from its vertices, each computed once (Cramer's rule is bitwise
-    symmetric in the two rows), so vertex errors telescope away between adjacent
-    edges. Same value as `sum(b * F) / 2`, but exact to round-off for nearly parallel
-    rows, whose intersection points are ill-conditioned."""
+def _polygon(a: Array, b: Array, live: Array) -> _Measure:
+    """The 2-D case in one pass over the `(N, N)` vertices, every decision taken on the
+    same numbers, so that it stays right for nearly parallel and duplicated rows.
+
+    Each vertex `(i, j)` is computed once by Cramer's rule, for `i < j`, and mirrored, so
+    it is bitwise the same point for both edges, and `det = a_i x a_j` is antisymmetric.
+    Rows parallel to each other (`|det| <= 16 eps`) are sorted out first: of two with the
+    same direction the tighter (or, coincident, the lower index) keeps its edge and the
+    other takes no part at all; two opposite ones with `b_i + b_j < 0` empty the set.
+    Edge `i` runs along `t_i = rot90(a_i)` from its last entering vertex (`det_ij < 0`)
+    to its first leaving one (`det_ij > 0`), `F_i = hi_i - lo_i`. The area is
+    `sum(b_i F_i) / 2`: an ill-conditioned vertex between nearly parallel rows moves both
+    their facets' ends by the same amount, and their offsets are nearly equal, so its
+    error cancels. Moments come from the same vertices."""
     N = a.shape[0]
+    eye = jnp.eye(N, dtype=bool)
+    # computed for i < j and mirrored: XLA may fuse a*b - c*d into an FMA, which is not
+    # antisymmetric bitwise, and the vertex chain needs it exactly
+    upper = jnp.arange(N)[:, None] < jnp.arange(N)[None, :]
     det = a[:, None, 0] * a[None, :, 1] - a[:, None, 1] * a[None, :, 0]  # (N, N)
+    det = jnp.where(upper, det, -det.T)
+    # |det| is sin(angle); below its round-off the rows count as parallel (the sliver
+    # between two such lines has an area of that order)
+    par_tol = 16.0 * jnp.finfo(a.dtype).eps
+    det = jnp.where(jnp.abs(det) <= par_tol, 0.0, det)
     dets = jnp.where(det == 0, 1.0, det)
     vx = (b[:, None] * a[None, :, 1] - b[None, :] * a[:, None, 1]) / dets
     vy = (a[:, None, 0] * b[None, :] - a[None, :, 0] * b[:, None]) / dets
+    vx, vy = jnp.where(upper, vx, vx.T), jnp.where(upper, vy, vy.T)
     t = jnp.stack([-a[:, 1], a[:, 0]], axis=1)  # edge directions, counter-clockwise
-    s = vx * t[:, None, 0] + vy * t[:, None, 1]  # position of vertex (i, j) along edge i
-    up = live[None, :] & (det > 0) & ~jnp.eye(N, dtype=bool)  # row j ends edge i
-    dn = live[None, :] & (det < 0) & ~jnp.eye(N, dtype=bool)  # row j starts edge i
-    j_hi = jnp.argmin(jnp.where(up, s, jnp.inf), axis=1)
-    j_lo = jnp.argmax(jnp.where(dn, s, -jnp.inf), axis=1)
+    pos = vx * t[:, None, 0] + vy * t[:, None, 1]  # where vertex (i, j) sits along edge i
+    idx = jnp.arange(N)
+    par = live[:, None] & live[None, :] & ~eye & (det == 0)
+    same = par & ((a @ a.T) > 0)
+    tighter = (b[None, :] < b[:, None]) | (
+        (b[None, :] == b[:, None]) & (idx[None, :] < idx[:, None])
+    )
+    # a row with a parallel tighter (or coincident lower-index) one is redundant: it
+    # neither has an edge nor ends any (its copies' vertices differ in round-off)
+    kept = live & ~jnp.any(same & tighter, axis=1)
+    clash = jnp.any(par & ~same & (b[None, :] + b[:, None] < 0))  # a_j = -a_i, b_i + b_j < 0
+    other = kept[None, :] & ~eye
+    up = other & (det > 0)  # row j ends edge i
+    dn = other & (det < 0)  # row j starts edge i
+    hi = jnp.min(jnp.where(up, pos, jnp.inf), axis=1)
+    lo = jnp.max(jnp.where(dn, pos, -jnp.inf), axis=1)
+    j_hi = jnp.argmin(jnp.where(up, pos, jnp.inf), axis=1)
+    j_lo = jnp.argmax(jnp.where(dn, pos, -jnp.inf), axis=1)
+    edge = kept & ~clash
+    touches = edge & (lo <= hi)  # the edge meets the set (perhaps in one point)
+    alive = edge & (lo < hi)
+    unbounded = jnp.any(alive & ~(jnp.isfinite(lo) & jnp.isfinite(hi)))
+    no_rows = ~jnp.any(live)
+    bounded = alive & ~unbounded
     rows = jnp.arange(N)
     x0, y0 = vx[rows, j_lo], vy[rows, j_lo]
     x1, y1 = vx[rows, j_hi], vy[rows, j_hi]
-    return 0.5 * jnp.sum(jnp.where(F > 0, x0 * y1 - x1 * y0, 0.0))
+    F = jnp.where(bounded, hi - lo, 0.0)
+    mid = 0.5 * jnp.stack([x0 + x1, y0 + y1], axis=1)
+    S = jnp.where(bounded[:, None], F[:, None] * mid, 0.0)
+    vol = jnp.maximum(0.5 * jnp.sum(b * F), 0.0)
+    moment = jnp.sum(b[:, None] * S, axis=0) / 3.0
+    return _Measure(vol, moment, unbounded | no_rows, jnp.any(touches) | no_rows, F, S)
 
 
 @jax.custom_vjp
@@ -155,12 +207,16 @@ _with_facet_gradient.defvjp(_facet_fwd, _facet_bwd)
 def exact_volume(P: Polytope) -> tuple[Array, Array]:
     """`(volume, status)`: the exact `m`-volume of `P` for `m <= 3` (`m` is checked by the
     estimator registry, `DIMS`); 0 when empty, `inf` when unbounded, NaN for bad input.
+    Computed in units of the scale `s = max_i |b_i| / ||a_i||` (`rescaled`); a nonempty
+    set whose volume is at most `(flat_tol * s)^m` is `DEGENERATE` (volume 0).
     Differentiable in `P.A`, `P.b` (analytic)."""
     m = P.A.shape[1]
+    P, s = rescaled(P)
     rows = clean_rows(P)
     meas = jax.lax.stop_gradient(_measure(rows.a, rows.b, rows.live, m))
     ok = ~meas.unbounded
     F, S = jnp.where(ok, meas.F, 0.0), jnp.where(ok, meas.S, 0.0)
-    v = _with_facet_gradient(rows.a, rows.b, meas.vol, F, S)
+    v = _with_facet_gradient(rows.a, rows.b, meas.vol, F, S) * s**m
     empty = rows.empty_zero_row | ~meas.nonempty
-    return finish(v, status_of(rows.bad, empty, meas.unbounded))
+    flat = meas.vol <= flat_tol(rows.a.dtype) ** m
+    return finish(v, status_of(rows.bad, empty, meas.unbounded, degenerate=flat))

@@ -17,7 +17,7 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows, finish
+from ._status import GeometryStatus, clean_rows, finish, flat_tol, rescaled
 
 
 def monte_carlo_volume(
@@ -25,18 +25,30 @@ def monte_carlo_volume(
 ) -> tuple[Array, Array, Array]:
     """`(volume, standard error, status)` from `samples` uniform draws in `box` (default:
     the bounding box of `P`, by LPs). `key` is a `jax.random` key (required, checked by
-    the estimator registry); record it with results."""
+    the estimator registry); record it with results.
+
+    With the default box (whose LPs also decide `EMPTY`), a box thinner than `flat_tol`
+    on some axis, or no sample inside, gives `DEGENERATE` (volume 0: nonempty, no interior
+    the samples resolve). With a given `box`, no sample inside gives `EMPTY`."""
+    P, s = rescaled(P)
     rows = clean_rows(P)
     m = P.A.shape[1]
+    given = box is not None
+    if box is not None:
+        box = Box(box.lo / s, box.hi / s)
     lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
+    flat = ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
+    ok = ok & ~flat
     lo_s, hi_s = jnp.where(ok, lo, 0.0), jnp.where(ok, hi, 1.0)
     u = jax.random.uniform(key, (samples, m), dtype=rows.a.dtype)
     pts = lo_s[None, :] + (hi_s - lo_s)[None, :] * u
     inside = jnp.all((pts @ rows.a.T <= rows.b[None, :]) | ~rows.live[None, :], axis=1)
     q = jnp.mean(inside)
-    box_vol = jnp.prod(hi_s - lo_s)
+    box_vol = jnp.prod(hi_s - lo_s) * s**m
     v = box_vol * q
     se = box_vol * jnp.sqrt(q * (1 - q) / samples)
-    v, status = finish(v, jnp.where(ok & (q == 0), GeometryStatus.EMPTY, status), keep=ok)
+    thin = flat | (ok & (q == 0))
+    status = jnp.where(thin, GeometryStatus.EMPTY if given else GeometryStatus.DEGENERATE, status)
+    v, status = finish(v, status, keep=ok)
     return jax.lax.stop_gradient(v), jax.lax.stop_gradient(jnp.where(ok, se, 0.0)), status

@@ -24,7 +24,7 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows, finish
+from ._status import GeometryStatus, clean_rows, finish, flat_tol, rescaled
 
 DEFAULT_RESOLUTION = {1: 512, 2: 96, 3: 32}
 
@@ -46,15 +46,26 @@ def smooth_volume(
     step: str = "tanh",
 ) -> tuple[Array, Array]:
     """`(V_s, status)`. `sharpness` default: `50 / (largest side of the box)`;
-    `resolution` default 512 / 96 / 32 nodes per axis for m = 1 / 2 / 3 (8 beyond)."""
+    `resolution` default 512 / 96 / 32 nodes per axis for m = 1 / 2 / 3 (8 beyond).
+
+    With the default box (the bounding box by LPs, which also decide `EMPTY`), a box
+    thinner than `flat_tol` on some axis, or `V_s = 0` (no node inside), gives
+    `DEGENERATE`: nonempty, no interior at this resolution. With a given `box`, `V_s = 0`
+    is all there is to go on, and gives `EMPTY`."""
+    P, s = rescaled(P)
     rows = clean_rows(P)
     m = P.A.shape[1]
     G = resolution or DEFAULT_RESOLUTION.get(m, 8)
+    given = box is not None
+    if box is not None:
+        box = Box(box.lo / s, box.hi / s)
     lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
+    flat = ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
+    ok = ok & ~flat
     lo = jax.lax.stop_gradient(jnp.where(ok, lo, 0.0))
     hi = jax.lax.stop_gradient(jnp.where(ok, hi, 1.0))
-    k = 50.0 / jnp.max(hi - lo) if sharpness is None else jnp.asarray(sharpness, rows.a.dtype)
+    k = 50.0 / jnp.max(hi - lo) if sharpness is None else s * jnp.asarray(sharpness, rows.a.dtype)
     # midpoint nodes, one axis at a time
     frac = (jnp.arange(G, dtype=rows.a.dtype) + 0.5) / G
     axes = [lo[j] + (hi[j] - lo[j]) * frac for j in range(m)]
@@ -62,5 +73,7 @@ def smooth_volume(
     y = rows.b[None, :] - nodes @ rows.a.T  # (G^m, N)
     Hs = jnp.where(rows.live[None, :], _step(y, k, step), 1.0)
     cell = jnp.prod(hi - lo) / G**m
-    v = cell * jnp.sum(jnp.prod(Hs, axis=1))
-    return finish(v, jnp.where(ok & (v <= 0), GeometryStatus.EMPTY, status), keep=ok)
+    v = cell * jnp.sum(jnp.prod(Hs, axis=1)) * s**m
+    thin = flat | (ok & (v <= 0))
+    status = jnp.where(thin, GeometryStatus.EMPTY if given else GeometryStatus.DEGENERATE, status)
+    return finish(v, status, keep=ok)

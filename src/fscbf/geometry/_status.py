@@ -6,6 +6,7 @@ from __future__ import annotations
 import enum
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -25,6 +26,33 @@ class GeometryStatus(enum.IntEnum):
     NOT_CONVERGED = 3
     #: NaN/inf in a live row of `A` or `b`; the value is NaN
     BAD_INPUT = 4
+    #: nonempty, but with no interior the method can resolve (a point, a segment, a
+    #: sliver thinner than :func:`flat_tol`): volume 0, gradient 0. A CBF-QP on it is
+    #: still feasible (to its tolerance); the FS row is dropped.
+    DEGENERATE = 5
+
+
+def flat_tol(dtype: jnp.dtype) -> float:
+    """The thinness below which a set counts as `DEGENERATE` (or, beyond it on the other
+    side, `EMPTY`), relative to the polytope's scale `max_i |b_i| / ||a_i||`: `1e-9` in
+    float64 and `1e-5` in float32, the QP's feasibility tolerances, so that the geometry's
+    `EMPTY` and the CBF-QP's `INFEASIBLE` agree wherever the Chebyshev margin is beyond
+    it."""
+    return 1e-9 if float(jnp.finfo(dtype).eps) < 1e-10 else 1e-5
+
+
+def rescaled(P: Polytope) -> tuple[Polytope, Array]:
+    """`(P / s, s)`: the same set in units of its scale `s = max_i |b_i| / ||a_i||` over
+    live finite rows (1 when that is 0), so that every routine sees offsets in [-1, 1] and
+    works the same for a 1e8 box as for a unit one in float32. `s` carries no gradient;
+    the identity `vol(P) = s^m vol(P / s)` holds for every `s`, so gradients stay exact."""
+    A, b, mask = P.A, P.b, P.mask
+    sq = jnp.sum(A * A, axis=1)
+    use = mask & jnp.all(jnp.isfinite(A), axis=1) & jnp.isfinite(b) & (sq > 0)
+    dist = jnp.abs(b) / jnp.sqrt(jnp.where(use, sq, 1.0))
+    s = jax.lax.stop_gradient(jnp.max(jnp.where(use, dist, 0.0)))
+    s = jnp.where((s > 0) & jnp.isfinite(s), s, 1.0).astype(A.dtype)
+    return Polytope(A, b / s, mask), s
 
 
 class Rows(eqx.Module):
@@ -60,9 +88,12 @@ def status_of(
     empty: Array | bool,
     unbounded: Array | bool = False,
     not_converged: Array | bool = False,
+    degenerate: Array | bool = False,
 ) -> Array:
     """The :class:`GeometryStatus` of a set of flags (all `()` bool): the first that holds
-    of `BAD_INPUT`, `EMPTY`, `UNBOUNDED`, `NOT_CONVERGED`, else `OK`; `()` int32."""
+    of `BAD_INPUT`, `EMPTY`, `UNBOUNDED`, `NOT_CONVERGED`, `DEGENERATE`, else `OK`;
+    `()` int32."""
+    ok = jnp.where(degenerate, GeometryStatus.DEGENERATE, GeometryStatus.OK)
     return jnp.where(
         bad,
         GeometryStatus.BAD_INPUT,
@@ -72,7 +103,7 @@ def status_of(
             jnp.where(
                 unbounded,
                 GeometryStatus.UNBOUNDED,
-                jnp.where(not_converged, GeometryStatus.NOT_CONVERGED, GeometryStatus.OK),
+                jnp.where(not_converged, GeometryStatus.NOT_CONVERGED, ok),
             ),
         ),
     ).astype(jnp.int32)
