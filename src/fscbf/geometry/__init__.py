@@ -16,6 +16,7 @@ from ._diagnostics import diagnose as diagnose
 from ._ellipsoid import Ellipsoid as Ellipsoid
 from ._ellipsoid import inscribed_ellipsoid as inscribed_ellipsoid
 from ._status import GeometryStatus as GeometryStatus
+from ._status import flat_tol as flat_tol
 from ._volume import METHODS as METHODS
 from ._volume import Estimator as Estimator
 from ._volume import VolumeResult as VolumeResult

@@ -112,7 +112,8 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     lo = jnp.where(unb[m:], -jnp.inf, -vals[m:])
     status = status_of(
         rows.bad,
-        inf | rows.empty_zero_row,
+        # an LP's ratio test may let a slightly empty set through (lo > hi then says so)
+        inf | rows.empty_zero_row | jnp.any(vals[:m] < -vals[m:]),
         jnp.any(unb),
         jnp.any(lps.status == LPStatus.NOT_CONVERGED),
     )
@@ -121,10 +122,15 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
 
 def sampling_box(P: Polytope, rows: Rows, box: Box | None) -> tuple[Array, Array, Array]:
     """The box that Monte Carlo and the smooth quadrature integrate over: `box` if given
-    (checked against `m`), else the bounding box of `P`; with the status that goes with it."""
+    (checked against `m`), else the bounding box of `P`; with the status that goes with it
+    (for the bounding box: `EMPTY` or `DEGENERATE` as the Chebyshev ball says)."""
     m = P.A.shape[1]
     if box is None:
-        return bounding_box(P)
+        # the Chebyshev ball's verdict on EMPTY / DEGENERATE, so that all methods share it
+        lo, hi, status = bounding_box(P)
+        ball = chebyshev_ball(jax.lax.stop_gradient(P)).status
+        thin = (ball == GeometryStatus.EMPTY) | (ball == GeometryStatus.DEGENERATE)
+        return lo, hi, jnp.where((status == GeometryStatus.OK) & thin, ball, status)
     if box.dim != m:
         raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
     status = status_of(rows.bad, rows.empty_zero_row)

@@ -43,7 +43,7 @@ $h \le 1 / \|B^{-1/2}\Delta B\,B^{-1/2}\|_F$ keeps $B \succ 0$), so the largest 
 $h$ is a smallest positive root in closed form; the step is
 $\min(1, 0.75\,h_{\max})$, no line search. Stopping rule: $t \leftarrow 30t$ once the
 Newton decrement $\lambda^2 < 1$, and the loop ends at the last $t$ once
-$\lambda^2 < 10^{-8}$, or once $\lambda^2 < 10^{-6}$ and a step no longer halves it
+$\lambda^2 < 10^{-8}$, or once $\lambda^2 < 10^{-4}$ and a step no longer halves it
 (the round-off floor of float64 at $t \sim 10^{10}$, seen on thin polygons), or after
 200 steps, or at a non-finite Newton step (in either phase): `NOT_CONVERGED`.
 
@@ -55,6 +55,8 @@ iteration.
 """
 
 from __future__ import annotations
+
+import functools
 
 import equinox as eqx
 import jax
@@ -72,7 +74,8 @@ MU = 30.0  # barrier parameter growth per centring
 MAX_NEWTON = 200
 CENTRED = 1.0  # Newton decrement^2 that ends an intermediate centring (loose)
 CENTRED_FINAL = 1e-8  # ... and the last one (t phi_t within 1e-8 of its minimum)
-FLOOR = 1e-6  # ... or below this if a step no longer halves it (round-off floor at large t)
+FLOOR = 1e-4  # ... or below this if a step no longer halves it (round-off floor at large t:
+# F = t phi_t within 1e-4, phi_t within 1e-4 / t ~ 1e-14 of its minimum)
 FRAC = 0.75  # fraction of the step to the boundary of the domain
 # float32 (eps 1.2e-7) cannot centre to 1e-8 at t ~ 1e10: its gap, final decrement and
 # round-off floor, chosen so that the volume is still within ~1e-4 (relative) of float64's
@@ -95,6 +98,7 @@ MU_I = 30.0  # phase-I barrier parameter growth per centring
 CENTRED_I = 1.0  # phase-I Newton decrement^2 that counts as centred
 START_FRAC = 0.25  # phase II starts once the margin r >= this * (r + nu_I / t)
 MAX_PHASE1 = 100
+RIDGE_I = {False: 0.0, True: 1e-6}  # phase-I Hessian ridge, relative (float64, float32)
 START_B = 0.7  # phase II starts from B = START_B * r * I
 RHO = 1e-6  # phase-I proximal weight (relative to 1 / max|b_i|), with a recession direction
 RHO32 = 1e-3  # ... in float32 (1e-6 puts the proximal optimum ~1e6 out: round-off)
@@ -366,6 +370,13 @@ def _phase1(  # type: ignore[no-untyped-def]
                 if k == l and k < m:
                     h = h + t * rho
                 H[k][l] = H[l][k] = h
+        # a thin set makes H ill-conditioned (curvature ~1/sigma^2 across it, ~1 along
+        # it): a relative ridge keeps float32's Cholesky finite, still a descent step
+        ridge = RIDGE_I[_low(a.dtype)] * functools.reduce(
+            jnp.maximum, [H[k][k] for k in range(m + 1)]
+        )
+        for k in range(m + 1):
+            H[k][k] = H[k][k] + ridge
         dx = cholesky_solve(H, [-gk for gk in g])
         dec = -sum(gk * dk for gk, dk in zip(g, dx, strict=True))
         dsig = sum(cs[k] * dx[k] for k in range(m + 1))

@@ -27,7 +27,7 @@ def monte_carlo_volume(
     the bounding box of `P`, by LPs). `key` is a `jax.random` key (required, checked by
     the estimator registry); record it with results.
 
-    With the default box (whose LPs also decide `EMPTY`), a box thinner than `flat_tol`
+    With the default box (the Chebyshev ball decides `EMPTY`), a box thinner than `flat_tol`
     on some axis, or no sample inside, gives `DEGENERATE` (volume 0: nonempty, no interior
     the samples resolve). With a given `box`, no sample inside gives `EMPTY`."""
     P, s = rescaled(P)
@@ -38,7 +38,9 @@ def monte_carlo_volume(
         box = Box(box.lo / s, box.hi / s)
     lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
-    flat = ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
+    flat = (status == GeometryStatus.DEGENERATE) | (
+        ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
+    )
     ok = ok & ~flat
     lo_s, hi_s = jnp.where(ok, lo, 0.0), jnp.where(ok, hi, 1.0)
     u = jax.random.uniform(key, (samples, m), dtype=rows.a.dtype)

@@ -48,7 +48,7 @@ def smooth_volume(
     """`(V_s, status)`. `sharpness` default: `50 / (largest side of the box)`;
     `resolution` default 512 / 96 / 32 nodes per axis for m = 1 / 2 / 3 (8 beyond).
 
-    With the default box (the bounding box by LPs, which also decide `EMPTY`), a box
+    With the default box (the bounding box by LPs; the Chebyshev ball decides `EMPTY`), a box
     thinner than `flat_tol` on some axis, or `V_s = 0` (no node inside), gives
     `DEGENERATE`: nonempty, no interior at this resolution. With a given `box`, `V_s = 0`
     is all there is to go on, and gives `EMPTY`."""
@@ -61,7 +61,9 @@ def smooth_volume(
         box = Box(box.lo / s, box.hi / s)
     lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
-    flat = ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
+    flat = (status == GeometryStatus.DEGENERATE) | (
+        ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
+    )
     ok = ok & ~flat
     lo = jax.lax.stop_gradient(jnp.where(ok, lo, 0.0))
     hi = jax.lax.stop_gradient(jnp.where(ok, hi, 1.0))

@@ -1,0 +1,200 @@
+"""Degenerate geometry (issue 10, item 2): nearly parallel and duplicated rows in the
+exact volume, lower-dimensional sets (`DEGENERATE`), scale invariance in float32, and
+one verdict on emptiness shared by every method, `diagnose` and `cbf_qp`.
+
+References: scipy/qhull (`HalfspaceIntersection` + `ConvexHull`) in float64; for
+float32 inputs, the same inputs cast exactly to float64 and recomputed there."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import scipy_volume
+
+import fscbf
+from fscbf import GeometryStatus, Polytope
+from fscbf.geometry import METHODS, flat_tol
+
+#: rows of a near-parallel instance: 6 random + 2m box + a near-parallel copy + a duplicate
+NROWS = {2: 12, 3: 14}
+
+
+def _near_parallel(rng: np.random.Generator, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """A random bounded polytope with one row repeated exactly and once more rotated by an
+    angle `10^U(-12, -2)` (offset moved by up to that much), rows shuffled."""
+    th = rng.normal(size=(6, m))
+    th /= np.linalg.norm(th, axis=1, keepdims=True)
+    A = np.vstack([th, np.eye(m), -np.eye(m)])
+    b = np.concatenate([rng.uniform(0.5, 1.5, 6), 2.0 * np.ones(2 * m)])
+    k = int(rng.integers(len(A)))
+    angle = 10.0 ** rng.uniform(-12, -2)
+    d = rng.normal(size=m)
+    d -= (d @ A[k]) * A[k]
+    d /= np.linalg.norm(d)
+    near = A[k] + angle * d
+    b_near = b[k] + rng.choice([-1.0, 0.0, 1.0]) * angle * rng.uniform()
+    A = np.vstack([A, near, A[k]])
+    b = np.concatenate([b, [b_near, b[k]]])
+    p = rng.permutation(len(A))
+    return A[p], b[p]
+
+
+@functools.cache
+def _exact_batch():
+    return jax.jit(jax.vmap(lambda A, b: fscbf.volume_result(Polytope(A, b), "exact")))
+
+
+@pytest.mark.parametrize("m", [2, 3])
+def test_exact_with_nearly_parallel_and_duplicated_rows(m):
+    """200 instances per dimension, angles down to 1e-12: float64 against qhull, float32
+    against float64 on the same (float32) numbers."""
+    rng = np.random.default_rng(7 + m)
+    cases = [_near_parallel(rng, m) for _ in range(200)]
+    A = np.stack([c[0] for c in cases])
+    b = np.stack([c[1] for c in cases])
+    f = _exact_batch()
+    r64 = f(jnp.asarray(A), jnp.asarray(b))
+    assert np.all(np.asarray(r64.status) == GeometryStatus.OK)
+    ref = np.array([scipy_volume(a, c) for a, c in zip(A, b, strict=True)])
+    # 2-D: round-off; 3-D: the sqrt(eps) parallel test (see _exact._measure)
+    np.testing.assert_allclose(np.asarray(r64.volume), ref, rtol=1e-12 if m == 2 else 1e-8)
+
+    A32, b32 = A.astype(np.float32), b.astype(np.float32)
+    r32 = f(jnp.asarray(A32), jnp.asarray(b32))
+    assert np.all(np.asarray(r32.status) == GeometryStatus.OK)
+    same = f(jnp.asarray(A32.astype(np.float64)), jnp.asarray(b32.astype(np.float64)))
+    np.testing.assert_allclose(
+        np.asarray(r32.volume), np.asarray(same.volume), rtol=2e-6 if m == 2 else 3e-4
+    )
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("angle", [1e-4, 1e-8, 1e-14])
+def test_the_reported_near_parallel_square(dtype, angle):
+    """The issue's case: rows [1,0], [1,t], [-1,0], [0,1], [0,-1], b = 1 (was 3.49995 in
+    float32 at t = 1e-4 and 3.5 in float64 at t ~ 1e-14; the area is 4 - t / 2)."""
+    A = jnp.asarray([[1, 0], [1, angle], [-1, 0], [0, 1], [0, -1]], dtype)
+    r = fscbf.volume_result(Polytope(A, jnp.ones(5, dtype)), "exact")
+    assert int(r.status) == GeometryStatus.OK
+    tol = 1e-6 if dtype == jnp.float32 else 1e-12
+    assert float(r.volume) == pytest.approx(4.0 - angle / 2, rel=tol)
+
+
+def _all(P: Polytope) -> dict[str, fscbf.geometry.VolumeResult]:
+    return {
+        m: fscbf.volume_result(P, m, **({"key": jax.random.key(0)} if m == "monte_carlo" else {}))
+        for m in METHODS
+    }
+
+
+SQUARE = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize(
+    "A, b",
+    [
+        (SQUARE, [0.0, 0.0, 0.0, 0.0]),  # the origin
+        (SQUARE, [1.0, 1.0, 0.0, 0.0]),  # a segment on an axis
+        (SQUARE, [2.0, -2.0, 1.0, 1.0]),  # the segment x = 2
+        ([[1.0, -1.0], [-1.0, 1.0], [1.0, 0.0], [-1.0, 0.0]], [0.0, 0.0, 1.0, 1.0]),  # diagonal
+    ],
+    ids=["point", "segment", "offset-segment", "diagonal"],
+)
+def test_lower_dimensional_sets_are_degenerate_everywhere(A, b, dtype):
+    """Every method gives volume 0 with status DEGENERATE (smooth gave NaN with OK),
+    `diagnose` says not empty, and `cbf_qp` solves it (its verdict agrees)."""
+    P = Polytope(jnp.asarray(A, dtype), jnp.asarray(b, dtype))
+    for name, r in _all(P).items():
+        assert int(r.status) == GeometryStatus.DEGENERATE, name
+        assert float(r.volume) == 0.0, name
+    d = fscbf.diagnose(P)
+    assert not bool(d.empty) and int(d.status) == GeometryStatus.DEGENERATE
+    assert abs(float(d.margin)) <= flat_tol(dtype) * 2.0
+    q = fscbf.cbf_qp(P, jnp.asarray([3.0, -1.0], dtype))
+    assert int(q.status) == fscbf.QPStatus.SOLVED
+    assert bool(P.contains(q.u, tol=1e-4))
+    # the gradient of a degenerate volume is zero, not NaN
+    for name in ("exact", "chebyshev", "ellipsoid", "smooth"):
+        g = jax.grad(lambda bb, n=name: fscbf.volume(Polytope(P.A, bb), n))(P.b)
+        assert np.all(np.asarray(g) == 0.0), name
+
+
+@pytest.mark.parametrize("scale", [1e8, 1e-8])
+def test_scale_invariance_in_float32(scale):
+    """A box of side `2 scale` in float32: every method's volume over `scale^2` matches
+    its unit-box value (chebyshev said EMPTY and Monte Carlo 0 at 1e8)."""
+    unit = _all(Polytope(jnp.asarray(SQUARE, jnp.float32), jnp.ones(4, jnp.float32)))
+    big = _all(Polytope(jnp.asarray(SQUARE, jnp.float32), jnp.full(4, scale, jnp.float32)))
+    for name in METHODS:
+        assert int(big[name].status) == GeometryStatus.OK, name
+        got = float(big[name].volume) / scale**2
+        assert got == pytest.approx(float(unit[name].volume), rel=1e-5), name
+    b = fscbf.chebyshev_ball(
+        Polytope(jnp.asarray(SQUARE, jnp.float32), jnp.full(4, scale, jnp.float32))
+    )
+    assert float(b.radius) == pytest.approx(scale, rel=1e-6)
+    lo, hi, st = fscbf.geometry.bounding_box(
+        Polytope(jnp.asarray(SQUARE, jnp.float32), jnp.full(4, scale, jnp.float32))
+    )
+    np.testing.assert_allclose(np.asarray(hi), [scale, scale], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(lo), [-scale, -scale], rtol=1e-6)
+    assert int(st) == GeometryStatus.OK
+
+
+def test_scale_keeps_gradients_exact():
+    """The rescaling carries no gradient of its own: dV/db at scale 1e3 is the unit
+    box's times 1e3 (float64, exact: F_i = facet length)."""
+    A = jnp.asarray(SQUARE)
+    g = jax.grad(lambda b: fscbf.volume(Polytope(A, b), "exact"))(jnp.full(4, 1e3))
+    np.testing.assert_allclose(np.asarray(g), 2e3 * np.ones(4), rtol=1e-12)
+
+
+@functools.cache
+def _verdicts():
+    def one(A, b, mask):
+        P = Polytope(A, b, mask)
+        out = {m: r.status for m, r in _all(P).items()}
+        out["margin"] = fscbf.diagnose(P).margin
+        out["diag_empty"] = fscbf.diagnose(P).empty
+        out["qp"] = fscbf.cbf_qp(P, jnp.zeros(A.shape[1], A.dtype)).status
+        return out
+
+    return jax.jit(jax.vmap(one))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_emptiness_verdicts_agree_beyond_the_tolerance(dtype):
+    """300 random 2-D polytopes around the empty/nonempty boundary (a box shifted so its
+    margin is `+-10^U(-7, 0)`, plus random rows): wherever the Chebyshev margin is beyond
+    `10 flat_tol` (relative to the scale), every method says EMPTY exactly when the
+    margin is negative, `diagnose` agrees and `cbf_qp` says INFEASIBLE / SOLVED."""
+    rng = np.random.default_rng(3)
+    K, N = 300, 8
+    A = np.zeros((K, N, 2))
+    b = np.zeros((K, N))
+    for k in range(K):
+        th = rng.uniform(0, 2 * np.pi, 4)
+        A[k, :4] = np.stack([np.cos(th), np.sin(th)], axis=1)
+        b[k, :4] = rng.uniform(0.2, 2.0, 4)
+        A[k, 4:] = SQUARE
+        w = rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(-7, 0)
+        b[k, 4:] = [w, w, 1.0, 1.0]  # the slab |x| <= w: empty for w < 0
+    mask = np.ones((K, N), bool)
+    out = jax.tree_util.tree_map(
+        np.asarray, _verdicts()(jnp.asarray(A, dtype), jnp.asarray(b, dtype), jnp.asarray(mask))
+    )
+    scale = np.max(np.abs(b), axis=1)
+    band = 10.0 * flat_tol(dtype) * scale
+    sure_empty = out["margin"] < -band
+    sure_full = out["margin"] > band
+    assert sure_empty.sum() > 50 and sure_full.sum() > 50
+    for name in METHODS:
+        st = out[name]
+        assert np.all(st[sure_empty] == GeometryStatus.EMPTY), name
+        assert np.all(st[sure_full] != GeometryStatus.EMPTY), name
+    assert np.all(out["diag_empty"][sure_empty]) and not np.any(out["diag_empty"][sure_full])
+    assert np.all(out["qp"][sure_empty] == fscbf.QPStatus.INFEASIBLE)
+    assert np.all(out["qp"][sure_full] == fscbf.QPStatus.SOLVED)
