@@ -89,6 +89,19 @@ def _all(P: Polytope) -> dict[str, fscbf.geometry.VolumeResult]:
     }
 
 
+@jax.jit
+def _flat_checks(A, b, mask):
+    """Every method's result and gradient in `b`, `diagnose` and `cbf_qp` on one set
+    (4 rows: one compile per dtype)."""
+    P = Polytope(A, b, mask)
+    grads = {
+        n: jax.grad(lambda bb, n=n: fscbf.volume(Polytope(A, bb, mask), n))(b)
+        for n in ("exact", "chebyshev", "ellipsoid", "smooth")
+    }
+    q = fscbf.cbf_qp(P, jnp.asarray([3.0, -1.0], A.dtype))
+    return _all(P), grads, fscbf.diagnose(P), q
+
+
 SQUARE = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
 
@@ -100,25 +113,28 @@ SQUARE = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
         (SQUARE, [1.0, 1.0, 0.0, 0.0]),  # a segment on an axis
         (SQUARE, [2.0, -2.0, 1.0, 1.0]),  # the segment x = 2
         ([[1.0, -1.0], [-1.0, 1.0], [1.0, 0.0], [-1.0, 0.0]], [0.0, 0.0, 1.0, 1.0]),  # diagonal
+        ([[1.0, 1.0], [-1.0, -1.0]], [0.5, -0.5]),  # a line: flat though unbounded
     ],
-    ids=["point", "segment", "offset-segment", "diagonal"],
+    ids=["point", "segment", "offset-segment", "diagonal", "line"],
 )
 def test_lower_dimensional_sets_are_degenerate_everywhere(A, b, dtype):
     """Every method gives volume 0 with status DEGENERATE (smooth gave NaN with OK),
     `diagnose` says not empty, and `cbf_qp` solves it (its verdict agrees)."""
-    P = Polytope(jnp.asarray(A, dtype), jnp.asarray(b, dtype))
-    for name, r in _all(P).items():
+    A, b = np.asarray(A, float), np.asarray(b, float)
+    n = len(b)
+    mask = np.arange(4) < n
+    A = np.concatenate([A, np.zeros((4 - n, 2))])
+    b = np.concatenate([b, -np.ones(4 - n)])  # masked: would empty the set if live
+    res, grads, d, q = _flat_checks(jnp.asarray(A, dtype), jnp.asarray(b, dtype), mask)
+    for name, r in res.items():
         assert int(r.status) == GeometryStatus.DEGENERATE, name
         assert float(r.volume) == 0.0, name
-    d = fscbf.diagnose(P)
     assert not bool(d.empty) and int(d.status) == GeometryStatus.DEGENERATE
     assert abs(float(d.margin)) <= flat_tol(dtype) * 2.0
-    q = fscbf.cbf_qp(P, jnp.asarray([3.0, -1.0], dtype))
     assert int(q.status) == fscbf.QPStatus.SOLVED
-    assert bool(P.contains(q.u, tol=1e-4))
+    assert bool(Polytope(jnp.asarray(A, dtype), jnp.asarray(b, dtype), mask).contains(q.u, 1e-4))
     # the gradient of a degenerate volume is zero, not NaN
-    for name in ("exact", "chebyshev", "ellipsoid", "smooth"):
-        g = jax.grad(lambda bb, n=name: fscbf.volume(Polytope(P.A, bb), n))(P.b)
+    for name, g in grads.items():
         assert np.all(np.asarray(g) == 0.0), name
 
 

@@ -49,15 +49,25 @@ def _fail(hint: str, message: str) -> typer.BadParameter:
 
 def _guarded(fn: Any) -> Any:
     """A command whose library errors (bad values the studies refuse before computing)
-    end in a one-line message and exit code 2, not a traceback (`--debug` shows it)."""
+    end in a one-line message and exit code 2, not a traceback (`--debug` shows it).
+
+    The command runs under :func:`fscbf._interrupt.defer_sigint`: a Ctrl-C stops it at the
+    next batch boundary (never inside XLA, whose abandoned work crashed the exit), leaves
+    the previous result set as it was and ends in "interrupted; nothing written" on stderr
+    and exit code 130; a second Ctrl-C ends the process at once."""
     import functools
 
     @functools.wraps(fn)
     def run(*args: Any, **kwargs: Any) -> Any:
+        from ._interrupt import Interrupted, defer_sigint
         from .studies import ScenarioError
 
         try:
-            return fn(*args, **kwargs)
+            with defer_sigint():
+                return fn(*args, **kwargs)
+        except Interrupted:
+            typer.echo("interrupted; nothing written", err=True)
+            raise typer.Exit(130) from None
         except (typer.Exit, typer.Abort, typer.BadParameter):
             raise
         except (ValueError, ScenarioError) as err:
@@ -252,6 +262,9 @@ def crowd_table1(
     seed: Annotated[int, typer.Option(min=0, help="Seed of the samples.")] = 0,
     method: Method = None,
     dt: Dt = None,
+    chunk: Annotated[
+        int, typer.Option(min=1, help="Samples per vmapped batch (Ctrl-C stops between batches).")
+    ] = 32,
     scenario: Scenario = None,
 ) -> None:
     """Table 1: run times of the CBF-QP and the FS-CBF-QP (alpha_V 0.8, 1, 2) over
@@ -276,6 +289,7 @@ def crowd_table1(
             dt=dt,
             method=method,
             scenario=scenario,
+            chunk=chunk,
             progress=tick,
         )
         bar.update(task, completed=len(sc.table1.scenes))
@@ -481,7 +495,9 @@ def hospital_compare(
     method: Method = None,
     dt: HospitalDt = None,
     horizon: Horizon = None,
-    chunk: Annotated[int, typer.Option(min=1, help="Runs per vmapped batch.")] = 4,
+    chunk: Annotated[
+        int, typer.Option(min=1, help="Runs per vmapped batch (Ctrl-C stops between batches).")
+    ] = 4,
     scenario: Scenario = None,
 ) -> None:
     """Both controllers over R seeds (the sweep module): the metrics table (mean, spread,

@@ -113,7 +113,7 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     status = status_of(
         rows.bad,
         # an LP's ratio test may let a slightly empty set through (lo > hi then says so)
-        inf | rows.empty_zero_row | jnp.any(vals[:m] < -vals[m:]),
+        inf | rows.empty_zero_row | jnp.any(lo > hi),
         jnp.any(unb),
         jnp.any(lps.status == LPStatus.NOT_CONVERGED),
     )
@@ -130,7 +130,8 @@ def sampling_box(P: Polytope, rows: Rows, box: Box | None) -> tuple[Array, Array
         lo, hi, status = bounding_box(P)
         ball = chebyshev_ball(jax.lax.stop_gradient(P)).status
         thin = (ball == GeometryStatus.EMPTY) | (ball == GeometryStatus.DEGENERATE)
-        return lo, hi, jnp.where((status == GeometryStatus.OK) & thin, ball, status)
+        open_ = (status == GeometryStatus.OK) | (status == GeometryStatus.UNBOUNDED)
+        return lo, hi, jnp.where(open_ & thin, ball, status)
     if box.dim != m:
         raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
     status = status_of(rows.bad, rows.empty_zero_row)

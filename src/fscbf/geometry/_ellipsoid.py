@@ -98,7 +98,7 @@ MU_I = 30.0  # phase-I barrier parameter growth per centring
 CENTRED_I = 1.0  # phase-I Newton decrement^2 that counts as centred
 START_FRAC = 0.25  # phase II starts once the margin r >= this * (r + nu_I / t)
 MAX_PHASE1 = 100
-RIDGE_I = {False: 0.0, True: 1e-6}  # phase-I Hessian ridge, relative (float64, float32)
+RIDGE_I = {False: 1e-14, True: 1e-6}  # phase-I Hessian ridge, relative (float64, float32)
 START_B = 0.7  # phase II starts from B = START_B * r * I
 RHO = 1e-6  # phase-I proximal weight (relative to 1 / max|b_i|), with a recession direction
 RHO32 = 1e-3  # ... in float32 (1e-6 puts the proximal optimum ~1e6 out: round-off)

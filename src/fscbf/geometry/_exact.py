@@ -208,7 +208,9 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
     """`(volume, status)`: the exact `m`-volume of `P` for `m <= 3` (`m` is checked by the
     estimator registry, `DIMS`); 0 when empty, `inf` when unbounded, NaN for bad input.
     Computed in units of the scale `s = max_i |b_i| / ||a_i||` (`rescaled`); a nonempty
-    set whose volume is at most `(flat_tol * s)^m` is `DEGENERATE` (volume 0).
+    set whose volume is at most `(flat_tol * s)^m`, or that two opposite rows pinch to
+    within `flat_tol * s` (a line is flat even though unbounded), is `DEGENERATE`
+    (volume 0).
     Differentiable in `P.A`, `P.b` (analytic)."""
     m = P.A.shape[1]
     P, s = rescaled(P)
@@ -218,5 +220,11 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
     F, S = jnp.where(ok, meas.F, 0.0), jnp.where(ok, meas.S, 0.0)
     v = _with_facet_gradient(rows.a, rows.b, meas.vol, F, S) * s**m
     empty = rows.empty_zero_row | ~meas.nonempty
-    flat = meas.vol <= flat_tol(rows.a.dtype) ** m
+    tol = flat_tol(rows.a.dtype)
+    # two opposite rows with b_i + b_j ~ 0 make the set flat even where it is unbounded
+    opposite = jnp.sum((rows.a[:, None, :] + rows.a[None, :, :]) ** 2, axis=-1)
+    opposite = opposite <= 16.0 * jnp.finfo(rows.a.dtype).eps
+    pair = rows.live[:, None] & rows.live[None, :] & opposite
+    pinched = jnp.any(pair & (jnp.abs(rows.b[:, None] + rows.b[None, :]) <= tol))
+    flat = pinched | (~meas.unbounded & (meas.vol <= tol**m))
     return finish(v, status_of(rows.bad, empty, meas.unbounded, degenerate=flat))

@@ -48,6 +48,10 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
     scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(h), 0.0))
     tol_d = 1e3 * jnp.finfo(dtype).eps * scale
     tol_piv = 1e3 * jnp.finfo(dtype).eps
+    # phase I ends infeasible (the primal unbounded) above this sum of artificials: 1e3
+    # tol_d in float64; float32's 1e3 tol_d would be 0.1, so 10 tol_d there (an
+    # unbounded LP came out OPTIMAL with artificials of ~0.1 left in the basis)
+    tol_p1 = (10.0 if jnp.finfo(dtype).eps > 1e-10 else 1e3) * tol_d
     cost1 = jnp.concatenate([jnp.zeros(N, dtype), jnp.ones(k, dtype)])
     cost2 = jnp.concatenate([jnp.where(live, h, 0.0), jnp.zeros(k, dtype)])
     allowed = jnp.concatenate([live, jnp.zeros(k, dtype=bool)])
@@ -77,7 +81,7 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
         phase1_obj = cost1[s.B] @ xB
         # phase transitions and stops
         done_phase = ~any_enter
-        infeasible_dual = done_phase & (s.phase == 1) & (phase1_obj > 1e3 * tol_d)
+        infeasible_dual = done_phase & (s.phase == 1) & (phase1_obj > tol_p1)
         optimal = done_phase & (s.phase == 2)
         to_phase2 = done_phase & (s.phase == 1) & ~infeasible_dual
         dual_unbounded = any_enter & unbounded_dir

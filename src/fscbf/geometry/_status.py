@@ -91,22 +91,19 @@ def status_of(
     degenerate: Array | bool = False,
 ) -> Array:
     """The :class:`GeometryStatus` of a set of flags (all `()` bool): the first that holds
-    of `BAD_INPUT`, `EMPTY`, `UNBOUNDED`, `NOT_CONVERGED`, `DEGENERATE`, else `OK`;
-    `()` int32."""
-    ok = jnp.where(degenerate, GeometryStatus.DEGENERATE, GeometryStatus.OK)
-    return jnp.where(
-        bad,
-        GeometryStatus.BAD_INPUT,
-        jnp.where(
-            empty,
-            GeometryStatus.EMPTY,
-            jnp.where(
-                unbounded,
-                GeometryStatus.UNBOUNDED,
-                jnp.where(not_converged, GeometryStatus.NOT_CONVERGED, ok),
-            ),
-        ),
-    ).astype(jnp.int32)
+    of `BAD_INPUT`, `EMPTY`, `DEGENERATE` (a flat set has volume 0 even when it is
+    unbounded, e.g. a line), `UNBOUNDED`, `NOT_CONVERGED`, else `OK`; `()` int32."""
+    order = (
+        (bad, GeometryStatus.BAD_INPUT),
+        (empty, GeometryStatus.EMPTY),
+        (degenerate, GeometryStatus.DEGENERATE),
+        (unbounded, GeometryStatus.UNBOUNDED),
+        (not_converged, GeometryStatus.NOT_CONVERGED),
+    )
+    status = jnp.asarray(GeometryStatus.OK)
+    for flag, code in reversed(order):
+        status = jnp.where(flag, code, status)
+    return status.astype(jnp.int32)
 
 
 def finish(value: Array, status: Array, keep: Array | bool | None = None) -> tuple[Array, Array]:

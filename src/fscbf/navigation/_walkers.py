@@ -31,6 +31,7 @@ import numpy as np
 from jax import Array
 from scipy import ndimage
 
+from .._interrupt import checkpoint
 from ..humans import (
     SocialForce,
     _unit,  # the social force model's safe unit vector, shared
@@ -438,6 +439,7 @@ class Walkers(eqx.Module):
 
         routes = []
         for i in range(n):
+            checkpoint()  # a Ctrl-C under the CLI stops between humans (planning is numpy)
             point = start()
             route = [point[None]]
             for leg in range(legs):

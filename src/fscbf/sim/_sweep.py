@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .._interrupt import checkpoint
 from ..controllers import StepStatus
 from ._rollout import Trajectory
 
@@ -226,6 +227,11 @@ def sweep(
     - `chunk`: rows per vmapped call (default: all rows in one call).
     - `progress`: called as `progress(rows_done, rows_total)` after each chunk.
 
+    Between chunks, once a chunk's results are on the host, it calls
+    :func:`fscbf._interrupt.checkpoint`: under :func:`~fscbf._interrupt.defer_sigint` (as in
+    the CLI) a Ctrl-C stops the sweep there with :class:`~fscbf._interrupt.Interrupted`, so a
+    smaller `chunk` stops sooner.
+
     **Returns:** a :class:`SweepResult`, assembled only when every chunk has run.
     """
     if not isinstance(table, ParameterTable):
@@ -243,6 +249,7 @@ def sweep(
     start = time.perf_counter()
     parts = []
     for lo, hi in _chunks(n, size):
+        checkpoint(model)  # a Ctrl-C under the CLI stops here, with no chunk in flight
         block = table.values[lo:hi]
         if hi - lo < size and n > size:  # pad to the compiled shape; padding dropped below
             block = np.concatenate([block, np.repeat(block[-1:], size - (hi - lo), axis=0)])
@@ -251,5 +258,6 @@ def sweep(
         parts.append(jax.tree_util.tree_map(lambda a, m=hi - lo: np.asarray(a)[:m], out))
         if progress is not None:
             progress(hi, n)
+    checkpoint()
     T, end, k, mets = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
     return SweepResult(table, T, end, k, mets, time.perf_counter() - start)

@@ -3,7 +3,11 @@
 Every study command writes its files (figures, JSON, CSV, GIFs) through :func:`result_set`:
 into a fresh hidden folder inside the output folder, and only when the command has written
 all of them are they renamed into place, one `os.replace` each. A run that fails or is
-interrupted before that point leaves the previous set as it was and no temporaries behind.
+interrupted before that point leaves the previous set as it was and no temporaries behind
+(the staging folder is removed whatever exception passes, `KeyboardInterrupt` and
+:class:`~fscbf._interrupt.Interrupted` included; a Ctrl-C under the CLI's
+:func:`~fscbf._interrupt.defer_sigint` that arrives before the files are moved stops the
+set there).
 Files are created with plain `open`, so they get the user's umask permissions (not
 `mkstemp`'s 0600).
 """
@@ -16,6 +20,8 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from .._interrupt import checkpoint
 
 __all__ = ["check_out", "result_set", "write_text"]
 
@@ -55,11 +61,14 @@ def result_set(out: str | os.PathLike) -> Iterator[Path]:
 
     Write every file of the set into the yielded folder under its final name; when the
     block ends without an exception each is moved to `out` (replacing a file of the same
-    name), and the staging folder is removed either way."""
+    name), and the staging folder is removed either way. A pending Ctrl-C (see
+    :func:`fscbf._interrupt.checkpoint`) stops it on entry or before the files are moved."""
     out = check_out(out)
+    checkpoint()
     stage = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
     try:
         yield stage
+        checkpoint()
         for f in sorted(stage.iterdir()):
             if f.is_file():
                 os.replace(f, out / f.name)

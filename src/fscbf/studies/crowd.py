@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import CBFQP, FSCBFQP, HOCBF, Box, Polytope, StepStatus, rollout, volume
+from .._interrupt import checkpoint
 from ..barriers import Circle, GroupCircle
 from ..controllers import CONTROLLERS, AbstractFilter, controller_class
 from ..dynamics import DynamicUnicycle
@@ -198,6 +199,12 @@ def _path(tr: Trajectory) -> jax.Array:
     return tr.x
 
 
+#: samples per vmapped batch of :func:`table1`: about half a second of the FS-CBF-QP at
+#: dt = 0.01 on two CPU cores, so a Ctrl-C stops soon. XLA may round another batch shape
+#: differently (see :mod:`fscbf.sim`), so `table1.json` records it.
+TABLE1_CHUNK = 32
+
+
 def table1_draws(spec: Table1Scene, samples: int, seed: int) -> ParameterTable:
     """The draws of one Table 1 scene: `samples` uniform rows of `PARAMS` from the stream
     `(seed, scene)`, the same for every controller."""
@@ -241,11 +248,15 @@ def table1(
     dt: float | None = None,
     method: str | None = None,
     scenario: str | os.PathLike | None = None,
+    chunk: int = TABLE1_CHUNK,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Table 1: for each scene, the same `samples` draws under the CBF-QP and the FS-CBF-QP
-    for each `alpha_V`, each a :func:`fscbf.sim.sweep`; writes `table1.json`, `table1.md`
-    and `samples.csv` under `out` (all or none) and returns the JSON's content."""
+    for each `alpha_V`, each a :func:`fscbf.sim.sweep` in batches of `chunk` samples (a
+    Ctrl-C under the CLI stops between batches); writes `table1.json`, `table1.md` and
+    `samples.csv` under `out` (all or none) and returns the JSON's content."""
+    if not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
+        raise ValueError(f"`chunk` must be an int >= 1; got {chunk!r}.")
     sc = CrowdScenario.load(scenario)
     dt = sc.dt if dt is None else float(dt)
     _steps(sc, dt)
@@ -263,6 +274,7 @@ def table1(
         "dt": dt,
         "horizon": sc.horizon,
         "volume_method": method,
+        "chunk": chunk,
         "scenes": [],
     }
     rows = []
@@ -271,7 +283,7 @@ def table1(
     start = time.perf_counter()
     for spec, draws in zip(sc.table1.scenes, tables, strict=True):
         results: dict[str, SweepResult] = {
-            key: sweep(_one_run, _batch(setup, ctrl, dt), draws, horizon=sc.horizon)
+            key: sweep(_one_run, _batch(setup, ctrl, dt), draws, horizon=sc.horizon, chunk=chunk)
             for key, ctrl in runs.items()
         }
         res["scenes"].append(
@@ -402,6 +414,7 @@ def run(
         "controllers": {},
     }
     for name in controllers:
+        checkpoint(setup)  # a Ctrl-C under the CLI stops between rollouts
         ctrl = controller(setup, name, alpha_v=alpha_v, method=method)
         t0 = time.perf_counter()
         tr = simulate(setup, ctrl, dt=dt, x0=x0, k_x=kx, k_v=kv)
@@ -436,6 +449,7 @@ def run(
         viz.plot_volume_series(str(stage / names["volume"]), series)
         if animate:
             for name, tr in trajs.items():
+                checkpoint()
                 viz.animate_crowd(
                     str(stage / names[f"animation {name}"]),
                     tr,

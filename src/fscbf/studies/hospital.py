@@ -38,6 +38,7 @@ import numpy as np
 from jax import Array
 
 from .. import CBFQP, FSCBFQP, HOCBF, Box, Polytope, StepStatus, rollout, volume
+from .._interrupt import checkpoint
 from ..barriers import GroupCircle, StateBounds
 from ..controllers import CONTROLLERS, AbstractFilter, controller_class
 from ..dynamics import DynamicUnicycle
@@ -493,6 +494,7 @@ def run(
     }
     trajs: dict[str, Any] = {}
     for name in controllers:
+        checkpoint(setup)  # a Ctrl-C under the CLI stops between rollouts
         ctrl = controller(setup, name, method=method)
         m = _batch(setup, ctrl, record=True)
         t0 = time.perf_counter()
@@ -554,6 +556,7 @@ def run(
         viz.plot_volume_series(str(stage / names["volume"]), series)
         if animate:
             for name, tr in trajs.items():
+                checkpoint()
                 viz.animate_hospital(
                     str(stage / names[f"animation {name}"]),
                     setup.map,
@@ -731,6 +734,7 @@ def compare(
     first = _setup_for(scenario, map_path, start, goal, humans, seed, dt, horizon)
     setups = [first]
     for s in range(seed + 1, seed + runs):
+        checkpoint(setups[-1])  # a Ctrl-C under the CLI stops between scenes
         setups.append(
             build(
                 first.sc,
