@@ -85,7 +85,10 @@ class FSInfo(eqx.Module):
     - `volume_status`: int32 :class:`~fscbf.GeometryStatus` of the estimate; when not `OK`
       (or `V <= 0`, or a non-finite gradient) the FS row is left out of the QP and the step
       is a plain CBF-QP;
-    - `fs_row`: bool, whether the FS row was in the QP;
+    - `fs_row`: bool, whether the FS row was in the QP whose answer this is (when the
+      QP with it fails, the step is re-solved as the plain CBF-QP, `fs_row = False`:
+      the slack makes the FS row always satisfiable, so only round-off or conflicting CBF
+      rows make it fail);
     - `fs_active`: bool, whether the FS row was active at the solution;
     - `fs_multiplier`: its Lagrange multiplier (0 when inactive);
     - `chebyshev_radius`: the signed Chebyshev radius of `U_c` (< 0: empty, by how much the
@@ -460,6 +463,14 @@ class FSCBFQP(AbstractFilter):
             conflict=lifted.conflict[:N],
             iterations=lifted.iterations,
         )
+        # the slack makes the FS row always satisfiable, so the lifted QP can fail only by
+        # round-off (float32: a steep FS row leaves the slack's column ~1e-4 of it, below
+        # the QP's dependence threshold) or where the CBF rows conflict: then the step is
+        # the CBF-QP's, without the FS row (counted by `Trajectory.fs_dropped`)
+        retry = ok & (lifted.status != QPStatus.SOLVED)
+        qp = jax.lax.cond(retry, lambda: cbf_qp(P, jnp.asarray(u_ref, dtype)), lambda: qp)
+        ok = ok & ~retry
+        u, delta = qp.u, jnp.where(ok, delta, 0.0)
         nan = jnp.asarray(jnp.nan, dtype)
         fs = FSInfo(
             volume=V,
@@ -468,8 +479,8 @@ class FSCBFQP(AbstractFilter):
             slack=jnp.where(ok, delta, 0.0),
             volume_status=vstatus.astype(jnp.int32),
             fs_row=ok,
-            fs_active=lifted.active[N],
-            fs_multiplier=lifted.multipliers[N],
+            fs_active=lifted.active[N] & ok,
+            fs_multiplier=jnp.where(ok, lifted.multipliers[N], 0.0),
             chebyshev_radius=chebyshev_ball(P).radius if self.compute_radius else nan,
         )
         return self._result(t, x, env, u_ref, qp, P, fs)

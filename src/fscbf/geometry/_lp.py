@@ -46,12 +46,16 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
     sign = jnp.where(c < 0, -1.0, 1.0).astype(dtype)
     cols = jnp.concatenate([G.T, jnp.diag(sign)], axis=1)  # (k, N + k)
     scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(h), 0.0))
-    tol_d = 1e3 * jnp.finfo(dtype).eps * scale
+    low = jnp.finfo(dtype).eps > 1e-10
+    # reduced-cost tolerance: a basis is optimal to within it, so the primal answer is
+    # feasible to about it; 1e3 eps in float64, 30 eps in float32 (1e3 eps = 1.2e-4 there
+    # left Chebyshev radii 1e-3 too large)
+    tol_d = (30.0 if low else 1e3) * jnp.finfo(dtype).eps * scale
     tol_piv = 1e3 * jnp.finfo(dtype).eps
     # phase I ends infeasible (the primal unbounded) above this sum of artificials: 1e3
-    # tol_d in float64; float32's 1e3 tol_d would be 0.1, so 10 tol_d there (an
-    # unbounded LP came out OPTIMAL with artificials of ~0.1 left in the basis)
-    tol_p1 = (10.0 if jnp.finfo(dtype).eps > 1e-10 else 1e3) * tol_d
+    # tol_d in float64; float32's would be 0.1 (an unbounded LP came out OPTIMAL with
+    # artificials of ~0.1 left in the basis), so 300 tol_d there
+    tol_p1 = (300.0 if low else 1e3) * tol_d
     cost1 = jnp.concatenate([jnp.zeros(N, dtype), jnp.ones(k, dtype)])
     cost2 = jnp.concatenate([jnp.where(live, h, 0.0), jnp.zeros(k, dtype)])
     allowed = jnp.concatenate([live, jnp.zeros(k, dtype=bool)])
