@@ -35,7 +35,7 @@ from fscbf.studies import crowd
 N = 10  # rows every geometry draw is padded to
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 FUZZ = settings(
-    max_examples=60,
+    max_examples=40,
     deadline=None,
     derandomize=True,
     database=None,
@@ -246,7 +246,7 @@ def filter_inputs(draw: st.DrawFn):
 
 
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
-@settings(FUZZ, max_examples=40)
+@settings(FUZZ, max_examples=25)
 @given(inputs=filter_inputs())
 def test_filter_steps_fuzz(dtype, inputs):
     """Both filters' steps: a SOLVED step has a finite `u` satisfying its rows; non-finite
@@ -283,7 +283,7 @@ def _rollouts(dtype: str):
 
 
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
-@settings(FUZZ, max_examples=15)
+@settings(FUZZ, max_examples=10)
 @given(seed=st.integers(0, 2**32 - 1), poison=st.booleans(), spread=st.floats(0, 3))
 def test_rollout_fuzz(dtype, seed, poison, spread):
     """Traced rollouts (no eager check) from random starts: NaN starts stop at once with

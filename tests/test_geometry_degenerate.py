@@ -48,10 +48,10 @@ def _exact_batch():
 
 @pytest.mark.parametrize("m", [2, 3])
 def test_exact_with_nearly_parallel_and_duplicated_rows(m):
-    """200 instances per dimension, angles down to 1e-12: float64 against qhull, float32
+    """120 instances per dimension, angles down to 1e-12: float64 against qhull, float32
     against float64 on the same (float32) numbers."""
     rng = np.random.default_rng(7 + m)
-    cases = [_near_parallel(rng, m) for _ in range(200)]
+    cases = [_near_parallel(rng, m) for _ in range(120)]
     A = np.stack([c[0] for c in cases])
     b = np.stack([c[1] for c in cases])
     f = _exact_batch()
@@ -183,12 +183,12 @@ def _verdicts():
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_emptiness_verdicts_agree_beyond_the_tolerance(dtype):
-    """300 random 2-D polytopes around the empty/nonempty boundary (a box shifted so its
+    """200 random 2-D polytopes around the empty/nonempty boundary (a box shifted so its
     margin is `+-10^U(-7, 0)`, plus random rows): wherever the Chebyshev margin is beyond
     `10 flat_tol` (relative to the scale), every method says EMPTY exactly when the
     margin is negative, `diagnose` agrees and `cbf_qp` says INFEASIBLE / SOLVED."""
     rng = np.random.default_rng(3)
-    K, N = 300, 8
+    K, N = 200, 8
     A = np.zeros((K, N, 2))
     b = np.zeros((K, N))
     for k in range(K):

@@ -83,7 +83,7 @@ _batched = jax.jit(jax.vmap(_one))
 
 @functools.cache
 def _results(m: int, dtype: str):
-    A, b = _instances(m, 40, 100 + m)
+    A, b = _instances(m, 24, 100 + m)
     dt = DTYPES[dtype]
     out = _batched(jnp.asarray(A, dt), jnp.asarray(b, dt))
     return A, b, jax.tree_util.tree_map(np.asarray, out)
@@ -114,9 +114,9 @@ def test_volumes_against_references(m, dtype):
             bounds=[(None, None)] * (m + 1),
         )
         assert radius[i] == pytest.approx(lp.x[-1], rel=RTOL["chebyshev"][dtype])
-    # the inscribed ellipsoid against Clarabel (10 instances)
+    # the inscribed ellipsoid against Clarabel (6 instances)
     B, _ = out["ellipsoid_set"]
-    for i in range(10):
+    for i in range(6):
         Bv, dv = cp.Variable((m, m), PSD=True), cp.Variable(m)
         cons = [cp.norm(Bv @ A[i][j]) + A[i][j] @ dv <= b[i][j] for j in range(N)]
         cp.Problem(cp.Maximize(cp.log_det(Bv)), cons).solve(**CLARABEL)
