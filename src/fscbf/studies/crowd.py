@@ -165,6 +165,9 @@ class _Batch(eqx.Module):
     env: Env
     dt: jax.Array
     steps: int = eqx.field(static=True)
+    zones: jax.Array | None = None  # (Z, 2) prohibited zones' centres, for `measure`
+    zone_radius: float = eqx.field(static=True, default=0.5)
+    human_radius: float = eqx.field(static=True, default=0.5)
 
 
 def _batch(setup: Setup, ctrl: AbstractFilter, dt: float) -> _Batch:
@@ -176,7 +179,46 @@ def _batch(setup: Setup, ctrl: AbstractFilter, dt: float) -> _Batch:
         setup.env,
         jnp.asarray(dt, dtype=float),
         _steps(setup.sc, dt),
+        jnp.asarray(setup.sc.obstacles.centers, dtype=float),
+        setup.sc.obstacles.safe_distance,
+        setup.sc.humans.safe_distance,
     )
+
+
+#: the per-run safety metrics of :func:`measure`, in `samples.csv` order
+SAFETY = (
+    "min_distance_humans",
+    "min_distance_zones",
+    "intrusion",
+    "intrusion_time",
+)
+
+
+def measure(m: _Batch, tr: Trajectory) -> dict[str, jax.Array]:
+    """Safety by true geometry along a recorded rollout (`record_env`), over the states it
+    reached (`x_0 .. x_k`, `k = steps_run`, each with the humans where they were then):
+
+    - `min_distance_humans`, `min_distance_zones`: the smallest distance (m) from the
+      robot's position to a human's or a zone's centre;
+    - `intrusion`: 1.0 if the robot entered a safe disc (closer than the human's or the
+      zone's `safe_distance`), else 0.0; `intrusion_time` the first such time (s), NaN if
+      none.
+
+    The barrier rows never enter: this is the geometry the rows are meant to protect."""
+    p = tr.x[:, :2]  # (T + 1, 2): every state, with the humans of that instant
+    humans = tr.env["humans"].positions  # (T + 1, K, 2)
+    reached = jnp.arange(p.shape[0]) <= tr.steps_run
+    d_h = jnp.sqrt(jnp.sum((p[:, None, :] - humans) ** 2, axis=-1))  # (T + 1, K)
+    d_z = jnp.sqrt(jnp.sum((p[:, None, :] - m.zones[None]) ** 2, axis=-1))  # (T + 1, Z)
+    inside = (jnp.min(d_h, axis=1) < m.human_radius) | (jnp.min(d_z, axis=1) < m.zone_radius)
+    inside = inside & reached
+    first = jnp.argmax(inside)
+    return {
+        "min_distance_humans": jnp.min(jnp.where(reached[:, None], d_h, jnp.inf)),
+        "min_distance_zones": jnp.min(jnp.where(reached[:, None], d_z, jnp.inf)),
+        "intrusion": jnp.any(inside).astype(p.dtype),
+        "intrusion_time": jnp.where(jnp.any(inside), first * m.dt, jnp.nan),
+    }
 
 
 _STATE_INDEX = {"px": 0, "py": 1, "v": 3}
@@ -192,7 +234,9 @@ def _one_run(m: _Batch, p: dict[str, jax.Array]) -> Trajectory:
     for g in ("k_x", "k_v"):
         if g in p:
             nom = eqx.tree_at(lambda n, g=g: getattr(n, g), nom, p[g])
-    return rollout(m.ctrl, nom, x0, dt=m.dt, steps=m.steps, env=m.env, env_step=m.crowd.step)
+    return rollout(
+        m.ctrl, nom, x0, dt=m.dt, steps=m.steps, env=m.env, env_step=m.crowd.step, record_env=True
+    )
 
 
 def _path(tr: Trajectory) -> jax.Array:
@@ -218,10 +262,13 @@ def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> st
         f"# Table 1 (fscbf): {res['samples']} samples per scene, seed {res['seed']}, "
         f"dt = {res['dt']} s, horizon {res['horizon']} s, volume `{res['volume_method']}`",
         "",
-        "Mean (std) run time in s; the paper's value in brackets.",
+        "Mean (std) run time in s; the paper's value in brackets. Intrusions: the share of"
+        " runs in which the robot entered a human's or a zone's safe disc (CBF-QP / FS-CBF-QP),"
+        " by true geometry.",
         "",
-        "| scene | T1 (CBF-QP) | T2 (FS-CBF-QP) | alpha_V | p_x | p_y | v | k_x | k_v |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scene | T1 (CBF-QP) | T2 (FS-CBF-QP) | alpha_V | intrusions | p_x | p_y | v | k_x"
+        " | k_v |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s, p in zip(res["scenes"], papers, strict=True):
         r = s["ranges"]
@@ -235,9 +282,31 @@ def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> st
                 t2 = f"{t2} [{p.T2[i]}]"
             head = f"{s['scene']}" if i == 0 else ""
             cells = rng if i == 0 else " | ".join([""] * len(PARAMS))
-            lines.append(f"| {head} | {t1} | {t2} | {f['alpha_v']} | {cells} |")
+            intr = f"{c['intrusion_rate']:.0%} / {f['intrusion_rate']:.0%}"
+            lines.append(f"| {head} | {t1} | {t2} | {f['alpha_v']} | {intr} | {cells} |")
     lines += ["", f"Wall time of the batch runs: {res['wall_s']:.1f} s (incl. compilation)."]
     return "\n".join(lines) + "\n"
+
+
+def _table1_stats(r: SweepResult) -> dict[str, Any]:
+    """`T`'s mean, std and n, with the safety beside it: the fraction of runs with an
+    intrusion and the smallest distances to humans and zones (mean and min over runs)."""
+    out: dict[str, Any] = dict(r.stats())
+    out["intrusion_rate"] = float(np.mean(r.metrics["intrusion"]))
+    for q in ("min_distance_humans", "min_distance_zones"):
+        v = np.asarray(r.metrics[q])
+        out[q] = {"mean": float(np.mean(v)), "min": float(np.min(v))}
+    return out
+
+
+def _json_value(v: Any) -> float | None:
+    """A float, or `None` (JSON null) for NaN (e.g. no intrusion, no time)."""
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _csv_value(v: Any) -> str:
+    return "" if not np.isfinite(v) else f"{float(v):.6g}"
 
 
 def table1(
@@ -283,7 +352,14 @@ def table1(
     start = time.perf_counter()
     for spec, draws in zip(sc.table1.scenes, tables, strict=True):
         results: dict[str, SweepResult] = {
-            key: sweep(_one_run, _batch(setup, ctrl, dt), draws, horizon=sc.horizon, chunk=chunk)
+            key: sweep(
+                _one_run,
+                _batch(setup, ctrl, dt),
+                draws,
+                horizon=sc.horizon,
+                chunk=chunk,
+                measure=measure,
+            )
             for key, ctrl in runs.items()
         }
         res["scenes"].append(
@@ -291,9 +367,10 @@ def table1(
                 "scene": spec.scene,
                 "stream": [seed, *draws.stream],
                 "ranges": {q: list(spec.ranges[q]) for q in PARAMS},
-                "cbf-qp": results["cbf-qp"].stats(),
+                "cbf-qp": _table1_stats(results["cbf-qp"]),
                 "fs-cbf-qp": [
-                    {"alpha_v": a, **results[f"fs-cbf-qp/{a}"].stats()} for a in sc.table1.alpha_v
+                    {"alpha_v": a, **_table1_stats(results[f"fs-cbf-qp/{a}"])}
+                    for a in sc.table1.alpha_v
                 ],
             }
         )
@@ -311,6 +388,7 @@ def table1(
                         f"{r.T[i]:.6g}",
                         ends[i],
                         f"{r.metrics['min_h'][i]:.6g}",
+                        *(_csv_value(r.metrics[q][i]) for q in SAFETY),
                     ]
                 )
         if progress is not None:
@@ -318,7 +396,7 @@ def table1(
     res["wall_s"] = time.perf_counter() - start
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["scene", "sample", *PARAMS, "controller", "alpha_v", "T", "end", "min_h"])
+    w.writerow(["scene", "sample", *PARAMS, "controller", "alpha_v", "T", "end", "min_h", *SAFETY])
     w.writerows(rows)
     with result_set(out) as stage:
         write_text(stage / "table1.json", json.dumps(res, indent=2))
@@ -421,6 +499,8 @@ def run(
         tr.x.block_until_ready()
         d = _describe(tr, goal, sc.horizon)
         d["wall_s_incl_compile"] = time.perf_counter() - t0
+        safety = measure(_batch(setup, ctrl, dt), tr)
+        d.update({q: _json_value(safety[q]) for q in SAFETY})
         if isinstance(ctrl, FSCBFQP):
             d.update(method=ctrl.method, alpha_v=float(ctrl.alpha_v))
         summary["controllers"][name] = d
