@@ -20,10 +20,10 @@ import pytest
 
 from fscbf import Env, Group, StepStatus
 from fscbf.sim import sweep
-from fscbf.studies import crowd
+from fscbf.studies import CrowdScenario, crowd
 
 GOLDEN = np.load(Path(__file__).parent / "data" / "crowd_golden.npz")
-SETUP = crowd.build()
+SETUP = crowd.build(CrowdScenario.load("crowd_walking"))  # the scene the goldens were recorded on
 
 
 def _env(i: int) -> Env:

@@ -28,6 +28,30 @@ def edited(tmp_path: Path, text: str, old: str, new: str, name: str = "edited.to
     return path
 
 
+def test_crowd_walking_variant_differs_only_where_documented() -> None:
+    """`crowd_walking` is fscbf's earlier scene: humans walking at t = 0, the plain law
+    with k_omega = 2, the package's step width; loaded by name."""
+    assert CrowdScenario.variants() == ("crowd", "crowd_walking")
+    walk, proto = CrowdScenario.load("crowd_walking"), CrowdScenario.load()
+    assert walk.name == "crowd_walking"
+    assert walk.humans.initial_speed == 1.0 and walk.social_force.step_width == 0.4
+    assert (walk.nominal.k_omega, walk.nominal.taper, walk.nominal.min_distance) == (
+        2.0,
+        False,
+        0.0,
+    )
+    same = dataclasses.replace(
+        walk,
+        name=proto.name,
+        nominal=proto.nominal,
+        humans=proto.humans,
+        social_force=proto.social_force,
+    )
+    assert same == proto
+    # a file of that name in the working directory would win over the built-in one
+    assert CrowdScenario.resolve("no_such_variant") == Path("no_such_variant")
+
+
 def test_crowd_builtin_values() -> None:
     sc = CrowdScenario.load()
     assert sc == load(CrowdScenario.DEFAULT, CrowdScenario)
@@ -38,12 +62,15 @@ def test_crowd_builtin_values() -> None:
     assert (sc.input_lo, sc.input_hi) == ((-2.0, -2.0), (2.0, 2.0))
     assert sc.alphas == (2.0, 6.0)
     assert sc.snapshot_times == (0.05, 0.12, 0.5, 2.5)
-    assert (sc.nominal.k_omega, sc.nominal.k_x, sc.nominal.k_v) == (2.0, 1.0, 2.5)
+    # the authors' prototype where the paper is silent (issue 11)
+    assert (sc.nominal.k_omega, sc.nominal.k_x, sc.nominal.k_v) == (3.0, 1.0, 2.5)
+    assert (sc.nominal.taper, sc.nominal.min_distance) == (True, 0.1)
     assert sc.obstacles.centers[2] == (-1.0, 2.2)
     assert sc.obstacles.safe_distance == 0.5
     assert len(sc.humans.start) == len(sc.humans.goals) == 5
     assert sc.humans.goals[1] == (4.0, -0.4)
-    assert sc.humans.initial_speed == 1.0
+    assert sc.humans.initial_speed == 0.0
+    assert sc.social_force.step_width is None  # the simulation's dt
     assert sc.social_force.fov_deg == 200.0
     assert sc.social_force.goal_radius == 0.5
     assert dataclasses.asdict(sc.fs) == {
@@ -311,7 +338,8 @@ def test_missing_file(tmp_path: Path) -> None:
 
 def test_toml_syntax_error(tmp_path: Path) -> None:
     path = edited(tmp_path, CROWD, "dt = 0.01", "dt = = 0.01", name="typo.toml")
-    with pytest.raises(ScenarioError, match=r"typo\.toml: invalid TOML: .*line 5") as info:
+    line = 1 + next(i for i, t in enumerate(CROWD.splitlines()) if t.startswith("dt = 0.01"))
+    with pytest.raises(ScenarioError, match=rf"typo\.toml: invalid TOML: .*line {line}") as info:
         CrowdScenario.load(path)
     assert info.value.key == ""
 

@@ -192,7 +192,13 @@ Dt = Annotated[
     float | None,
     typer.Option(callback=_positive, help="Time step (s); default the scenario's 0.01."),
 ]
-Scenario = Annotated[Path | None, typer.Option(help="Scenario TOML (default: built-in).")]
+Scenario = Annotated[
+    Path | None,
+    typer.Option(
+        help="Scenario TOML file, or a built-in variant by name (crowd: `crowd`, the authors'"
+        " scene, the default; `crowd_walking`, humans already walking)."
+    ),
+]
 
 
 def _crowd_dt(dt: float | None, horizon: float) -> None:

@@ -45,31 +45,54 @@ class UnicycleToGoal(eqx.Module):
     with $k_\omega, k_v > 0$ both are positive feedback (the heading error and the speed
     error grow), so the signs here are flipped to the ones that converge.
 
+    The authors' prototype uses a variant, both parts optional here: the distance floored,
+    $d = \max(\|p - g\|, d_{min})$ in $v_{ref}$, and the turn tapered near the goal,
+    $\omega_{ref} = -k_\omega \psi_e \tanh(d)$ (`taper`).
+
     **Arguments:** `goal: (2,)`, gains `k_omega`, `k_x`, `k_v` (> 0; may be traced, e.g.
-    vmapped over a sweep).
+    vmapped over a sweep); `min_distance` $d_{min} \ge 0$ (m), `taper` (static bool).
     """
 
     goal: Array
     k_omega: float | Array = 2.0
     k_x: float | Array = 1.0
     k_v: float | Array = 1.5
+    min_distance: float | Array = 0.0
+    taper: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t: Array, x: Array, env: Any = None) -> Array:
-        return _unicycle_law(self.goal, x, self.k_omega, self.k_x, self.k_v)
+        return _unicycle_law(
+            self.goal,
+            x,
+            self.k_omega,
+            self.k_x,
+            self.k_v,
+            min_distance=self.min_distance,
+            taper=self.taper,
+        )
 
 
 def _unicycle_law(
-    goal: Array, x: Array, k_omega: Any, k_x: Any, k_v: Any, max_speed: Any = None
+    goal: Array,
+    x: Array,
+    k_omega: Any,
+    k_x: Any,
+    k_v: Any,
+    max_speed: Any = None,
+    min_distance: Any = 0.0,
+    taper: bool = False,
 ) -> Array:
     """The law of :class:`UnicycleToGoal` towards `goal`, `v_ref` clipped to
     `[-max_speed, max_speed]` when given."""
     g = jnp.asarray(goal, dtype=x.dtype)
     d = g - x[:2]
     psi_e = wrap_angle(x[2] - jnp.arctan2(d[1], d[0]))
-    v_ref = k_x * jnp.sqrt(jnp.sum(d**2)) * jnp.cos(psi_e)
+    dist = jnp.maximum(jnp.sqrt(jnp.sum(d**2)), min_distance)
+    v_ref = k_x * dist * jnp.cos(psi_e)
     if max_speed is not None:
         v_ref = jnp.clip(v_ref, -max_speed, max_speed)
-    return jnp.stack([k_v * (v_ref - x[3]), -k_omega * psi_e])
+    omega = -k_omega * psi_e * (jnp.tanh(dist) if taper else 1.0)
+    return jnp.stack([k_v * (v_ref - x[3]), omega])
 
 
 class WaypointFollower(eqx.Module):

@@ -356,7 +356,25 @@ class Scenario(Section):
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None) -> Self:
-        return load(cls.DEFAULT if path is None else path, cls)
+        """`path` is a TOML file, or the name of a built-in variant (a file
+        `scenarios/<name>.toml` next to `DEFAULT`, e.g. `"crowd_walking"`); `None` is the
+        built-in default."""
+        return load(cls.DEFAULT if path is None else cls.resolve(path), cls)
+
+    @classmethod
+    def variants(cls) -> tuple[str, ...]:
+        """The names of the built-in variants of this schema (its default's stem first)."""
+        stem = cls.DEFAULT.stem
+        others = sorted(p.stem for p in _SCENARIOS.glob(f"{stem}_*.toml"))
+        return (stem, *others)
+
+    @classmethod
+    def resolve(cls, path: str | os.PathLike[str]) -> Path:
+        """A built-in variant's file for its name, else `path` itself."""
+        name = os.fspath(path)
+        if name in cls.variants() and not Path(name).exists():
+            return _SCENARIOS / f"{name}.toml"
+        return Path(path)
 
 
 # ---------------------------------------------------------------- crowd (paper V-B)
@@ -365,15 +383,19 @@ class Scenario(Section):
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class NominalGains(Section):
     """The unicycle's go-to-goal gains (:class:`fscbf.nominal.UnicycleToGoal`):
-    ``omega_ref = -k_omega psi_e`` (1/s), ``v_ref = k_x |p - g| cos psi_e`` (1/s),
-    ``a_ref = k_v (v_ref - v)`` (1/s)."""
+    ``omega_ref = -k_omega psi_e`` (1/s), ``v_ref = k_x d cos psi_e`` (1/s),
+    ``a_ref = k_v (v_ref - v)`` (1/s), with ``d = max(|p - g|, min_distance)`` (m) and,
+    with `taper`, ``omega_ref`` times ``tanh(d)`` (the authors' prototype)."""
 
     k_omega: float
     k_x: float
     k_v: float
+    taper: bool = False
+    min_distance: float = 0.0
 
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "k_omega", "k_x", "k_v")
+        yield from positive(self, "min_distance", allow_zero=True)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -419,13 +441,14 @@ class SocialForceParams(Section):
     """Helbing & Molnár's social force model; the keyword arguments of
     :class:`fscbf.humans.SocialForce` (``SocialForce(**dataclasses.asdict(p))``):
     relaxation time `tau` (s), potential strength `v0` (m^2/s^2) and range `sigma` (m),
-    `step_width` (s), full field of view `fov_deg` (degrees), `out_of_view` weight,
-    `max_speed_factor` (of the desired speed) and `goal_radius` (m)."""
+    `step_width` (s; left out: the simulation's time step, as in the authors' prototype),
+    full field of view `fov_deg` (degrees), `out_of_view` weight, `max_speed_factor` (of
+    the desired speed) and `goal_radius` (m)."""
 
     tau: float
     v0: float
     sigma: float
-    step_width: float
+    step_width: float | None = None
     fov_deg: float
     out_of_view: float
     max_speed_factor: float
@@ -433,7 +456,9 @@ class SocialForceParams(Section):
 
     def validate(self) -> Iterator[Problem]:
         # the same bounds as SocialForce's own checks, but reported at the file's key
-        yield from positive(self, "tau", "sigma", "step_width", "max_speed_factor")
+        yield from positive(self, "tau", "sigma", "max_speed_factor")
+        if self.step_width is not None:
+            yield from positive(self, "step_width")
         yield from positive(self, "v0", "goal_radius", "out_of_view", allow_zero=True)
         if not 0 < self.fov_deg <= 360:
             yield problem("fov_deg", "a number in (0, 360]", self.fov_deg)

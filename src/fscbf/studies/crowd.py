@@ -67,10 +67,16 @@ class Setup(NamedTuple):
     sc: CrowdScenario
 
 
-def build(sc: CrowdScenario | None = None) -> Setup:
+def build(sc: CrowdScenario | None = None, dt: float | None = None) -> Setup:
     """Robot, HOCBF families (the zones, then the humans of the scene's group `"humans"`),
-    crowd, initial scene and nominal controller; default the built-in scenario."""
+    crowd, initial scene and nominal controller; default the built-in scenario. `dt` (s,
+    default the scenario's) is the social force's step width where the scenario leaves it
+    out (as the authors' prototype does)."""
     sc = CrowdScenario.load() if sc is None else sc
+    dt = sc.dt if dt is None else dt
+    force = dataclasses.asdict(sc.social_force)
+    if force["step_width"] is None:
+        force["step_width"] = float(dt)
     dyn = DynamicUnicycle(input_set=Box(jnp.asarray(sc.input_lo), jnp.asarray(sc.input_hi)))
     cbfs = (
         HOCBF(Circle(jnp.asarray(sc.obstacles.centers), sc.obstacles.safe_distance), sc.alphas),
@@ -82,11 +88,13 @@ def build(sc: CrowdScenario | None = None) -> Setup:
         dyn,
         goal,
         desired_speed=sc.humans.desired_speed,
-        model=SocialForce(**dataclasses.asdict(sc.social_force)),
+        model=SocialForce(**force),
     )
     env = crowd.initial_env(jnp.asarray(sc.humans.start), speed=sc.humans.initial_speed)
     n = sc.nominal
-    nominal = UnicycleToGoal(goal, n.k_omega, n.k_x, n.k_v)
+    nominal = UnicycleToGoal(
+        goal, n.k_omega, n.k_x, n.k_v, min_distance=n.min_distance, taper=n.taper
+    )
     return Setup(dyn, cbfs, crowd, env, jnp.asarray(sc.start, dtype=float), nominal, sc)
 
 
@@ -330,7 +338,7 @@ def table1(
     dt = sc.dt if dt is None else float(dt)
     _steps(sc, dt)
     check_out(out)
-    setup = build(sc)
+    setup = build(sc, dt)
     method = method or sc.fs.method
     runs: dict[str, AbstractFilter] = {"cbf-qp": controller(setup, "cbf-qp")}
     for a in sc.table1.alpha_v:
@@ -464,7 +472,7 @@ def run(
     _steps(sc, dt)
     for name in controllers:
         controller_class(name)  # unknown names fail before any computing
-    setup = build(sc)
+    setup = build(sc, dt)
     x0 = np.asarray(setup.x0)
     kx = sc.nominal.k_x if k_x is None else k_x
     kv = sc.nominal.k_v if k_v is None else k_v
@@ -560,7 +568,7 @@ def kv_sweep(
     _steps(sc, dt)
     grid = ParameterTable.grid(k_v=k_vs)
     check_out(out)
-    setup = build(sc)
+    setup = build(sc, dt)
     goal = np.asarray(sc.goal, float)
     res: dict[str, Any] = {"dt": dt, "k_v": list(k_vs), "runs": []}
     paths: dict[str, dict[str, Any]] = {}

@@ -1,5 +1,7 @@
-"""The crowd study's safety metrics (issue 11, item 3) against a brute-force distance
-computation over the recorded states and humans, and through `table1`'s files."""
+"""The crowd study (issue 11): the authors' scene (the prototype's nominal law, humans at
+rest, the social force's step width = dt) against hand formulas, and the safety metrics
+against a brute-force distance computation over the recorded states and humans, and
+through `table1`'s files."""
 
 from __future__ import annotations
 
@@ -15,6 +17,33 @@ from fscbf.sim import ParameterTable, sweep
 from fscbf.studies import crowd
 
 SETUP = crowd.build()
+
+
+def _wrap(a: float) -> float:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+@pytest.mark.parametrize(
+    "x", [[1.0, 1.0, np.pi, 1.3], [-2.95, -1.02, 0.3, 0.2], [0.0, 2.0, -2.0, -0.5]]
+)
+def test_the_default_nominal_is_the_prototypes_law(x):
+    """omega = k_omega wrap(psi_ref - psi) tanh(d), a = k_v (k_x d cos e - v) with
+    d = max(|p - g|, 0.1) and k_omega = 3 (the second state is within 0.1 m of the goal)."""
+    g = np.array([-3.0, -1.0])
+    d = max(float(np.hypot(*(g - x[:2]))), 0.1)
+    e = _wrap(np.arctan2(g[1] - x[1], g[0] - x[0]) - x[2])
+    want = [2.5 * (1.0 * d * np.cos(e) - x[3]), 3.0 * e * np.tanh(d)]
+    got = np.asarray(SETUP.nominal(0.0, jnp.asarray(x)))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_the_default_scene_starts_the_humans_at_rest_with_step_width_dt():
+    assert np.all(np.asarray(SETUP.env["humans"].velocities) == 0.0)
+    assert SETUP.crowd.model.step_width == SETUP.sc.dt == 0.01
+    assert crowd.build(dt=0.03).crowd.model.step_width == 0.03
+    walking = crowd.build(crowd.CrowdScenario.load("crowd_walking"), dt=0.03)
+    assert walking.crowd.model.step_width == 0.4  # the variant gives it
+    assert np.allclose(np.linalg.norm(np.asarray(walking.env["humans"].velocities), axis=1), 1.0)
 
 
 def _brute(x: np.ndarray, humans: np.ndarray, zones: np.ndarray, k: int, r: float, dt: float):
