@@ -123,3 +123,121 @@ def test_sweep_and_table1_carry_the_safety_metrics(tmp_path):
         if r["scene"] == "1" and r["controller"] == "cbf-qp"
     ]
     assert min(cbf) == pytest.approx(scene["cbf-qp"]["min_distance_humans"]["min"], rel=1e-5)
+
+
+# ------------------------------------------------------------ the prototype's rows
+
+
+def _states(rng: np.random.Generator, n: int = 4):
+    """Random robot states and scenes near the crowd's start (humans moving)."""
+    env = SETUP.env
+    hum = env["humans"]
+    out = []
+    for _ in range(n):
+        x = np.asarray(SETUP.x0) + rng.normal(size=4) * [0.3, 0.3, 0.5, 0.3]
+        pos = np.asarray(hum.positions) + rng.normal(size=(5, 2)) * 0.3
+        vel = rng.normal(size=(5, 2))
+        e = env.replace(
+            time=jnp.asarray(0.4),
+            humans=type(hum)(jnp.asarray(pos), jnp.asarray(vel), hum.active),
+        )
+        out.append((0.7, jnp.asarray(x), e))
+    return out
+
+
+def _jacobian_rows(x, c, w, r, a1, a2, d_in=None, half=False, robot_only=False):
+    """The prototype's own formulation, in numpy: psi_1 = h_dot + a1 h with
+    dpsi_1/dx = dh_dot/dx + a1 dh/dx written out per state entry, the row
+    -(dpsi_1/dx g) u <= dpsi_1/dx f + (human-motion terms) + a2 psi_1."""
+    x = np.asarray(x)
+    p, psi, v = x[:2], x[2], x[3]
+    f = np.array([v * np.cos(psi), v * np.sin(psi), 0.0, 0.0])
+    g = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
+    df_dx = np.zeros((2, 4))  # d(v cos psi, v sin psi)/d(px, py, psi, v)
+    df_dx[:, 2] = [-v * np.sin(psi), v * np.cos(psi)]
+    df_dx[:, 3] = [np.cos(psi), np.sin(psi)]
+    d = p - c
+    d_in = d if d_in is None else d_in
+    h = d @ d - r**2
+    h_dot = 2 * d @ (f[:2] - w)
+    dh_dx = np.r_[2 * d, 0.0, 0.0]
+    dh_dot_dx = np.r_[(1.0 if half else 2.0) * (f[:2] - w), 0.0, 0.0] + 2 * d_in @ df_dx
+    dpsi1 = dh_dot_dx + a1 * dh_dx
+    psi1 = h_dot + a1 * h
+    b = dpsi1 @ f + a2 * psi1
+    if not robot_only:  # d psi_1 / d c . w: the disc's own motion
+        b += (-2 * (f[:2] - w) - 2 * a1 * d) @ w
+    return -(dpsi1 @ g), b
+
+
+@pytest.mark.parametrize("switch", ["none", "human_motion", "half_term", "frozen_zones"])
+def test_prototype_rows_change_exactly_as_described(switch):
+    """Each switch against the prototype's Jacobian formulation in numpy; with every switch
+    off the rows are the library's autodiff rows to 1e-12."""
+    from fscbf.barriers import hocbf_rows
+    from fscbf.studies._prototype import PrototypeHOCBF, RowChoices
+
+    choices = RowChoices() if switch == "none" else RowChoices(**{switch: True})
+    zones_cbf, humans_cbf = SETUP.cbfs
+    a1, a2 = 2.0, 6.0
+    for t, x, env in _states(np.random.default_rng(3)):
+        for cbf in (zones_cbf, humans_cbf):
+            P = PrototypeHOCBF(cbf, choices).rows(SETUP.dynamics, t, x, env)
+            if switch == "none":
+                ref = hocbf_rows(cbf, SETUP.dynamics, t, x, env)
+                np.testing.assert_allclose(P.A, ref.A, rtol=1e-12, atol=1e-12)
+                np.testing.assert_allclose(P.b, ref.b, rtol=1e-12, atol=1e-12)
+            humans = cbf is humans_cbf
+            if humans:
+                hum = env["humans"]
+                cs = np.asarray(hum.positions) + np.asarray(hum.velocities) * (t - 0.4)
+                ws, r = np.asarray(hum.velocities), 0.5
+            else:
+                cs, ws, r = np.asarray(SETUP.sc.obstacles.centers), np.zeros((4, 2)), 0.5
+            for k, (c, w) in enumerate(zip(cs, ws, strict=True)):
+                frozen = choices.frozen_zones and not humans
+                A, b = _jacobian_rows(
+                    x,
+                    c,
+                    w,
+                    r,
+                    a1,
+                    a2,
+                    d_in=np.array([1.0, 1.0]) - c if frozen else None,
+                    half=(choices.half_term and humans) or frozen,
+                    robot_only=choices.human_motion and humans,
+                )
+                np.testing.assert_allclose(P.A[k], A, rtol=1e-12, atol=1e-12)
+                np.testing.assert_allclose(P.b[k], b, rtol=1e-12, atol=1e-12)
+
+
+def test_humans_first_loop_steps_the_humans_before_each_qp():
+    """With `humans_first` the scene the filter sees at step k holds the humans stepped
+    to k + 1 (the first with the robot at x_0, the next with the robot at x_1)."""
+    ctrl = crowd.controller(SETUP, "cbf-qp", rows="humans_first")
+    dt = 0.03
+    batch = crowd._batch(SETUP, ctrl, dt, "humans_first")
+    assert batch.humans_first
+    tr = crowd._one_run(batch, {})
+    x = np.asarray(tr.x)
+    env0 = SETUP.env
+    u0 = jnp.zeros(2)
+    e1 = SETUP.crowd.step(0.0, env0, jnp.asarray(x[0]), u0, dt)
+    np.testing.assert_allclose(tr.env["humans"].positions[0], e1["humans"].positions, atol=1e-12)
+    assert float(tr.env.time[0]) == 0.0  # labelled with the robot's time
+    u = np.asarray(tr.u_applied[0])
+    e2 = SETUP.crowd.step(dt, e1, jnp.asarray(x[1]), jnp.asarray(u), dt)
+    np.testing.assert_allclose(tr.env["humans"].positions[1], e2["humans"].positions, atol=1e-12)
+
+
+def test_row_choice_names():
+    from fscbf.studies._prototype import SWITCHES, RowChoices
+
+    assert RowChoices.named("exact") == RowChoices()
+    assert all(getattr(RowChoices.named("prototype"), s) for s in SWITCHES)
+    only = RowChoices.named("half_term")
+    assert only.half_term and not only.human_motion
+    drop = RowChoices.named("prototype-frozen_zones")
+    assert not drop.frozen_zones and drop.human_motion and drop.humans_first
+    with pytest.raises(ValueError, match="`rows` must be"):
+        RowChoices.named("nonsense")

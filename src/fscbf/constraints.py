@@ -15,7 +15,7 @@ from typing import Any
 import jax.numpy as jnp
 from jax import Array
 
-from .barriers import HOCBF, hocbf_rows
+from .barriers import HOCBF
 from .dynamics import AbstractDynamics
 from .polytope import Polytope, concatenate, input_polytope
 
@@ -30,7 +30,8 @@ def cbf_polytope(
     if len(cbfs) == 0:
         m = dynamics.m
         return Polytope(jnp.zeros((0, m), dtype=x.dtype), jnp.zeros((0,), dtype=x.dtype))
-    return concatenate(*(hocbf_rows(c, dynamics, t, x, env) for c in cbfs))
+    # each family's own `rows` (an HOCBF subclass may write its rows another way)
+    return concatenate(*(c.rows(dynamics, t, x, env) for c in cbfs))
 
 
 def feasible_polytope(

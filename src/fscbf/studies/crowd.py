@@ -36,6 +36,7 @@ from ..nominal import UnicycleToGoal
 from ..scene import Env
 from ..sim import ParameterTable, SweepResult, Trajectory, sweep
 from ._filters import make_filter
+from ._prototype import RowChoices, humans_first_scene, prototype_cbfs
 from ._results import check_out, result_set, write_text
 from ._scenario import CrowdScenario, PaperTimes, Table1Scene
 
@@ -105,15 +106,19 @@ def controller(
     alpha_v: float | None = None,
     method: str | None = None,
     compute_radius: bool = True,
+    rows: str = "exact",
 ) -> CBFQP | FSCBFQP:
     """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`) over the scene; the
     FS-CBF-QP with the scenario's `[fs]` settings (`alpha_v`, `method` override them).
-    `alpha_v` is stored as an array so that one compiled rollout serves every value."""
+    `alpha_v` is stored as an array so that one compiled rollout serves every value.
+    `rows`: `"exact"` (the library's rows), or the authors' prototype's approximations
+    (`"prototype"`, a switch's name, `"prototype-<switch>"`; see
+    :class:`~fscbf.studies._prototype.RowChoices`): reproduces the prototype; not safe."""
     return make_filter(
         name,
         setup.sc.fs,
         setup.dynamics,
-        setup.cbfs,
+        prototype_cbfs(setup.cbfs, RowChoices.named(rows)),
         env_rate=setup.crowd.rate,
         method=method,
         alpha_v=alpha_v,
@@ -140,23 +145,29 @@ def simulate(
     k_x: float | None = None,
     k_v: float | None = None,
     record: bool = True,
+    rows: str = "exact",
 ) -> Trajectory:
     """One rollout of the scene (optionally another start and gains), recording the
-    polytopes and the scene when `record`."""
+    polytopes and the scene when `record`; `rows` as for :func:`controller` (its
+    `humans_first` switch changes the loop; the filter must be built with the same
+    `rows`)."""
     dt = setup.sc.dt if dt is None else dt
     nominal = setup.nominal
     if k_x is not None:
         nominal = eqx.tree_at(lambda n: n.k_x, nominal, jnp.asarray(k_x, dtype=float))
     if k_v is not None:
         nominal = eqx.tree_at(lambda n: n.k_v, nominal, jnp.asarray(k_v, dtype=float))
+    x0 = setup.x0 if x0 is None else jnp.asarray(x0, dtype=float)
+    batch = _batch(setup, ctrl, dt, rows)
+    env0, env_step = _scene_loop(batch, x0, batch.humans_first)
     return rollout(
         ctrl,
         nominal,
-        setup.x0 if x0 is None else jnp.asarray(x0, dtype=float),
+        x0,
         dt=dt,
         steps=_steps(setup.sc, dt),
-        env=setup.env,
-        env_step=setup.crowd.step,
+        env=env0,
+        env_step=env_step,
         record_polytope=record,
         record_env=record,
     )
@@ -176,9 +187,10 @@ class _Batch(eqx.Module):
     zones: jax.Array | None = None  # (Z, 2) prohibited zones' centres, for `measure`
     zone_radius: float = eqx.field(static=True, default=0.5)
     human_radius: float = eqx.field(static=True, default=0.5)
+    humans_first: bool = eqx.field(static=True, default=False)  # the prototype's loop
 
 
-def _batch(setup: Setup, ctrl: AbstractFilter, dt: float) -> _Batch:
+def _batch(setup: Setup, ctrl: AbstractFilter, dt: float, rows: str = "exact") -> _Batch:
     return _Batch(
         ctrl,
         setup.x0,
@@ -190,7 +202,34 @@ def _batch(setup: Setup, ctrl: AbstractFilter, dt: float) -> _Batch:
         jnp.asarray(setup.sc.obstacles.centers, dtype=float),
         setup.sc.obstacles.safe_distance,
         setup.sc.humans.safe_distance,
+        RowChoices.named(rows).humans_first,
     )
+
+
+class _HumansFirst(eqx.Module):
+    """The prototype's loop as a scene step: the scene the filter sees at step `k` holds
+    the humans already stepped to `k + 1` (labelled with time `t_k`), so the next one steps
+    them again with the robot where it arrives."""
+
+    crowd: Crowd
+    dynamics: DynamicUnicycle
+
+    def __call__(self, t: jax.Array, env: Env, x: jax.Array, u: jax.Array, dt: jax.Array) -> Env:
+        x_next = x + dt * self.dynamics(x, u)
+        return self.crowd.step(t + dt, env.replace(time=t + dt), x_next, u, dt).replace(time=t + dt)
+
+    def first(self, env: Env, x: jax.Array, dt: jax.Array) -> Env:
+        """The scene of step 0: the humans stepped once with the robot at `x`."""
+        u0 = jnp.zeros(self.dynamics.m, x.dtype)
+        return humans_first_scene(env, self.crowd.step(env.time, env, x, u0, dt))
+
+
+def _scene_loop(m: Any, x0: jax.Array, humans_first: bool) -> tuple[Env, Any]:
+    """`(env_0, env_step)` of a rollout: the crowd's own step, or the prototype's loop."""
+    if not humans_first:
+        return m.env, m.crowd.step
+    loop = _HumansFirst(m.crowd, m.ctrl.dynamics)
+    return loop.first(m.env, x0, m.dt), loop
 
 
 #: the per-run safety metrics of :func:`measure`, in `samples.csv` order
@@ -215,6 +254,8 @@ def measure(m: _Batch, tr: Trajectory) -> dict[str, jax.Array]:
     The barrier rows never enter: this is the geometry the rows are meant to protect."""
     p = tr.x[:, :2]  # (T + 1, 2): every state, with the humans of that instant
     humans = tr.env["humans"].positions  # (T + 1, K, 2)
+    if m.humans_first:  # the recorded scene is one step ahead of the robot
+        humans = jnp.concatenate([m.env["humans"].positions[None], humans[:-1]])
     reached = jnp.arange(p.shape[0]) <= tr.steps_run
     d_h = jnp.sqrt(jnp.sum((p[:, None, :] - humans) ** 2, axis=-1))  # (T + 1, K)
     d_z = jnp.sqrt(jnp.sum((p[:, None, :] - m.zones[None]) ** 2, axis=-1))  # (T + 1, Z)
@@ -242,8 +283,9 @@ def _one_run(m: _Batch, p: dict[str, jax.Array]) -> Trajectory:
     for g in ("k_x", "k_v"):
         if g in p:
             nom = eqx.tree_at(lambda n, g=g: getattr(n, g), nom, p[g])
+    env0, env_step = _scene_loop(m, x0, m.humans_first)
     return rollout(
-        m.ctrl, nom, x0, dt=m.dt, steps=m.steps, env=m.env, env_step=m.crowd.step, record_env=True
+        m.ctrl, nom, x0, dt=m.dt, steps=m.steps, env=env0, env_step=env_step, record_env=True
     )
 
 
