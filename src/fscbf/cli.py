@@ -192,6 +192,31 @@ Dt = Annotated[
     float | None,
     typer.Option(callback=_positive, help="Time step (s); default the scenario's 0.01."),
 ]
+
+
+def _rows(value: str) -> str:
+    from .studies._prototype import RowChoices
+
+    try:
+        RowChoices.named(value)
+    except ValueError as err:
+        raise _fail("--rows", str(err)) from None
+    return value
+
+
+Chunk = Annotated[
+    int, typer.Option(min=1, help="Samples per vmapped batch (Ctrl-C stops between batches).")
+]
+Rows = Annotated[
+    str,
+    typer.Option(
+        callback=_rows,
+        help="Barrier rows: `exact` (the library's; default), or the authors' prototype's"
+        " approximations (reproduces it; not safe): `prototype` (all of them; with --dt 0.03"
+        " the prototype's setting), one switch (human_motion, half_term, frozen_zones,"
+        " humans_first) or `prototype-<switch>` (all but that one).",
+    ),
+]
 Scenario = Annotated[
     Path | None,
     typer.Option(
@@ -230,9 +255,11 @@ def crowd_run(
     time: Annotated[
         list[float] | None, typer.Option(help="Times of the polygon panels (repeatable).")
     ] = None,
+    rows: Rows = "exact",
     scenario: Scenario = None,
 ) -> None:
-    """One rollout per controller: paths, feasible polygons, volume, animation."""
+    """One rollout per controller: paths, feasible polygons, volume, animation, and the
+    safety by true geometry (smallest distances, intrusions)."""
     from .studies import crowd as study
 
     names = _kinds(controller)
@@ -256,6 +283,7 @@ def crowd_run(
         animate=animate,
         times=time,
         scenario=scenario,
+        rows=rows,
     )
     _print_summary("crowd run", summary)
 
@@ -268,13 +296,13 @@ def crowd_table1(
     seed: Annotated[int, typer.Option(min=0, help="Seed of the samples.")] = 0,
     method: Method = None,
     dt: Dt = None,
-    chunk: Annotated[
-        int, typer.Option(min=1, help="Samples per vmapped batch (Ctrl-C stops between batches).")
-    ] = 32,
+    chunk: Chunk = 32,
+    rows: Rows = "exact",
     scenario: Scenario = None,
 ) -> None:
     """Table 1: run times of the CBF-QP and the FS-CBF-QP (alpha_V 0.8, 1, 2) over
-    sampled starts and gains; writes table1.json, table1.md, samples.csv."""
+    sampled starts and gains, with intrusion rates and smallest distances; writes
+    table1.json, table1.md, samples.csv."""
     from rich.progress import Progress
 
     from .studies import crowd as study
@@ -296,6 +324,7 @@ def crowd_table1(
             method=method,
             scenario=scenario,
             chunk=chunk,
+            rows=rows,
             progress=tick,
         )
         bar.update(task, completed=len(sc.table1.scenes))
@@ -304,6 +333,48 @@ def crowd_table1(
         f"wrote {out / 'table1.json'}, {out / 'table1.md'}, {out / 'samples.csv'} "
         f"in {res['wall_s']:.1f} s"
     )
+
+
+@crowd_app.command("ablation")
+@_guarded
+def crowd_ablation(
+    out: Out = Path("results/ablation"),
+    samples: Annotated[int, typer.Option(min=1, help="Samples per scene.")] = 30,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the samples.")] = 0,
+    method: Method = None,
+    dt: Dt = None,
+    chunk: Chunk = 32,
+    variant: Annotated[
+        list[str] | None,
+        typer.Option(help="Only these variants (repeatable; default: all, see --rows)."),
+    ] = None,
+    scenario: Scenario = None,
+) -> None:
+    """Table 1 explained: from the exact rows to the authors' prototype one choice at a
+    time, and each choice removed from it; T1, T2 and intrusion rates per variant and
+    scene; writes ablation.json, ablation.md."""
+    from .studies import crowd as study
+
+    for v in variant or ():
+        _rows(v)
+    sc = _scenario(CrowdScenario, scenario)
+    _crowd_dt(dt, sc.horizon)
+    _x64(True)
+    variants = tuple(variant) if variant else study.ablation_variants()
+    with console.status("ablation") as status:
+        res = study.ablation(
+            out,
+            samples=samples,
+            seed=seed,
+            dt=dt,
+            method=method,
+            scenario=scenario,
+            chunk=chunk,
+            variants=variants,
+            progress=lambda msg: status.update(f"ablation: {msg}"),
+        )
+    console.print((out / "ablation.md").read_text())
+    console.print(f"wrote {out / 'ablation.json'}, {out / 'ablation.md'} in {res['wall_s']:.1f} s")
 
 
 @crowd_app.command("kv-sweep")

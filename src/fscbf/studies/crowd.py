@@ -36,7 +36,7 @@ from ..nominal import UnicycleToGoal
 from ..scene import Env
 from ..sim import ParameterTable, SweepResult, Trajectory, sweep
 from ._filters import make_filter
-from ._prototype import RowChoices, humans_first_scene, prototype_cbfs
+from ._prototype import SWITCHES, RowChoices, humans_first_scene, prototype_cbfs
 from ._results import check_out, result_set, write_text
 from ._scenario import CrowdScenario, PaperTimes, Table1Scene
 
@@ -45,10 +45,14 @@ PARAMS = Table1Scene.PARAMS
 
 __all__ = [
     "PARAMS",
+    "SAFETY",
     "Setup",
+    "ablation",
+    "ablation_variants",
     "build",
     "controller",
     "kv_sweep",
+    "measure",
     "run",
     "simulate",
     "table1",
@@ -310,7 +314,8 @@ def table1_draws(spec: Table1Scene, samples: int, seed: int) -> ParameterTable:
 def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> str:
     lines = [
         f"# Table 1 (fscbf): {res['samples']} samples per scene, seed {res['seed']}, "
-        f"dt = {res['dt']} s, horizon {res['horizon']} s, volume `{res['volume_method']}`",
+        f"dt = {res['dt']} s, horizon {res['horizon']} s, volume `{res['volume_method']}`, "
+        f"scenario `{res['scenario']}`, rows `{res['rows']}`",
         "",
         "Mean (std) run time in s; the paper's value in brackets. Intrusions: the share of"
         " runs in which the robot entered a human's or a zone's safe disc (CBF-QP / FS-CBF-QP),"
@@ -359,6 +364,45 @@ def _csv_value(v: Any) -> str:
     return "" if not np.isfinite(v) else f"{float(v):.6g}"
 
 
+def _controllers(
+    setup: Setup, sc: CrowdScenario, method: str, rows: str
+) -> dict[str, AbstractFilter]:
+    """Table 1's filters by key: `"cbf-qp"` and `"fs-cbf-qp/<alpha_V>"` for each alpha_V."""
+    runs: dict[str, AbstractFilter] = {"cbf-qp": controller(setup, "cbf-qp", rows=rows)}
+    for a in sc.table1.alpha_v:
+        runs[f"fs-cbf-qp/{a}"] = controller(
+            setup, "fs-cbf-qp", alpha_v=a, method=method, compute_radius=False, rows=rows
+        )
+    return runs
+
+
+def _sweeps(
+    setup: Setup,
+    runs: dict[str, AbstractFilter],
+    draws: ParameterTable,
+    dt: float,
+    chunk: int,
+    rows: str,
+) -> dict[str, SweepResult]:
+    """Every filter of `runs` over the same draws, with the safety metrics."""
+    return {
+        key: sweep(
+            _one_run,
+            _batch(setup, ctrl, dt, rows),
+            draws,
+            horizon=setup.sc.horizon,
+            chunk=chunk,
+            measure=measure,
+        )
+        for key, ctrl in runs.items()
+    }
+
+
+def _check_chunk(chunk: int) -> None:
+    if not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
+        raise ValueError(f"`chunk` must be an int >= 1; got {chunk!r}.")
+
+
 def table1(
     out: str | os.PathLike,
     *,
@@ -368,26 +412,27 @@ def table1(
     method: str | None = None,
     scenario: str | os.PathLike | None = None,
     chunk: int = TABLE1_CHUNK,
+    rows: str = "exact",
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Table 1: for each scene, the same `samples` draws under the CBF-QP and the FS-CBF-QP
     for each `alpha_V`, each a :func:`fscbf.sim.sweep` in batches of `chunk` samples (a
-    Ctrl-C under the CLI stops between batches); writes `table1.json`, `table1.md` and
-    `samples.csv` under `out` (all or none) and returns the JSON's content."""
-    if not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
-        raise ValueError(f"`chunk` must be an int >= 1; got {chunk!r}.")
+    Ctrl-C under the CLI stops between batches), with the safety of every run (intrusions,
+    smallest distances); `rows` as for :func:`controller` (`"prototype"` reproduces the
+    authors' prototype, not safe). Writes `table1.json`, `table1.md` and `samples.csv`
+    under `out` (all or none) and returns the JSON's content."""
+    _check_chunk(chunk)
+    RowChoices.named(rows)
     sc = CrowdScenario.load(scenario)
     dt = sc.dt if dt is None else float(dt)
     _steps(sc, dt)
     check_out(out)
     setup = build(sc, dt)
     method = method or sc.fs.method
-    runs: dict[str, AbstractFilter] = {"cbf-qp": controller(setup, "cbf-qp")}
-    for a in sc.table1.alpha_v:
-        runs[f"fs-cbf-qp/{a}"] = controller(
-            setup, "fs-cbf-qp", alpha_v=a, method=method, compute_radius=False
-        )
+    runs = _controllers(setup, sc, method, rows)
     res: dict[str, Any] = {
+        "scenario": sc.name,
+        "rows": rows,
         "seed": seed,
         "samples": samples,
         "dt": dt,
@@ -396,22 +441,12 @@ def table1(
         "chunk": chunk,
         "scenes": [],
     }
-    rows = []
+    lines = []
     # every draw first: a bad `samples` or `seed` fails before any computing
     tables = [table1_draws(spec, samples, seed) for spec in sc.table1.scenes]
     start = time.perf_counter()
     for spec, draws in zip(sc.table1.scenes, tables, strict=True):
-        results: dict[str, SweepResult] = {
-            key: sweep(
-                _one_run,
-                _batch(setup, ctrl, dt),
-                draws,
-                horizon=sc.horizon,
-                chunk=chunk,
-                measure=measure,
-            )
-            for key, ctrl in runs.items()
-        }
+        results = _sweeps(setup, runs, draws, dt, chunk, rows)
         res["scenes"].append(
             {
                 "scene": spec.scene,
@@ -428,7 +463,7 @@ def table1(
             name, _, a = key.partition("/")
             ends = r.end_names()
             for i in range(samples):
-                rows.append(
+                lines.append(
                     [
                         spec.scene,
                         i,
@@ -447,12 +482,119 @@ def table1(
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["scene", "sample", *PARAMS, "controller", "alpha_v", "T", "end", "min_h", *SAFETY])
-    w.writerows(rows)
+    w.writerows(lines)
     with result_set(out) as stage:
         write_text(stage / "table1.json", json.dumps(res, indent=2))
         write_text(stage / "table1.md", _table1_markdown(res, [s.paper for s in sc.table1.scenes]))
         write_text(stage / "samples.csv", buf.getvalue())
     return res
+
+
+def ablation_variants() -> tuple[str, ...]:
+    """The ablation's variants in order: `exact`, each switch alone (from the default one
+    choice at a time), `prototype` (all), and `prototype-<switch>` (each removed from it)."""
+    return ("exact", *SWITCHES, "prototype", *(f"prototype-{s}" for s in SWITCHES))
+
+
+def ablation(
+    out: str | os.PathLike,
+    *,
+    samples: int = 30,
+    seed: int = 0,
+    dt: float | None = None,
+    method: str | None = None,
+    scenario: str | os.PathLike | None = None,
+    chunk: int = TABLE1_CHUNK,
+    variants: Sequence[str] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """The paper's Table 1 explained: every variant of :func:`ablation_variants` (default
+    all) on the same draws per scene, with T1 (CBF-QP) and T2 (FS-CBF-QP at the scenario's
+    `[fs] alpha_v`) as mean, std and n, and both controllers' intrusion rates. Writes
+    `ablation.json` and `ablation.md` under `out` (both or neither)."""
+    _check_chunk(chunk)
+    variants = tuple(ablation_variants() if variants is None else variants)
+    for v in variants:
+        RowChoices.named(v)
+    sc = CrowdScenario.load(scenario)
+    dt = sc.dt if dt is None else float(dt)
+    _steps(sc, dt)
+    check_out(out)
+    setup = build(sc, dt)
+    method = method or sc.fs.method
+    tables = [table1_draws(spec, samples, seed) for spec in sc.table1.scenes]
+    res: dict[str, Any] = {
+        "scenario": sc.name,
+        "seed": seed,
+        "samples": samples,
+        "dt": dt,
+        "horizon": sc.horizon,
+        "volume_method": method,
+        "alpha_v": sc.fs.alpha_v,
+        "chunk": chunk,
+        "variants": {},
+    }
+    start = time.perf_counter()
+    for v in variants:
+        runs = {
+            "cbf-qp": controller(setup, "cbf-qp", rows=v),
+            "fs-cbf-qp": controller(
+                setup, "fs-cbf-qp", method=method, compute_radius=False, rows=v
+            ),
+        }
+        scenes = []
+        for spec, draws in zip(sc.table1.scenes, tables, strict=True):
+            r = _sweeps(setup, runs, draws, dt, chunk, v)
+            scenes.append(
+                {
+                    "scene": spec.scene,
+                    "T1": r["cbf-qp"].stats(),
+                    "T2": r["fs-cbf-qp"].stats(),
+                    "intrusion_rate_cbf_qp": float(np.mean(r["cbf-qp"].metrics["intrusion"])),
+                    "intrusion_rate_fs_cbf_qp": float(np.mean(r["fs-cbf-qp"].metrics["intrusion"])),
+                }
+            )
+        res["variants"][v] = {"choices": dataclasses.asdict(RowChoices.named(v)), "scenes": scenes}
+        if progress is not None:
+            progress(f"variant {v} done")
+    res["wall_s"] = time.perf_counter() - start
+    with result_set(out) as stage:
+        write_text(stage / "ablation.json", json.dumps(res, indent=2))
+        write_text(stage / "ablation.md", _ablation_markdown(res, sc))
+    return res
+
+
+def _ablation_markdown(res: dict[str, Any], sc: CrowdScenario) -> str:
+    papers = {s.scene: s.paper for s in sc.table1.scenes}
+    a_index = (
+        list(sc.table1.alpha_v).index(res["alpha_v"])
+        if res["alpha_v"] in sc.table1.alpha_v
+        else None
+    )
+    lines = [
+        f"# Table 1 ablation (fscbf): {res['samples']} samples per scene, seed {res['seed']}, "
+        f"dt = {res['dt']} s, volume `{res['volume_method']}`, alpha_V = {res['alpha_v']}",
+        "",
+        "Mean (std) run time in s (paper in brackets); intrusions: the share of runs that "
+        "entered a human's or a zone's safe disc (CBF-QP / FS-CBF-QP). `prototype` "
+        "reproduces the authors' published prototype; it is not safe.",
+        "",
+        "| variant | scene | T1 (CBF-QP) | T2 (FS-CBF-QP) | intrusions |",
+        "|---|---|---|---|---|",
+    ]
+    for v, entry in res["variants"].items():
+        for i, s in enumerate(entry["scenes"]):
+            p = papers.get(s["scene"])
+            t1 = f"{s['T1']['mean']:.2f} ({s['T1']['std']:.2f})"
+            t2 = f"{s['T2']['mean']:.2f} ({s['T2']['std']:.2f})"
+            if p is not None:
+                t1 += f" [{p.T1}]"
+                if a_index is not None:
+                    t2 += f" [{p.T2[a_index]}]"
+            intr = f"{s['intrusion_rate_cbf_qp']:.0%} / {s['intrusion_rate_fs_cbf_qp']:.0%}"
+            lines.append(f"| {v if i == 0 else ''} | {s['scene']} | {t1} | {t2} | {intr} |")
+    lines += ["", f"Wall time: {res['wall_s']:.1f} s (incl. compilation)."]
+    return "\n".join(lines) + "\n"
 
 
 @jax.jit
@@ -499,8 +641,10 @@ def run(
     animate: bool = True,
     times: Sequence[float] | None = None,
     scenario: str | os.PathLike | None = None,
+    rows: str = "exact",
 ) -> dict[str, Any]:
-    """One rollout per controller (registry names); writes `paths.png`, `polygons.png`
+    """One rollout per controller (registry names; `rows` as for :func:`controller`);
+    writes `paths.png`, `polygons.png`
     (Fig. 5 c-f), `volume.png`, `summary.json` and (with `animate`) `crowd_<name>.gif`
     under `out`.
 
@@ -514,6 +658,7 @@ def run(
     _steps(sc, dt)
     for name in controllers:
         controller_class(name)  # unknown names fail before any computing
+    RowChoices.named(rows)
     setup = build(sc, dt)
     x0 = np.asarray(setup.x0)
     kx = sc.nominal.k_x if k_x is None else k_x
@@ -531,6 +676,7 @@ def run(
     trajs: dict[str, Any] = {}
     summary: dict[str, Any] = {
         "scenario": sc.name,
+        "rows": rows,
         "dt": dt,
         "horizon": sc.horizon,
         "start": x0.tolist(),
@@ -543,13 +689,13 @@ def run(
     }
     for name in controllers:
         checkpoint(setup)  # a Ctrl-C under the CLI stops between rollouts
-        ctrl = controller(setup, name, alpha_v=alpha_v, method=method)
+        ctrl = controller(setup, name, alpha_v=alpha_v, method=method, rows=rows)
         t0 = time.perf_counter()
-        tr = simulate(setup, ctrl, dt=dt, x0=x0, k_x=kx, k_v=kv)
+        tr = simulate(setup, ctrl, dt=dt, x0=x0, k_x=kx, k_v=kv, rows=rows)
         tr.x.block_until_ready()
         d = _describe(tr, goal, sc.horizon)
         d["wall_s_incl_compile"] = time.perf_counter() - t0
-        safety = measure(_batch(setup, ctrl, dt), tr)
+        safety = measure(_batch(setup, ctrl, dt, rows), tr)
         d.update({q: _json_value(safety[q]) for q in SAFETY})
         if isinstance(ctrl, FSCBFQP):
             d.update(method=ctrl.method, alpha_v=float(ctrl.alpha_v))
