@@ -128,6 +128,10 @@ def test_a_broken_scenario_is_refused_before_computing(tmp_path):
         (["crowd", "table1", "--dt", "10"], "--dt"),
         (["crowd", "table1", "--seed", "-1"], "--seed"),
         (["crowd", "kv-sweep", "--k-v", "-1"], "--k-v"),
+        (["crowd", "table1", "--rows", "nonsense"], "--rows"),
+        (["crowd", "run", "--rows", "prototype-nonsense"], "--rows"),
+        (["crowd", "ablation", "--variant", "exact", "--variant", "bogus"], "--rows"),
+        (["crowd", "ablation", "--samples", "0"], "--samples"),
         (["hospital", "run", "--dt", "1", "--horizon", "0.5"], "--dt"),
         (["hospital", "run", "--humans", "0"], "--humans"),
         (["hospital", "compare", "--runs", "0"], "--runs"),
@@ -147,3 +151,34 @@ def test_a_bad_output_folder_is_named(tmp_path):
     for cmd in (["three-circles"], ["crowd", "run"], ["hospital", "run"]):
         res = runner.invoke(app, [*cmd, "--out", str(f)])
         assert res.exit_code == 2 and "existing file" in res.output, res.output
+
+
+def test_crowd_ablation_writes_both_files(tmp_path):
+    """Two variants on 2 samples: every scene with T1, T2 and both intrusion rates; the
+    prototype variant records its switches."""
+    out = tmp_path / "abl"
+    res = runner.invoke(
+        app,
+        [
+            "crowd", "ablation", "--samples", "2", "--dt", "0.1", "--method", "chebyshev",
+            "--variant", "exact", "--variant", "prototype-humans_first", "--out", str(out),
+        ],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "ablation.json").read_text())
+    assert list(data["variants"]) == ["exact", "prototype-humans_first"]
+    proto = data["variants"]["prototype-humans_first"]["choices"]
+    assert proto == {
+        "human_motion": True,
+        "half_term": True,
+        "frozen_zones": True,
+        "humans_first": False,
+    }
+    for v in data["variants"].values():
+        assert [s["scene"] for s in v["scenes"]] == [1, 2, 3]
+        for s in v["scenes"]:
+            assert s["T1"]["n"] == s["T2"]["n"] == 2
+            assert 0.0 <= s["intrusion_rate_cbf_qp"] <= 1.0
+            assert 0.0 <= s["intrusion_rate_fs_cbf_qp"] <= 1.0
+    md = (out / "ablation.md").read_text()
+    assert "| prototype-humans_first | 1 |" in md and "not safe" in md
