@@ -114,8 +114,12 @@ SQUARE = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
         (SQUARE, [2.0, -2.0, 1.0, 1.0]),  # the segment x = 2
         ([[1.0, -1.0], [-1.0, 1.0], [1.0, 0.0], [-1.0, 0.0]], [0.0, 0.0, 1.0, 1.0]),  # diagonal
         ([[1.0, 1.0], [-1.0, -1.0]], [0.5, -0.5]),  # a line: flat though unbounded
+        (  # a point of three rows at 120 degrees through (0.3, 0.7)
+            [[1.0, 0.0], [-0.5, 3**0.5 / 2], [-0.5, -(3**0.5) / 2]],
+            [0.3, -0.15 + 0.7 * 3**0.5 / 2, -0.15 - 0.7 * 3**0.5 / 2],
+        ),
     ],
-    ids=["point", "segment", "offset-segment", "diagonal", "line"],
+    ids=["point", "segment", "offset-segment", "diagonal", "line", "tri-point"],
 )
 def test_lower_dimensional_sets_are_degenerate_everywhere(A, b, dtype):
     """Every method gives volume 0 with status DEGENERATE (smooth gave NaN with OK),
@@ -127,6 +131,11 @@ def test_lower_dimensional_sets_are_degenerate_everywhere(A, b, dtype):
     b = np.concatenate([b, -np.ones(4 - n)])  # masked: would empty the set if live
     res, grads, d, q = _flat_checks(jnp.asarray(A, dtype), jnp.asarray(b, dtype), mask)
     for name, r in res.items():
+        if name == "exact" and n == 3:
+            # three lines through one point: whether round-off leaves a vertex is a toss;
+            # any verdict within the tolerance band, never a real area
+            assert float(r.volume) <= 100 * float(jnp.finfo(dtype).eps), name
+            continue
         assert int(r.status) == GeometryStatus.DEGENERATE, name
         assert float(r.volume) == 0.0, name
     assert not bool(d.empty) and int(d.status) == GeometryStatus.DEGENERATE
@@ -135,7 +144,9 @@ def test_lower_dimensional_sets_are_degenerate_everywhere(A, b, dtype):
     assert bool(Polytope(jnp.asarray(A, dtype), jnp.asarray(b, dtype), mask).contains(q.u, 1e-4))
     # the gradient of a degenerate volume is zero, not NaN
     for name, g in grads.items():
-        assert np.all(np.asarray(g) == 0.0), name
+        assert np.all(np.isfinite(np.asarray(g))), name
+        if not (name == "exact" and n == 3):
+            assert np.all(np.asarray(g) == 0.0), name
 
 
 @pytest.mark.parametrize("scale", [1e8, 1e-8])
@@ -214,3 +225,27 @@ def test_emptiness_verdicts_agree_beyond_the_tolerance(dtype):
     assert np.all(out["diag_empty"][sure_empty]) and not np.any(out["diag_empty"][sure_full])
     assert np.all(out["qp"][sure_empty] == fscbf.QPStatus.INFEASIBLE)
     assert np.all(out["qp"][sure_full] == fscbf.QPStatus.SOLVED)
+
+
+@pytest.mark.parametrize("dtype, far", [(jnp.float64, 1e10), (jnp.float32, 1e5)])
+def test_a_far_redundant_row_keeps_the_interior(dtype, far):
+    """The unit box with a redundant row `x <= far`: every method keeps its answer (the
+    flatness tolerance follows the rows that bind, not the largest offset)."""
+    A = jnp.asarray(np.r_[SQUARE, [[1.0, 0.0]]], dtype)
+    b = jnp.asarray([1.0, 1.0, 1.0, 1.0, far], dtype)
+    res = _all(Polytope(A, b))
+    unit = _all(Polytope(A[:4], b[:4]))
+    for name in METHODS:
+        assert int(res[name].status) == GeometryStatus.OK, name
+        assert float(res[name].volume) == pytest.approx(float(unit[name].volume), rel=1e-4), name
+    assert not bool(fscbf.diagnose(Polytope(A, b)).empty)
+
+
+def test_a_thin_wedge_keeps_its_exact_area_in_float32():
+    """x <= 0 and a row 1e-3 rad from its opposite, |y| <= 1: a wedge of area 5e-4 (not a
+    pinched pair)."""
+    th = 1e-3
+    A = jnp.asarray([[1.0, 0.0], [-np.cos(th), -np.sin(th)], [0.0, 1.0], [0.0, -1.0]], jnp.float32)
+    r = fscbf.volume_result(Polytope(A, jnp.asarray([0.0, 0.0, 1.0, 1.0], jnp.float32)), "exact")
+    assert int(r.status) == GeometryStatus.OK
+    assert float(r.volume) == pytest.approx(np.tan(th) * 0.5, rel=1e-3)  # y in [0, 1]

@@ -402,3 +402,16 @@ def test_error_pickles() -> None:
         err.problem,
         "a.toml: fs.alpha_v: expected a number, got a string '1'",
     )
+
+
+def test_a_left_out_step_width_is_the_time_step() -> None:
+    """The social force's step width left out of a scenario is the simulation's dt, for
+    the hospital's humans too."""
+    from fscbf.studies import HospitalScenario
+
+    sf = CrowdScenario.load().social_force
+    assert sf.step_width is None and sf.model_kwargs(0.03)["step_width"] == 0.03
+    hsf = HospitalScenario.load().social_force
+    no_width = dataclasses.replace(hsf, step_width=None)
+    assert no_width.model_kwargs(0.05)["step_width"] == 0.05
+    assert hsf.model_kwargs(0.05)["step_width"] == hsf.step_width

@@ -21,7 +21,16 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._lp import LPStatus, solve_lp
-from ._status import GeometryStatus, Rows, clean_rows, finish, flat_tol, rescaled, status_of
+from ._status import (
+    GeometryStatus,
+    Rows,
+    clean_rows,
+    finish,
+    flat_tol,
+    local_scale,
+    rescaled,
+    status_of,
+)
 
 
 class ChebyshevBall(eqx.Module):
@@ -75,7 +84,9 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     # the radius decides only where the LP's answer stands: EMPTY below -flat_tol,
     # DEGENERATE within it (offsets are in units of the scale s here)
     stands = ~unbounded & ~capped
-    tol = flat_tol(rows.a.dtype)
+    # relative to the rows of the optimal basis (those that bind), not a far redundant one
+    binding = jnp.zeros(N, dtype=bool).at[jnp.where(real, basis, N)].set(True, mode="drop")
+    tol = flat_tol(rows.a.dtype) * local_scale(rows.b, binding & rows.live)
     empty = rows.empty_zero_row | (stands & (radius < -tol))
     status = status_of(rows.bad, empty, unbounded, capped, stands & (radius <= tol))
     radius, status = finish(radius * s, status, keep=True)  # inf / NaN; kept otherwise
@@ -113,7 +124,7 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     status = status_of(
         rows.bad,
         # an LP's ratio test may let a slightly empty set through (lo > hi then says so)
-        inf | rows.empty_zero_row | jnp.any(lo > hi),
+        inf | rows.empty_zero_row | jnp.any(lo > hi + 2.0 * flat_tol(rows.a.dtype)),
         jnp.any(unb),
         jnp.any(lps.status == LPStatus.NOT_CONVERGED),
     )
@@ -130,7 +141,9 @@ def sampling_box(P: Polytope, rows: Rows, box: Box | None) -> tuple[Array, Array
         lo, hi, status = bounding_box(P)
         ball = chebyshev_ball(jax.lax.stop_gradient(P)).status
         thin = (ball == GeometryStatus.EMPTY) | (ball == GeometryStatus.DEGENERATE)
+        # the ball decides EMPTY vs DEGENERATE (the box's LPs may round a point either way)
         open_ = (status == GeometryStatus.OK) | (status == GeometryStatus.UNBOUNDED)
+        open_ = open_ | (status == GeometryStatus.EMPTY)
         return lo, hi, jnp.where(open_ & thin, ball, status)
     if box.dim != m:
         raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")

@@ -22,9 +22,11 @@ the central-path gap estimate $g = N_{\text{live}} / t$ (so $r \le r^\star \less
 phase II starts once $r \ge \tfrac14 (r + g)$ (then $r > 0$); phase I stops without
 one once $r + 2g \le \epsilon\,\beta$ ($\epsilon$ = `flat_tol(dtype)`: $10^{-9}$ in float64,
 $10^{-5}$ in float32), i.e. when the Chebyshev radius is (up to the centring error) at
-most $\epsilon$ times the largest normalised offset $\beta = \max_i |b_i|$: the polytope
-is `EMPTY` when even $r + g < -\epsilon\beta$, else `DEGENERATE` (thinner than
-$\epsilon\beta$; near the threshold it may go either way). The problem is solved in units
+most $\epsilon$ times the largest normalised offset among the rows that bind there
+(those with slack within 10x the smallest; at least $10^{-3}\beta$, $\beta = \max_i |b_i|$,
+see `local_scale`, so a far redundant row changes nothing): the polytope is `EMPTY` when
+even $r + g$ is below minus that tolerance, else `DEGENERATE` (near the threshold it may
+go either way). The problem is solved in units
 of $\beta$ (offsets in $[-1, 1]$, see `rescaled`), so $\beta = 1$ there. After 100
 phase-I steps: `NOT_CONVERGED`. For $m = 2$ a closed-form test finds a recession
 direction first (for other $m$, the bounding-box LPs decide `EMPTY` / `UNBOUNDED`);
@@ -66,7 +68,7 @@ from jax import Array
 from .._linalg import cholesky_solve
 from ..polytope import Polytope
 from ._chebyshev import bounding_box, unit_ball_volume
-from ._status import GeometryStatus, Rows, clean_rows, finish, flat_tol, rescaled
+from ._status import GeometryStatus, Rows, clean_rows, finish, flat_tol, local_scale, rescaled
 
 GAP = 1e-9  # final duality gap in log det B (float64; see _tolerances)
 T0 = 10.0  # initial barrier parameter
@@ -138,6 +140,7 @@ class _P1(eqx.Module):
     empty: Array
     stop: Array
     done: Array
+    tol: Array  # the flatness tolerance at the current point (local_scale of its rows)
 
 
 class _N(eqx.Module):
@@ -346,7 +349,8 @@ def _phase1(  # type: ignore[no-untyped-def]
     """Phase I: barrier Newton on `x = (d, s)` for the Chebyshev problem in the form
     `min s + rho/2 |d|^2` s.t. `sigma_i = b_i - a_i d + s > 0` (unit rows; the margin is
     `r = -s`), from `d = 0`, `s = max_i(-b_i) + scale`, `t0 = sum_i 1/sigma_i`. Returns
-    `(d, r, r_hi, empty, iterations, capped)`, `r <= r* <= r_hi` at a centred point."""
+    `(d, r, r_hi, empty, iterations, capped, tol)`, `r <= r* <= r_hi` at a centred point,
+    `tol` the flatness tolerance there."""
     ac = [a[:, j] for j in range(m)]
     n1 = jnp.sum(live).astype(a.dtype)
     scale = jnp.max(jnp.where(live, jnp.abs(b), 0.0))
@@ -386,14 +390,17 @@ def _phase1(  # type: ignore[no-untyped-def]
         ok = jnp.isfinite(dec) & jnp.isfinite(h)
         centred = dec < CENTRED_I  # False on a non-finite step: no verdict from junk
         r, gap = -x[m], n1 / t
-        empty = centred & (r + 2.0 * gap <= tol)  # 2x: a margin for inexact centring
+        # relative to the tightest rows (not a far redundant one): see local_scale
+        near = live & (sig <= 10.0 * jnp.min(jnp.where(live, sig, jnp.inf)))
+        tol_here = tol * local_scale(b, near)
+        empty = centred & (r + 2.0 * gap <= tol_here)  # 2x: a margin for inexact centring
         stop = empty | (centred & (r >= START_FRAC * (r + gap)))
         x = jnp.where(ok & ~stop, x + h * jnp.stack(dx), x)
         t = jnp.where(centred & ~stop, t * MU_I, t)
         it = st.it + 1
         # a non-finite step ends the loop unstopped: NOT_CONVERGED
         done = stop | ~ok | (it >= MAX_PHASE1)
-        return _P1(x=x, t=t, it=it, empty=empty, stop=stop, done=done)
+        return _P1(x=x, t=t, it=it, empty=empty, stop=stop, done=done, tol=tol_here)
 
     init = _P1(
         x=jnp.zeros(m + 1, a.dtype).at[m].set(s0),
@@ -402,9 +409,10 @@ def _phase1(  # type: ignore[no-untyped-def]
         empty=jnp.asarray(False),
         stop=jnp.asarray(False),
         done=jnp.asarray(False),
+        tol=jnp.asarray(tol, a.dtype),
     )
     out = jax.lax.while_loop(lambda s: ~s.done, body, init)
-    return out.x[:m], -out.x[m], -out.x[m] + n1 / out.t, out.empty, out.it, ~out.stop
+    return out.x[:m], -out.x[m], -out.x[m] + n1 / out.t, out.empty, out.it, ~out.stop, out.tol
 
 
 def _recession(rows: Rows) -> Array:
@@ -463,7 +471,7 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     )
     run1 = pre == GeometryStatus.OK
     a1, b1, live1 = substitute(run1, rows)
-    c0, r0, r_hi, empty, it1, capped = _phase1(
+    c0, r0, r_hi, empty, it1, capped, tol1 = _phase1(
         a1, b1, live1, jnp.where(run1 & rec, RHO32 if _low(a1.dtype) else RHO, 0.0), m
     )
     status = jnp.where(
@@ -472,7 +480,7 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
         jnp.where(
             empty,
             # r* <= flat_tol: EMPTY where even its upper bound is below -flat_tol
-            jnp.where(r_hi < -flat_tol(a1.dtype), GeometryStatus.EMPTY, GeometryStatus.DEGENERATE),
+            jnp.where(r_hi < -tol1, GeometryStatus.EMPTY, GeometryStatus.DEGENERATE),
             jnp.where(
                 capped, GeometryStatus.NOT_CONVERGED, jnp.where(rec, GeometryStatus.UNBOUNDED, pre)
             ),

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Polytope
-from ._status import clean_rows, finish, flat_tol, rescaled, status_of
+from ._status import FLAT_FLOOR, clean_rows, finish, flat_tol, rescaled, status_of
 
 #: the dimensions `m` the facet recursion supports
 DIMS = (1, 2, 3)
@@ -208,9 +208,10 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
     """`(volume, status)`: the exact `m`-volume of `P` for `m <= 3` (`m` is checked by the
     estimator registry, `DIMS`); 0 when empty, `inf` when unbounded, NaN for bad input.
     Computed in units of the scale `s = max_i |b_i| / ||a_i||` (`rescaled`); a nonempty
-    set whose volume is at most `(flat_tol * s)^m`, or that two opposite rows pinch to
-    within `flat_tol * s` (a line is flat even though unbounded), is `DEGENERATE`
-    (volume 0).
+    set whose volume is at round-off level (`(16 eps s)^m`), or that two opposite rows
+    pinch to within `flat_tol` of their offsets (a line is flat even though unbounded), is
+    `DEGENERATE` (volume 0). A thin sliver keeps its exact volume (the other methods,
+    which see its inscribed radius, may call it `DEGENERATE`).
     Differentiable in `P.A`, `P.b` (analytic)."""
     m = P.A.shape[1]
     P, s = rescaled(P)
@@ -220,11 +221,14 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
     F, S = jnp.where(ok, meas.F, 0.0), jnp.where(ok, meas.S, 0.0)
     v = _with_facet_gradient(rows.a, rows.b, meas.vol, F, S) * s**m
     empty = rows.empty_zero_row | ~meas.nonempty
-    tol = flat_tol(rows.a.dtype)
-    # two opposite rows with b_i + b_j ~ 0 make the set flat even where it is unbounded
-    opposite = jnp.sum((rows.a[:, None, :] + rows.a[None, :, :]) ** 2, axis=-1)
-    opposite = opposite <= 16.0 * jnp.finfo(rows.a.dtype).eps
-    pair = rows.live[:, None] & rows.live[None, :] & opposite
-    pinched = jnp.any(pair & (jnp.abs(rows.b[:, None] + rows.b[None, :]) <= tol))
-    flat = pinched | (~meas.unbounded & (meas.vol <= tol**m))
+    eps = jnp.finfo(rows.a.dtype).eps
+    # two opposite rows (within the round-off `_polygon` calls parallel) whose offsets
+    # nearly cancel make the set flat even where it is unbounded (a line)
+    opposite = jnp.sqrt(jnp.sum((rows.a[:, None, :] + rows.a[None, :, :]) ** 2, axis=-1))
+    pair = rows.live[:, None] & rows.live[None, :] & (opposite <= 16.0 * eps)
+    width = jnp.abs(rows.b[:, None] + rows.b[None, :])
+    size = jnp.maximum(jnp.maximum(jnp.abs(rows.b[:, None]), jnp.abs(rows.b[None, :])), FLAT_FLOOR)
+    pinched = jnp.any(pair & (width <= flat_tol(rows.a.dtype) * size))
+    # otherwise only a volume at round-off level: a thin sliver keeps its (exact) volume
+    flat = pinched | (~meas.unbounded & (meas.vol <= (16.0 * eps) ** m))
     return finish(v, status_of(rows.bad, empty, meas.unbounded, degenerate=flat))

@@ -17,7 +17,7 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows, finish, flat_tol, rescaled
+from ._status import GeometryStatus, clean_rows, finish, rescaled
 
 
 def monte_carlo_volume(
@@ -27,9 +27,9 @@ def monte_carlo_volume(
     the bounding box of `P`, by LPs). `key` is a `jax.random` key (required, checked by
     the estimator registry); record it with results.
 
-    With the default box (the Chebyshev ball decides `EMPTY`), a box thinner than `flat_tol`
-    on some axis, or no sample inside, gives `DEGENERATE` (volume 0: nonempty, no interior
-    the samples resolve). With a given `box`, no sample inside gives `EMPTY`."""
+    With the default box, the Chebyshev ball decides `EMPTY` and `DEGENERATE` (a radius
+    within `flat_tol`), and no sample inside also gives `DEGENERATE` (volume 0: nonempty,
+    no interior the samples resolve). With a given `box`, no sample inside gives `EMPTY`."""
     P, s = rescaled(P)
     rows = clean_rows(P)
     m = P.A.shape[1]
@@ -38,9 +38,7 @@ def monte_carlo_volume(
         box = Box(box.lo / s, box.hi / s)
     lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
-    flat = (status == GeometryStatus.DEGENERATE) | (
-        ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
-    )
+    flat = status == GeometryStatus.DEGENERATE  # the Chebyshev ball's verdict
     ok = ok & ~flat
     lo_s, hi_s = jnp.where(ok, lo, 0.0), jnp.where(ok, hi, 1.0)
     u = jax.random.uniform(key, (samples, m), dtype=rows.a.dtype)

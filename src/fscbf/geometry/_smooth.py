@@ -24,7 +24,7 @@ from jax import Array
 
 from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows, finish, flat_tol, rescaled
+from ._status import GeometryStatus, clean_rows, finish, rescaled
 
 DEFAULT_RESOLUTION = {1: 512, 2: 96, 3: 32}
 
@@ -48,8 +48,8 @@ def smooth_volume(
     """`(V_s, status)`. `sharpness` default: `50 / (largest side of the box)`;
     `resolution` default 512 / 96 / 32 nodes per axis for m = 1 / 2 / 3 (8 beyond).
 
-    With the default box (the bounding box by LPs; the Chebyshev ball decides `EMPTY`), a box
-    thinner than `flat_tol` on some axis, or `V_s = 0` (no node inside), gives
+    With the default box (the bounding box by LPs), the Chebyshev ball decides `EMPTY` and
+    `DEGENERATE` (a radius within `flat_tol`), and `V_s = 0` (no node inside) also gives
     `DEGENERATE`: nonempty, no interior at this resolution. With a given `box`, `V_s = 0`
     is all there is to go on, and gives `EMPTY`."""
     P, s = rescaled(P)
@@ -61,9 +61,7 @@ def smooth_volume(
         box = Box(box.lo / s, box.hi / s)
     lo, hi, status = sampling_box(P, rows, box)
     ok = status == GeometryStatus.OK
-    flat = (status == GeometryStatus.DEGENERATE) | (
-        ok & ~given & (jnp.min(hi - lo) <= 2.0 * flat_tol(rows.a.dtype))
-    )
+    flat = status == GeometryStatus.DEGENERATE  # the Chebyshev ball's verdict
     ok = ok & ~flat
     lo = jax.lax.stop_gradient(jnp.where(ok, lo, 0.0))
     hi = jax.lax.stop_gradient(jnp.where(ok, hi, 1.0))

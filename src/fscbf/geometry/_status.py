@@ -34,11 +34,25 @@ class GeometryStatus(enum.IntEnum):
 
 def flat_tol(dtype: jnp.dtype) -> float:
     """The thinness below which a set counts as `DEGENERATE` (or, beyond it on the other
-    side, `EMPTY`), relative to the polytope's scale `max_i |b_i| / ||a_i||`: `1e-9` in
-    float64 and `1e-5` in float32, the QP's feasibility tolerances, so that the geometry's
-    `EMPTY` and the CBF-QP's `INFEASIBLE` agree wherever the Chebyshev margin is beyond
-    it."""
+    side, `EMPTY`), relative to the offsets of the rows that bind there (:func:`local_scale`;
+    at most the polytope's scale `max_i |b_i| / ||a_i||`): `1e-9` in float64 and `1e-5` in
+    float32, the QP's feasibility tolerances, so that the geometry's `EMPTY` and the
+    CBF-QP's `INFEASIBLE` agree wherever the Chebyshev margin is beyond it."""
     return 1e-9 if float(jnp.finfo(dtype).eps) < 1e-10 else 1e-5
+
+
+#: the smallest scale (in units of `max_i |b_i| / ||a_i||`) the flatness tolerance is
+#: taken relative to, so that LP round-off (~1e3 eps) never counts as an interior
+FLAT_FLOOR = 1e-3
+
+
+def local_scale(b: Array, near: Array) -> Array:
+    """The scale a flatness test is relative to: the largest `|b_i|` (unit rows, offsets
+    already in units of `rescaled`'s `s`) among the rows `near: (N,)` that bind at the set
+    (the optimal basis, the tightest rows), floored at :data:`FLAT_FLOOR`. A far redundant
+    row (a large `b_i`) then inflates nothing: the unit box with a row `x <= 1e10` keeps its
+    interior."""
+    return jnp.maximum(jnp.max(jnp.where(near, jnp.abs(b), 0.0)), FLAT_FLOOR)
 
 
 def rescaled(P: Polytope) -> tuple[Polytope, Array]:

@@ -370,9 +370,10 @@ class Scenario(Section):
 
     @classmethod
     def resolve(cls, path: str | os.PathLike[str]) -> Path:
-        """A built-in variant's file for its name, else `path` itself."""
+        """A built-in variant's file for its name (unless a file of that name exists here),
+        else `path` itself."""
         name = os.fspath(path)
-        if name in cls.variants() and not Path(name).exists():
+        if name in cls.variants() and not Path(name).is_file():
             return _SCENARIOS / f"{name}.toml"
         return Path(path)
 
@@ -453,6 +454,14 @@ class SocialForceParams(Section):
     out_of_view: float
     max_speed_factor: float
     goal_radius: float
+
+    def model_kwargs(self, dt: float) -> dict[str, float]:
+        """The keyword arguments of :class:`fscbf.humans.SocialForce`, a left-out
+        `step_width` set to the simulation's time step `dt` (s)."""
+        kw = dataclasses.asdict(self)
+        if kw["step_width"] is None:
+            kw["step_width"] = float(dt)
+        return kw
 
     def validate(self) -> Iterator[Problem]:
         # the same bounds as SocialForce's own checks, but reported at the file's key

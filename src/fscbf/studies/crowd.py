@@ -78,10 +78,7 @@ def build(sc: CrowdScenario | None = None, dt: float | None = None) -> Setup:
     default the scenario's) is the social force's step width where the scenario leaves it
     out (as the authors' prototype does)."""
     sc = CrowdScenario.load() if sc is None else sc
-    dt = sc.dt if dt is None else dt
-    force = dataclasses.asdict(sc.social_force)
-    if force["step_width"] is None:
-        force["step_width"] = float(dt)
+    force = sc.social_force.model_kwargs(sc.dt if dt is None else dt)
     dyn = DynamicUnicycle(input_set=Box(jnp.asarray(sc.input_lo), jnp.asarray(sc.input_hi)))
     cbfs = (
         HOCBF(Circle(jnp.asarray(sc.obstacles.centers), sc.obstacles.safe_distance), sc.alphas),

@@ -172,7 +172,7 @@ def _walkers(
         legs=h.legs,
         speed=h.desired_speed,
         clearance=h.clearance,
-        model=SocialForce(**dataclasses.asdict(sc.social_force)),
+        model=SocialForce(**sc.social_force.model_kwargs(sc.dt)),
         avoid=(((float(start[0]), float(start[1])), h.start_clearance),),
         walls=wall_field(grid, h.wall_u0, h.wall_range),
         loop=True,  # the humans walk for the whole run, as the paper's Gazebo actors
