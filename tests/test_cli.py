@@ -154,19 +154,19 @@ def test_a_bad_output_folder_is_named(tmp_path):
 
 
 def test_crowd_ablation_writes_both_files(tmp_path):
-    """Two variants on 2 samples: every scene with T1, T2 and both intrusion rates; the
-    prototype variant records its switches."""
+    """One variant on 2 samples (the exact rows run in every table1 test): every scene
+    with T1, T2 and both intrusion rates; the variant records its switches."""
     out = tmp_path / "abl"
     res = runner.invoke(
         app,
         [
             "crowd", "ablation", "--samples", "2", "--dt", "0.1", "--method", "chebyshev",
-            "--variant", "exact", "--variant", "prototype-humans_first", "--out", str(out),
+            "--variant", "prototype-humans_first", "--out", str(out),
         ],
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     data = json.loads((out / "ablation.json").read_text())
-    assert list(data["variants"]) == ["exact", "prototype-humans_first"]
+    assert list(data["variants"]) == ["prototype-humans_first"]
     proto = data["variants"]["prototype-humans_first"]["choices"]
     assert proto == {
         "human_motion": True,

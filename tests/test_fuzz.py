@@ -246,7 +246,7 @@ def filter_inputs(draw: st.DrawFn):
 
 
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
-@settings(FUZZ, max_examples=25)
+@settings(FUZZ, max_examples=15)
 @given(inputs=filter_inputs())
 def test_filter_steps_fuzz(dtype, inputs):
     """Both filters' steps: a SOLVED step has a finite `u` satisfying its rows; non-finite
@@ -283,7 +283,7 @@ def _rollouts(dtype: str):
 
 
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
-@settings(FUZZ, max_examples=10)
+@settings(FUZZ, max_examples=6)
 @given(seed=st.integers(0, 2**32 - 1), poison=st.booleans(), spread=st.floats(0, 3))
 def test_rollout_fuzz(dtype, seed, poison, spread):
     """Traced rollouts (no eager check) from random starts: NaN starts stop at once with

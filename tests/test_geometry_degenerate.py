@@ -229,16 +229,16 @@ def test_emptiness_verdicts_agree_beyond_the_tolerance(dtype):
 
 @pytest.mark.parametrize("dtype, far", [(jnp.float64, 1e10), (jnp.float32, 1e5)])
 def test_a_far_redundant_row_keeps_the_interior(dtype, far):
-    """The unit box with a redundant row `x <= far`: every method keeps its answer (the
+    """A triangle with a redundant row `x <= far`: every method keeps its answer (the
     flatness tolerance follows the rows that bind, not the largest offset)."""
-    A = jnp.asarray(np.r_[SQUARE, [[1.0, 0.0]]], dtype)
-    b = jnp.asarray([1.0, 1.0, 1.0, 1.0, far], dtype)
-    res = _all(Polytope(A, b))
-    unit = _all(Polytope(A[:4], b[:4]))
+    A = jnp.asarray([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0], [1.0, 0.0]], dtype)
+    b = jnp.asarray([1.0, 1.0, 1.0, far], dtype)
+    res, _, d, q = _flat_checks(A, b, np.ones(4, bool))
+    ref, _, _, _ = _flat_checks(A, b, np.arange(4) < 3)
     for name in METHODS:
         assert int(res[name].status) == GeometryStatus.OK, name
-        assert float(res[name].volume) == pytest.approx(float(unit[name].volume), rel=1e-4), name
-    assert not bool(fscbf.diagnose(Polytope(A, b)).empty)
+        assert float(res[name].volume) == pytest.approx(float(ref[name].volume), rel=1e-4), name
+    assert not bool(d.empty) and int(q.status) == fscbf.QPStatus.SOLVED
 
 
 def test_a_thin_wedge_keeps_its_exact_area_in_float32():

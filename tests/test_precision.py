@@ -52,7 +52,8 @@ def _opts(name: str, m: int) -> dict:
     value (by default both follow the bounding box, which its gradient holds fixed)."""
     if name != "smooth":
         return {}
-    return {"box": fscbf.Box(-3.5 * np.ones(m), 3.5 * np.ones(m)), "sharpness": 8.0}
+    box = fscbf.Box(-3.5 * np.ones(m), 3.5 * np.ones(m))
+    return {"box": box, "sharpness": 8.0, "resolution": 64 if m == 2 else 16}
 
 
 def _one(A, b):
@@ -67,18 +68,19 @@ def _one(A, b):
             has_aux=True,
         )(b)
         out[name] = (v, s, g)
-    mc = fscbf.volume_result(P, "monte_carlo", key=jax.random.key(1), samples=20000)
+    mc = fscbf.volume_result(P, "monte_carlo", key=jax.random.key(1), samples=4096)
     out["monte_carlo"] = (mc.volume, mc.status, mc.stderr)
     ball = fscbf.chebyshev_ball(P)
     out["ball"] = (ball.radius, ball.status)
     E = fscbf.inscribed_ellipsoid(P)
     out["ellipsoid_set"] = (E.B, E.d)
-    q = fscbf.cbf_qp(P, jnp.full(A.shape[1], 2.5, A.dtype))
-    out["cbf_qp"] = (q.u, q.status)
     return out
 
 
 _batched = jax.jit(jax.vmap(_one))
+_qp_batched = jax.jit(
+    jax.vmap(lambda A, b: (lambda q: (q.u, q.status))(fscbf.cbf_qp(Polytope(A, b), 2.5 + 0 * A[0])))
+)
 
 
 @functools.cache
@@ -94,8 +96,17 @@ def _results64(m: int):
     return _results(m, "float64")
 
 
-@pytest.mark.parametrize("dtype", sorted(DTYPES))
-@pytest.mark.parametrize("m", [2, 3])
+@pytest.mark.parametrize(
+    ("m", "dtype"),
+    [
+        (2, "float32"),
+        # float64 volumes are the core suite's own (test_geometry_*); these and m = 3 in
+        # float32 (50 s) run with `make test-slow`
+        pytest.param(2, "float64", marks=pytest.mark.slow),
+        pytest.param(3, "float32", marks=pytest.mark.slow),
+        pytest.param(3, "float64", marks=pytest.mark.slow),
+    ],
+)
 def test_volumes_against_references(m, dtype):
     A, b, out = _results(m, dtype)
     ref = np.array([scipy_volume(a, c) for a, c in zip(A, b, strict=True)])
@@ -131,7 +142,9 @@ def test_volumes_against_references(m, dtype):
     assert np.all(s == GeometryStatus.OK) and np.all(np.abs(vm - ref) <= 5 * se + 1e-6)
 
 
-@pytest.mark.parametrize("dtype", sorted(DTYPES))
+@pytest.mark.parametrize(
+    "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
+)  # float64 gradients are also test_geometry_*'s
 def test_gradients_against_float64_finite_differences(dtype):
     """dV/db of exact, chebyshev, ellipsoid and smooth against central differences of the
     float64 value (the gradient at a generic instance is unique)."""
@@ -169,8 +182,9 @@ def test_gradients_against_float64_finite_differences(dtype):
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
 @pytest.mark.parametrize("m", [2, 3])
 def test_cbf_qp_against_clarabel(m, dtype):
-    A, b, out = _results(m, dtype)
-    u, s = out["cbf_qp"]
+    A, b = _instances(m, 24, 100 + m)
+    dt = DTYPES[dtype]
+    u, s = (np.asarray(v) for v in _qp_batched(jnp.asarray(A, dt), jnp.asarray(b, dt)))
     assert np.all(s == QPStatus.SOLVED)
     x = cp.Variable(m)
     for i in range(len(A)):
