@@ -206,3 +206,58 @@ def padded_volume(
     gA, gb = np.asarray(gA), np.asarray(gb)
     assert np.all(gA[n:] == 0) and np.all(gb[n:] == 0), "gradient leaks into masked rows"
     return jax.tree_util.tree_map(np.asarray, r), (gA[:n], gb[:n])
+
+
+#: cvxpy + Clarabel at tight tolerances, the interior-point reference
+CLARABEL_TOL = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+
+
+@functools.cache
+def _clarabel_ellipsoid_problem(m: int, N: int):
+    """The max-volume inscribed ellipsoid as a parametrised cvxpy problem (once per shape)."""
+    import cvxpy as cp
+
+    B, d = cp.Variable((m, m), PSD=True), cp.Variable(m)
+    A, b = cp.Parameter((N, m)), cp.Parameter(N)
+    cons = [cp.norm(B @ A[i]) + A[i] @ d <= b[i] for i in range(N)]
+    return cp.Problem(cp.Maximize(cp.log_det(B)), cons), B, d, A, b
+
+
+def clarabel_ellipsoid(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reference `(B, d)` of the maximum-volume inscribed ellipsoid, by cvxpy + Clarabel."""
+    import cvxpy as cp
+
+    prob, B, d, Ap, bp = _clarabel_ellipsoid_problem(A.shape[1], A.shape[0])
+    Ap.value, bp.value = A, b
+    prob.solve(solver=cp.CLARABEL, **CLARABEL_TOL)
+    return B.value, d.value
+
+
+def highs_chebyshev(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    """Reference Chebyshev centre and signed radius by HiGHS (`max r` with `r` free)."""
+    from scipy.optimize import linprog
+
+    m = A.shape[1]
+    nrm = np.linalg.norm(A, axis=1)
+    lp = linprog(
+        np.r_[np.zeros(m), -1.0],
+        A_ub=np.c_[A, nrm],
+        b_ub=b,
+        bounds=[(None, None)] * (m + 1),
+        method="highs",
+    )
+    return lp.x[:m], float(lp.x[-1])
+
+
+def cast_floats(tree, dtype):
+    """Every floating JAX array leaf of `tree` (a filter, a scene) cast to `dtype`."""
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(
+        lambda a: (
+            a.astype(dtype)
+            if isinstance(a, jax.Array) and jnp.issubdtype(a.dtype, jnp.floating)
+            else a
+        ),
+        tree,
+    )

@@ -177,8 +177,8 @@ def test_crowd_ablation_writes_both_files(tmp_path):
     for v in data["variants"].values():
         assert [s["scene"] for s in v["scenes"]] == [1, 2, 3]
         for s in v["scenes"]:
-            assert s["T1"]["n"] == s["T2"]["n"] == 2
-            assert 0.0 <= s["intrusion_rate_cbf_qp"] <= 1.0
-            assert 0.0 <= s["intrusion_rate_fs_cbf_qp"] <= 1.0
+            for c in (s["cbf-qp"], s["fs-cbf-qp"]):
+                assert c["n"] == 2 and 0.0 <= c["intrusion_rate"] <= 1.0
+                assert c["min_distance_humans"]["min"] <= c["min_distance_humans"]["mean"]
     md = (out / "ablation.md").read_text()
     assert "| prototype-humans_first | 1 |" in md and "not safe" in md

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import cast_floats
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -195,17 +196,6 @@ def test_geometry_and_qp_fuzz(m, dtype, data):
 SCENE = crowd.build()
 
 
-def _cast(tree, dtype):
-    return jax.tree_util.tree_map(
-        lambda a: (
-            a.astype(dtype)
-            if isinstance(a, jax.Array) and jnp.issubdtype(a.dtype, jnp.floating)
-            else a
-        ),
-        tree,
-    )
-
-
 @functools.cache
 def _filters(dtype: str):
     """Jitted stateless steps of the crowd's CBF-QP and FS-CBF-QP (ellipsoid and
@@ -216,11 +206,11 @@ def _filters(dtype: str):
         "fs-ellipsoid": crowd.controller(SCENE, "fs-cbf-qp", method="ellipsoid"),
         "fs-chebyshev": crowd.controller(SCENE, "fs-cbf-qp", method="chebyshev"),
     }
-    ctrls = _cast(ctrls, dt)
+    ctrls = cast_floats(ctrls, dt)
 
     def f(x, humans, u_ref):
         env = SCENE.env.replace(humans=fscbf.Group(humans, jnp.zeros_like(humans)))
-        env = _cast(env, dt)
+        env = cast_floats(env, dt)
         return {k: c(jnp.asarray(0.0, dt), x, env, u_ref) for k, c in ctrls.items()}
 
     return jax.jit(f)
@@ -245,7 +235,9 @@ def filter_inputs(draw: st.DrawFn):
     return x, humans, u_ref, poison
 
 
-@pytest.mark.parametrize("dtype", sorted(DTYPES))
+@pytest.mark.parametrize(
+    "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
+)  # float64 steps are the core suite's own; both run with `make test-slow`
 @settings(FUZZ, max_examples=15)
 @given(inputs=filter_inputs())
 def test_filter_steps_fuzz(dtype, inputs):
@@ -270,9 +262,9 @@ def test_filter_steps_fuzz(dtype, inputs):
 @functools.cache
 def _rollouts(dtype: str):
     dt = DTYPES[dtype]
-    ctrl = _cast(crowd.controller(SCENE, "fs-cbf-qp", method="chebyshev"), dt)
-    nominal = _cast(SCENE.nominal, dt)
-    env = _cast(SCENE.env, dt)
+    ctrl = cast_floats(crowd.controller(SCENE, "fs-cbf-qp", method="chebyshev"), dt)
+    nominal = cast_floats(SCENE.nominal, dt)
+    env = cast_floats(SCENE.env, dt)
 
     @jax.jit
     def f(x0):
@@ -282,7 +274,7 @@ def _rollouts(dtype: str):
     return f
 
 
-@pytest.mark.parametrize("dtype", sorted(DTYPES))
+@pytest.mark.parametrize("dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)])
 @settings(FUZZ, max_examples=6)
 @given(seed=st.integers(0, 2**32 - 1), poison=st.booleans(), spread=st.floats(0, 3))
 def test_rollout_fuzz(dtype, seed, poison, spread):

@@ -192,7 +192,9 @@ def _verdicts():
     return jax.jit(jax.vmap(one))
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize(
+    "dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.slow)]
+)  # float64 verdicts also in test_fuzz's geometry draws
 def test_emptiness_verdicts_agree_beyond_the_tolerance(dtype):
     """200 random 2-D polytopes around the empty/nonempty boundary (a box shifted so its
     margin is `+-10^U(-7, 0)`, plus random rows): wherever the Chebyshev margin is beyond

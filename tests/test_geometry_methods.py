@@ -15,10 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import (
+    CLARABEL_TOL,
     NBATCH,
     NPAD,
     central_diff,
+    clarabel_ellipsoid,
     exact_batch,
+    highs_chebyshev,
     pad_batch,
     pad_to,
     padded_volume,
@@ -34,7 +37,7 @@ import fscbf
 from fscbf import GeometryStatus, Polytope
 from fscbf.geometry import METHODS, Estimator, bounding_box, estimator, unit_ball_volume
 
-CLARABEL = dict(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+CLARABEL = dict(solver=cp.CLARABEL, **CLARABEL_TOL)
 
 
 def _chebyshev(A, b, mask):
@@ -79,37 +82,15 @@ def test_chebyshev_against_highs_and_clarabel(m):
     assert np.all(ball.status == GeometryStatus.OK)
     np.testing.assert_allclose(vol.volume, unit_ball_volume(m) * ball.radius**m, rtol=1e-12)
     for i in range(len(A)):
+        _, r_ref = highs_chebyshev(A[i], b[i])
+        assert float(ball.radius[i]) == pytest.approx(r_ref, abs=1e-9)
         nrm = np.linalg.norm(A[i], axis=1)
-        lp = linprog(
-            np.r_[np.zeros(m), -1],
-            A_ub=np.c_[A[i], nrm],
-            b_ub=b[i],
-            bounds=[(None, None)] * (m + 1),
-            method="highs",
-        )
-        assert float(ball.radius[i]) == pytest.approx(lp.x[-1], abs=1e-9)
         assert np.all(A[i] @ ball.center[i] + nrm * ball.radius[i] <= b[i] + 1e-9)
     prob, r, Ap, nrm_p, bp = _clarabel_chebyshev(m, A.shape[1])
     for i in range(30):  # Clarabel, slower, on a subset
         Ap.value, nrm_p.value, bp.value = A[i], np.linalg.norm(A[i], axis=1), b[i]
         prob.solve(**CLARABEL)
         assert float(ball.radius[i]) == pytest.approx(r.value, abs=1e-6)
-
-
-@functools.cache
-def _clarabel_ellipsoid_problem(m, N):
-    """The max-volume inscribed ellipsoid as a parametrised cvxpy problem."""
-    B, d = cp.Variable((m, m), PSD=True), cp.Variable(m)
-    A, b = cp.Parameter((N, m)), cp.Parameter(N)
-    cons = [cp.norm(B @ A[i]) + A[i] @ d <= b[i] for i in range(N)]
-    return cp.Problem(cp.Maximize(cp.log_det(B)), cons), B, d, A, b
-
-
-def _clarabel_ellipsoid(A, b):
-    prob, B, d, Ap, bp = _clarabel_ellipsoid_problem(A.shape[1], A.shape[0])
-    Ap.value, bp.value = A, b
-    prob.solve(**CLARABEL)
-    return B.value, d.value
 
 
 @pytest.mark.parametrize("m", [2, 3])
@@ -121,7 +102,7 @@ def test_ellipsoid_against_clarabel(m):
         vol.volume, unit_ball_volume(m) * np.linalg.det(res.B), rtol=1e-12, atol=0
     )
     for i in range(len(A)):
-        B, d = _clarabel_ellipsoid(A[i], b[i])
+        B, d = clarabel_ellipsoid(A[i], b[i])
         assert float(np.linalg.det(res.B[i])) == pytest.approx(np.linalg.det(B), rel=1e-6)
         np.testing.assert_allclose(res.B[i], B, atol=1e-5)
         np.testing.assert_allclose(res.d[i], d, atol=1e-5)
@@ -141,7 +122,7 @@ def test_ellipsoid_converges_on_thin_slivers():
     res, _ = run_batched(_ellipsoid, *pad_batch(A, b, N=NBATCH))
     assert np.all(res.status == GeometryStatus.OK)
     for i in range(0, 400, 40):
-        B, _ = _clarabel_ellipsoid(A[i], b[i])
+        B, _ = clarabel_ellipsoid(A[i], b[i])
         assert float(np.linalg.det(res.B[i])) == pytest.approx(np.linalg.det(B), rel=1e-5)
 
 

@@ -16,8 +16,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_polytope, scipy_volume
-from scipy.optimize import linprog
+from helpers import (
+    CLARABEL_TOL,
+    cast_floats,
+    clarabel_ellipsoid,
+    highs_chebyshev,
+    random_polytope,
+    scipy_volume,
+)
 
 import fscbf
 from fscbf import GeometryStatus, Polytope, QPStatus, StepStatus
@@ -34,7 +40,7 @@ RTOL = {
     "grad": {"float64": 1e-5, "float32": 1e-4},
     "filter": {"float32": 1e-3},  # float32 against float64
 }
-CLARABEL = dict(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+CLARABEL = dict(solver=cp.CLARABEL, **CLARABEL_TOL)
 N = 12
 
 
@@ -117,21 +123,13 @@ def test_volumes_against_references(m, dtype):
     radius, s = out["ball"]
     assert np.all(s == GeometryStatus.OK)
     for i in range(len(A)):
-        nrm = np.linalg.norm(A[i], axis=1)
-        lp = linprog(
-            np.r_[np.zeros(m), -1],
-            A_ub=np.c_[A[i], nrm],
-            b_ub=b[i],
-            bounds=[(None, None)] * (m + 1),
-        )
-        assert radius[i] == pytest.approx(lp.x[-1], rel=RTOL["chebyshev"][dtype])
+        _, r_ref = highs_chebyshev(A[i], b[i])
+        assert radius[i] == pytest.approx(r_ref, rel=RTOL["chebyshev"][dtype])
     # the inscribed ellipsoid against Clarabel (6 instances)
     B, _ = out["ellipsoid_set"]
     for i in range(6):
-        Bv, dv = cp.Variable((m, m), PSD=True), cp.Variable(m)
-        cons = [cp.norm(Bv @ A[i][j]) + A[i][j] @ dv <= b[i][j] for j in range(N)]
-        cp.Problem(cp.Maximize(cp.log_det(Bv)), cons).solve(**CLARABEL)
-        det = np.linalg.det(Bv.value)
+        B_ref, _ = clarabel_ellipsoid(A[i], b[i])
+        det = np.linalg.det(B_ref)
         assert np.linalg.det(B[i]) == pytest.approx(det, rel=RTOL["ellipsoid"][dtype])
     # smooth against float64's own V_s (its reference is exact's bound V_s <= V)
     vs, s, _ = out["smooth"]
@@ -195,28 +193,17 @@ def test_cbf_qp_against_clarabel(m, dtype):
 SCENE = crowd.build()
 
 
-def _cast(tree, dtype):
-    return jax.tree_util.tree_map(
-        lambda a: (
-            a.astype(dtype)
-            if isinstance(a, jax.Array) and jnp.issubdtype(a.dtype, jnp.floating)
-            else a
-        ),
-        tree,
-    )
-
-
 @functools.cache
 def _filter_steps(dtype: str):
     dt = DTYPES[dtype]
-    ctrls = _cast(
+    ctrls = cast_floats(
         {
             "cbf-qp": crowd.controller(SCENE, "cbf-qp"),
             "fs-cbf-qp": crowd.controller(SCENE, "fs-cbf-qp", method="chebyshev"),
         },
         dt,
     )
-    env = _cast(SCENE.env, dt)
+    env = cast_floats(SCENE.env, dt)
     return jax.jit(
         jax.vmap(lambda x, u: {k: c(jnp.asarray(0.0, dt), x, env, u) for k, c in ctrls.items()})
     )

@@ -346,7 +346,10 @@ def crowd_ablation(
     chunk: Chunk = 32,
     variant: Annotated[
         list[str] | None,
-        typer.Option(help="Only these variants (repeatable; default: all, see --rows)."),
+        typer.Option(
+            help="Only these variants (repeatable; default all): exact, human_motion,"
+            " half_term, frozen_zones, humans_first, prototype, prototype-<switch>."
+        ),
     ] = None,
     scenario: Scenario = None,
 ) -> None:

@@ -90,8 +90,7 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     empty = rows.empty_zero_row | (stands & (radius < -tol))
     status = status_of(rows.bad, empty, unbounded, capped, stands & (radius <= tol))
     radius, status = finish(radius * s, status, keep=True)  # inf / NaN; kept otherwise
-    active = jnp.zeros(N, dtype=bool).at[jnp.where(real, basis, N)].set(True, mode="drop")
-    active = active & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)
+    active = binding & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)
     return ChebyshevBall(center=y[:m] * s, radius=radius, status=status, active=active)
 
 

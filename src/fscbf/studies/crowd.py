@@ -506,8 +506,9 @@ def ablation(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """The paper's Table 1 explained: every variant of :func:`ablation_variants` (default
-    all) on the same draws per scene, with T1 (CBF-QP) and T2 (FS-CBF-QP at the scenario's
-    `[fs] alpha_v`) as mean, std and n, and both controllers' intrusion rates. Writes
+    all) on the same draws per scene, with per scene `"cbf-qp"` (T1) and `"fs-cbf-qp"` (T2,
+    at the scenario's `[fs] alpha_v`) as in `table1.json`: `T`'s mean, std and n, the
+    intrusion rate and the smallest distances. Writes
     `ablation.json` and `ablation.md` under `out` (both or neither)."""
     _check_chunk(chunk)
     variants = tuple(ablation_variants() if variants is None else variants)
@@ -542,15 +543,7 @@ def ablation(
         scenes = []
         for spec, draws in zip(sc.table1.scenes, tables, strict=True):
             r = _sweeps(setup, runs, draws, dt, chunk, v)
-            scenes.append(
-                {
-                    "scene": spec.scene,
-                    "T1": r["cbf-qp"].stats(),
-                    "T2": r["fs-cbf-qp"].stats(),
-                    "intrusion_rate_cbf_qp": float(np.mean(r["cbf-qp"].metrics["intrusion"])),
-                    "intrusion_rate_fs_cbf_qp": float(np.mean(r["fs-cbf-qp"].metrics["intrusion"])),
-                }
-            )
+            scenes.append({"scene": spec.scene, **{k: _table1_stats(x) for k, x in r.items()}})
         res["variants"][v] = {"choices": dataclasses.asdict(RowChoices.named(v)), "scenes": scenes}
         if progress is not None:
             progress(f"variant {v} done")
@@ -582,13 +575,13 @@ def _ablation_markdown(res: dict[str, Any], sc: CrowdScenario) -> str:
     for v, entry in res["variants"].items():
         for i, s in enumerate(entry["scenes"]):
             p = papers.get(s["scene"])
-            t1 = f"{s['T1']['mean']:.2f} ({s['T1']['std']:.2f})"
-            t2 = f"{s['T2']['mean']:.2f} ({s['T2']['std']:.2f})"
+            c, f = s["cbf-qp"], s["fs-cbf-qp"]
+            t1, t2 = f"{c['mean']:.2f} ({c['std']:.2f})", f"{f['mean']:.2f} ({f['std']:.2f})"
             if p is not None:
                 t1 += f" [{p.T1}]"
                 if a_index is not None:
                     t2 += f" [{p.T2[a_index]}]"
-            intr = f"{s['intrusion_rate_cbf_qp']:.0%} / {s['intrusion_rate_fs_cbf_qp']:.0%}"
+            intr = f"{c['intrusion_rate']:.0%} / {f['intrusion_rate']:.0%}"
             lines.append(f"| {v if i == 0 else ''} | {s['scene']} | {t1} | {t2} | {intr} |")
     lines += ["", f"Wall time: {res['wall_s']:.1f} s (incl. compilation)."]
     return "\n".join(lines) + "\n"
