@@ -64,21 +64,12 @@ def random_polytope(
 
 def scipy_volume(A: np.ndarray, b: np.ndarray) -> float:
     """Reference volume: scipy HalfspaceIntersection + ConvexHull (0 if empty)."""
-    from scipy.optimize import linprog
     from scipy.spatial import ConvexHull, HalfspaceIntersection
 
-    m = A.shape[1]
-    nrm = np.linalg.norm(A, axis=1)
-    lp = linprog(
-        np.r_[np.zeros(m), -1.0],
-        A_ub=np.c_[A, nrm],
-        b_ub=b,
-        bounds=[(None, None)] * m + [(0, None)],
-        method="highs",
-    )
-    if lp.status != 0 or lp.x[-1] <= 1e-10:
+    center, r = highs_chebyshev(A, b)
+    if not 1e-10 < r < np.inf:  # empty, thinner than qhull can take, or unbounded (unused)
         return 0.0
-    hs = HalfspaceIntersection(np.c_[A, -b], lp.x[:m])
+    hs = HalfspaceIntersection(np.c_[A, -b], center)
     return float(ConvexHull(hs.intersections).volume)
 
 
@@ -234,7 +225,8 @@ def clarabel_ellipsoid(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def highs_chebyshev(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
-    """Reference Chebyshev centre and signed radius by HiGHS (`max r` with `r` free)."""
+    """Reference Chebyshev centre and signed radius by HiGHS (`max r` with `r` free);
+    radius `inf` when unbounded."""
     from scipy.optimize import linprog
 
     m = A.shape[1]
@@ -246,6 +238,8 @@ def highs_chebyshev(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
         bounds=[(None, None)] * (m + 1),
         method="highs",
     )
+    if lp.status != 0:  # unbounded (or failed): no finite ball
+        return np.full(m, np.nan), np.inf if lp.status == 3 else np.nan
     return lp.x[:m], float(lp.x[-1])
 
 
