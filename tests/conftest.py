@@ -1,10 +1,27 @@
 """Test configuration: float64 for comparisons against references (the library itself
-leaves JAX's global configuration alone), strict rank promotion."""
+leaves JAX's global configuration alone), strict rank promotion, and JAX's persistent
+compilation cache only on request (:func:`pytest_configure`)."""
+
+import os
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def pytest_configure(config):
+    """`FSCBF_TEST_CACHE=1` keeps compiled programs in `.pytest_cache/fscbf-jax` for the
+    next run (tests/test_crowd.py + test_sweep.py on 2 workers: 51 s, then 15 s). Off by
+    default: a first run gains nothing (the two xdist workers compile the same programs at
+    the same time; 57-61 s against 51 s, within this machine's noise) and CI starts cold.
+    Either way the CLI tests run in this process must not fill the user's cache."""
+    if os.environ.get("FSCBF_TEST_CACHE", "") in ("", "0"):
+        os.environ["FSCBF_NO_CACHE"] = "1"
+        return
+    path = config.rootpath / ".pytest_cache" / "fscbf-jax"
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def pytest_sessionfinish(session, exitstatus):

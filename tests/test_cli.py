@@ -1,5 +1,8 @@
 import csv
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 from typer.testing import CliRunner
@@ -135,6 +138,10 @@ def test_a_broken_scenario_is_refused_before_computing(tmp_path):
         (["hospital", "run", "--dt", "1", "--horizon", "0.5"], "--dt"),
         (["hospital", "run", "--humans", "0"], "--humans"),
         (["hospital", "compare", "--runs", "0"], "--runs"),
+        (["crowd", "table1", "--backend", "dask"], "--backend"),
+        (["crowd", "table1", "--address", "ray://head:10001"], "--address"),
+        (["hospital", "compare", "--backend", "dask"], "--backend"),
+        (["hospital", "compare", "--address", "ray://head:10001"], "--address"),
     ],
 )
 def test_bad_options_are_named_before_computing(tmp_path, args, names):
@@ -182,3 +189,110 @@ def test_crowd_ablation_writes_both_files(tmp_path):
                 assert c["min_distance_humans"]["min"] <= c["min_distance_humans"]["mean"]
     md = (out / "ablation.md").read_text()
     assert "| prototype-humans_first | 1 |" in md and "not safe" in md
+
+
+def _table1(out, *extra):
+    return ["crowd", "table1", "--samples", "3", "--chunk", "2", "--dt", "0.1",
+            "--method", "chebyshev", "--out", str(out), *extra]  # fmt: skip
+
+
+def test_crowd_table1_resumes_an_interrupted_run(tmp_path, monkeypatch):
+    """Interrupted in its third sweep, `table1` leaves the finished batches in
+    `OUT/.chunks` and no table; `--resume` runs only the others and writes what an
+    uninterrupted run writes, then removes the folder."""
+    from fscbf._interrupt import Interrupted
+    from fscbf.sim import _sweep as sweep_module
+    from fscbf.studies import crowd
+
+    ref = runner.invoke(app, _table1(tmp_path / "ref"))
+    assert ref.exit_code == 0, ref.output
+    assert not (tmp_path / "ref" / ".chunks").exists()
+    real, count = crowd.sweep, [0]
+
+    def stop_in_the_third(*args, **kwargs):
+        count[0] += 1
+        if count[0] == 3:
+            kwargs["progress"] = lambda done, total: (_ for _ in ()).throw(Interrupted)
+        return real(*args, **kwargs)
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(crowd, "sweep", stop_in_the_third)
+    res = runner.invoke(app, _table1(out))
+    assert res.exit_code == 130 and "interrupted; nothing written" in res.output, res.output
+    kept = sorted(str(p.relative_to(out / ".chunks")) for p in (out / ".chunks").rglob("*.npz"))
+    assert kept == [
+        "scene-1/cbf-qp/chunk-00000.npz",
+        "scene-1/cbf-qp/chunk-00001.npz",
+        "scene-1/fs-cbf-qp-0.8/chunk-00000.npz",
+        "scene-1/fs-cbf-qp-0.8/chunk-00001.npz",
+        "scene-1/fs-cbf-qp-1.0/chunk-00000.npz",
+    ]
+    assert sorted(p.name for p in out.iterdir()) == [".chunks"]
+
+    monkeypatch.setattr(crowd, "sweep", real)
+    ran, block = [], sweep_module._run_block
+    monkeypatch.setattr(sweep_module, "_run_block", lambda *a: ran.append(1) or block(*a))
+    res = runner.invoke(app, [*_table1(out), "--resume"])
+    assert res.exit_code == 0, res.output
+    assert len(ran) == 3 * 4 * 2 - len(kept)
+    assert (out / "samples.csv").read_text() == (tmp_path / "ref" / "samples.csv").read_text()
+    got, want = (json.loads((d / "table1.json").read_text()) for d in (out, tmp_path / "ref"))
+    assert got["scenes"] == want["scenes"]
+    assert sorted(p.name for p in out.iterdir()) == ["samples.csv", "table1.json", "table1.md"]
+
+
+def _fscbf(*args, env):
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys; from fscbf.cli import app; sys.argv[0] = 'fscbf'; app()",
+    ]
+    done = subprocess.run([*cmd, *map(str, args)], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+@pytest.mark.slow  # three fresh processes, ~20 s
+def test_the_compilation_cache_is_filled_once_then_read(tmp_path):
+    """A second process compiles nothing new (every program comes from the cache, so no
+    entry is added) and gets the same numbers; `--no-cache` and FSCBF_NO_CACHE=1 write
+    nothing."""
+    cache = tmp_path / "cache"
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("FSCBF_NO_CACHE", "JAX_COMPILATION_CACHE_DIR")
+    }
+    env["FSCBF_CACHE_DIR"] = str(cache)
+    _fscbf("three-circles", "--out", tmp_path / "a", env=env)  # the quickest to compile
+    entries = sorted(p.name for p in cache.iterdir())
+    assert len(entries) >= 2  # the rollout and its figure's numbers at least
+    _fscbf("three-circles", "--out", tmp_path / "b", env=env)
+    assert sorted(p.name for p in cache.iterdir()) == entries
+    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in "ab")
+    for k in ("rollout_wall_s_incl_compile", "figure"):  # times and paths differ
+        del a[k], b[k]
+    assert a == b and a["steps_solved"] == 500
+    _fscbf("--no-cache", "three-circles", "--out", tmp_path / "c",
+           env={**env, "FSCBF_CACHE_DIR": str(tmp_path / "off")})  # fmt: skip
+    assert (tmp_path / "c" / "summary.json").exists() and not (tmp_path / "off").exists()
+
+
+def test_where_the_cache_goes_and_how_it_is_turned_off(tmp_path, monkeypatch):
+    import jax
+
+    from fscbf import cli
+
+    monkeypatch.delenv("FSCBF_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.cache_dir() == tmp_path / "xdg" / "fscbf" / "jax"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cli.cache_dir() == tmp_path / "home" / ".cache" / "fscbf" / "jax"
+    monkeypatch.setenv("FSCBF_CACHE_DIR", str(tmp_path / "mine"))
+    assert cli.cache_dir() == tmp_path / "mine"
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv("FSCBF_NO_CACHE", "1")
+    cli._compilation_cache(True)  # the environment turns it off: JAX left alone
+    monkeypatch.setenv("FSCBF_NO_CACHE", "0")
+    cli._compilation_cache(False)  # so does --no-cache
+    assert jax.config.jax_compilation_cache_dir == before

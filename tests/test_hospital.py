@@ -129,6 +129,7 @@ def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
     single1 = hospital.run(tmp_path / "one", seed=1, animate=False, controllers=fs, **SHORT)
     res = hospital.compare(tmp_path, runs=2, seed=0, chunk=2, controllers=fs, **SHORT)
     assert (tmp_path / "compare.md").read_text().startswith("# Hospital comparison")
+    assert not (tmp_path / ".chunks").exists()  # removed once the set is written
     on_disk = json.loads((tmp_path / "compare.json").read_text())
     assert on_disk["seeds"] == [0, 1]
     for name in fs:

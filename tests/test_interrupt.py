@@ -130,5 +130,9 @@ def test_ctrl_c_stops_table1_between_batches(tmp_path) -> None:
     assert "interrupted; nothing written" in err
     for bad in ("Fatal Python error", "Segmentation fault", "Traceback", "sweep 12 batch 64"):
         assert bad not in err, err
-    assert sorted(p.name for p in out.iterdir()) == ["table1.json"]  # no .partial-* left
+    # no .partial-* left; the finished batches wait in .chunks for `--resume`
+    assert sorted(p.name for p in out.iterdir()) == [".chunks", "table1.json"]
     assert (out / "table1.json").read_text() == "previous result"
+    kept = sorted(p.relative_to(out / ".chunks") for p in (out / ".chunks").rglob("*.npz"))
+    assert len(kept) >= 9 and str(kept[0]) == "scene-1/cbf-qp/chunk-00000.npz", kept
+    assert not list(out.rglob(".tmp-*"))

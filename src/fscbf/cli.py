@@ -30,6 +30,36 @@ def _version(value: bool) -> None:
 _DEBUG = {"on": False}
 
 
+def cache_dir() -> Path:
+    """Where the CLI keeps JAX's persistent compilation cache: `$FSCBF_CACHE_DIR`, else
+    `$XDG_CACHE_HOME/fscbf/jax`, else `~/.cache/fscbf/jax`."""
+    import os
+
+    if os.environ.get("FSCBF_CACHE_DIR"):
+        return Path(os.environ["FSCBF_CACHE_DIR"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "fscbf" / "jax"
+
+
+def _compilation_cache(enable: bool) -> None:
+    # the CLI is an application and may configure JAX (the library never does): a second
+    # run of a command loads its XLA programs from disk instead of compiling them again
+    import os
+
+    if not enable or os.environ.get("FSCBF_NO_CACHE", "") not in ("", "0"):
+        return
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:  # set by the user (JAX_COMPILATION_CACHE_DIR)
+        return
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
+    # JAX's default skips programs that compile in under 1 s; keep them all (a warm
+    # `crowd table1 --samples 2` took 6.2 s with every program, 6.7 s with those over 0.1 s)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
 @app.callback()
 def main(
     version: Annotated[
@@ -38,9 +68,19 @@ def main(
     debug: Annotated[
         bool, typer.Option("--debug", help="Show the full traceback of an error.")
     ] = False,
+    cache: Annotated[
+        bool,
+        typer.Option(
+            "--cache/--no-cache",
+            help="Keep compiled XLA programs on disk ($FSCBF_CACHE_DIR, default"
+            " ~/.cache/fscbf/jax) so the next run skips their compilation; also off with"
+            " FSCBF_NO_CACHE=1.",
+        ),
+    ] = True,
 ) -> None:
     """fscbf command line."""
     _DEBUG["on"] = debug
+    _compilation_cache(cache)
 
 
 def _fail(hint: str, message: str) -> typer.BadParameter:
@@ -207,6 +247,47 @@ def _rows(value: str) -> str:
 Chunk = Annotated[
     int, typer.Option(min=1, help="Samples per vmapped batch (Ctrl-C stops between batches).")
 ]
+
+
+def _backend(value: str) -> str:
+    from .sim import check_backend
+
+    try:
+        check_backend(value)
+    except (ValueError, ImportError) as err:
+        raise _fail("--backend", str(err)) from None
+    return value
+
+
+Backend = Annotated[
+    str,
+    typer.Option(
+        callback=_backend,
+        help="Where the batches run: `local` (this process) or `ray` (one Ray task per batch;"
+        " pip install 'fscbf[ray]').",
+    ),
+]
+Address = Annotated[
+    str | None,
+    typer.Option(
+        help="With --backend ray: the Ray cluster to join (ray.init(address=...)); default a"
+        " local Ray instance."
+    ),
+]
+Resume = Annotated[
+    bool,
+    typer.Option(
+        help="Take the batches an interrupted run left in OUT/.chunks/ (same settings) and run"
+        " only the missing ones."
+    ),
+]
+
+
+def _address(backend: str, address: str | None) -> None:
+    if address is not None and backend != "ray":
+        raise _fail("--address", f"is for --backend ray; got --backend {backend}")
+
+
 Rows = Annotated[
     str,
     typer.Option(
@@ -299,14 +380,19 @@ def crowd_table1(
     chunk: Chunk = 32,
     rows: Rows = "exact",
     scenario: Scenario = None,
+    backend: Backend = "local",
+    address: Address = None,
+    resume: Resume = False,
 ) -> None:
     """Table 1: run times of the CBF-QP and the FS-CBF-QP (alpha_V 0.8, 1, 2) over
     sampled starts and gains, with intrusion rates and smallest distances; writes
-    table1.json, table1.md, samples.csv."""
+    table1.json, table1.md, samples.csv. Finished batches wait in OUT/.chunks/ until
+    then (--resume continues an interrupted run)."""
     from rich.progress import Progress
 
     from .studies import crowd as study
 
+    _address(backend, address)
     sc = _scenario(CrowdScenario, scenario)
     _crowd_dt(dt, sc.horizon)
     _x64(True)
@@ -326,6 +412,9 @@ def crowd_table1(
             chunk=chunk,
             rows=rows,
             progress=tick,
+            backend=backend,
+            address=address,
+            resume=resume,
         )
         bar.update(task, completed=len(sc.table1.scenes))
     console.print((out / "table1.md").read_text())
@@ -579,14 +668,19 @@ def hospital_compare(
         int, typer.Option(min=1, help="Runs per vmapped batch (Ctrl-C stops between batches).")
     ] = 4,
     scenario: Scenario = None,
+    backend: Backend = "local",
+    address: Address = None,
+    resume: Resume = False,
 ) -> None:
     """Both controllers over R seeds (the sweep module): the metrics table (mean, spread,
-    counts) as compare.json and compare.md."""
+    counts) as compare.json and compare.md. Finished batches wait in OUT/.chunks/ until
+    then (--resume continues an interrupted run)."""
     from rich.progress import Progress
 
     from .studies import HospitalScenario
     from .studies import hospital as study
 
+    _address(backend, address)
     _scenario(HospitalScenario, scenario)
     if dt is not None and horizon is not None and dt > horizon:
         raise _fail("--dt", f"must be at most --horizon, {horizon:g} s; got {dt}")
@@ -615,6 +709,9 @@ def hospital_compare(
             chunk=chunk,
             scenario=scenario,
             progress=tick,
+            backend=backend,
+            address=address,
+            resume=resume,
         )
     console.print((out / "compare.md").read_text())
     console.print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}")

@@ -16,6 +16,7 @@ import io
 import json
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -34,7 +35,7 @@ from ..dynamics import DynamicUnicycle
 from ..humans import Crowd, SocialForce
 from ..nominal import UnicycleToGoal
 from ..scene import Env
-from ..sim import ParameterTable, SweepResult, Trajectory, sweep
+from ..sim import ParameterTable, SweepResult, Trajectory, check_backend, sweep
 from ._filters import make_filter
 from ._prototype import SWITCHES, RowChoices, humans_first_scene, prototype_cbfs
 from ._results import check_out, result_set, write_text
@@ -299,6 +300,9 @@ def _path(tr: Trajectory) -> jax.Array:
 #: differently (see :mod:`fscbf.sim`), so `table1.json` records it.
 TABLE1_CHUNK = 32
 
+#: the folder inside `out` that keeps the finished batches of an unfinished result set
+CHUNKS = ".chunks"
+
 
 def table1_draws(spec: Table1Scene, samples: int, seed: int) -> ParameterTable:
     """The draws of one Table 1 scene: `samples` uniform rows of `PARAMS` from the stream
@@ -327,27 +331,42 @@ def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> st
         rng = " | ".join(f"[{r[q][0]}, {r[q][1]}]" for q in PARAMS)
         c = s["cbf-qp"]
         for i, f in enumerate(s["fs-cbf-qp"]):
-            t1 = f"{c['mean']:.2f} ({c['std']:.2f})" if i == 0 else ""
-            t2 = f"{f['mean']:.2f} ({f['std']:.2f})"
+            t1 = _time_cell(c) if i == 0 else ""
+            t2 = _time_cell(f)
             if p is not None:
                 t1 = f"{t1} [{p.T1}]" if i == 0 else ""
                 t2 = f"{t2} [{p.T2[i]}]"
             head = f"{s['scene']}" if i == 0 else ""
             cells = rng if i == 0 else " | ".join([""] * len(PARAMS))
-            intr = f"{c['intrusion_rate']:.0%} / {f['intrusion_rate']:.0%}"
+            intr = f"{_rate_cell(c)} / {_rate_cell(f)}"
             lines.append(f"| {head} | {t1} | {t2} | {f['alpha_v']} | {intr} | {cells} |")
     lines += ["", f"Wall time of the batch runs: {res['wall_s']:.1f} s (incl. compilation)."]
     return "\n".join(lines) + "\n"
 
 
+def _time_cell(e: dict[str, Any]) -> str:
+    """`mean (std)`, and how many runs have no result (a failed batch), if any."""
+    cell = "-" if e["mean"] is None else f"{e['mean']:.2f} ({e['std']:.2f})"
+    return f"{cell}, {e['failed']} failed" if e.get("failed") else cell
+
+
+def _rate_cell(e: dict[str, Any]) -> str:
+    return "-" if e["intrusion_rate"] is None else f"{e['intrusion_rate']:.0%}"
+
+
 def _table1_stats(r: SweepResult) -> dict[str, Any]:
     """`T`'s mean, std and n, with the safety beside it: the fraction of runs with an
-    intrusion and the smallest distances to humans and zones (mean and min over runs)."""
+    intrusion and the smallest distances to humans and zones (mean and min over runs);
+    over the runs with a result (`failed`: how many chunk failures left none, if any)."""
     out: dict[str, Any] = dict(r.stats())
-    out["intrusion_rate"] = float(np.mean(r.metrics["intrusion"]))
+    ok = ~r.failed
+    out["intrusion_rate"] = _json_value(np.mean(r.metrics["intrusion"][ok])) if ok.any() else None
     for q in ("min_distance_humans", "min_distance_zones"):
-        v = np.asarray(r.metrics[q])
-        out[q] = {"mean": float(np.mean(v)), "min": float(np.min(v))}
+        v = np.asarray(r.metrics[q])[ok]
+        out[q] = (
+            {"mean": _json_value(np.mean(v)), "min": _json_value(np.min(v))} if ok.any() else None
+        )
+    out["mean"] = _json_value(out["mean"])
     return out
 
 
@@ -380,8 +399,15 @@ def _sweeps(
     dt: float,
     chunk: int,
     rows: str,
+    *,
+    chunks_dir: Path | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    resume: bool = False,
 ) -> dict[str, SweepResult]:
-    """Every filter of `runs` over the same draws, with the safety metrics."""
+    """Every filter of `runs` over the same draws, with the safety metrics; with
+    `chunks_dir`, each sweep's chunks are checkpointed in its own subfolder (the key, `/`
+    as `-`)."""
     return {
         key: sweep(
             _one_run,
@@ -390,6 +416,10 @@ def _sweeps(
             horizon=setup.sc.horizon,
             chunk=chunk,
             measure=measure,
+            backend=backend,
+            address=address,
+            checkpoint_dir=None if chunks_dir is None else chunks_dir / key.replace("/", "-"),
+            resume=resume,
         )
         for key, ctrl in runs.items()
     }
@@ -411,15 +441,25 @@ def table1(
     chunk: int = TABLE1_CHUNK,
     rows: str = "exact",
     progress: Callable[[str], None] | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Table 1: for each scene, the same `samples` draws under the CBF-QP and the FS-CBF-QP
     for each `alpha_V`, each a :func:`fscbf.sim.sweep` in batches of `chunk` samples (a
     Ctrl-C under the CLI stops between batches), with the safety of every run (intrusions,
     smallest distances); `rows` as for :func:`controller` (`"prototype"` reproduces the
     authors' prototype, not safe). Writes `table1.json`, `table1.md` and `samples.csv`
-    under `out` (all or none) and returns the JSON's content."""
+    under `out` (all or none) and returns the JSON's content.
+
+    The batches run on `backend` (`"local"` or `"ray"` at `address`; see
+    :func:`fscbf.sim.sweep`), and every finished batch is kept in `out/.chunks/`
+    (`scene-<n>/<controller>/`) until the files are written, then the folder is removed;
+    an interrupted or failed run leaves it, and `resume=True` runs only the batches
+    missing there (a folder of other settings is a `ValueError`)."""
     _check_chunk(chunk)
     RowChoices.named(rows)
+    check_backend(backend, address)
     sc = CrowdScenario.load(scenario)
     dt = sc.dt if dt is None else float(dt)
     _steps(sc, dt)
@@ -442,8 +482,20 @@ def table1(
     # every draw first: a bad `samples` or `seed` fails before any computing
     tables = [table1_draws(spec, samples, seed) for spec in sc.table1.scenes]
     start = time.perf_counter()
+    chunks = Path(out) / CHUNKS
     for spec, draws in zip(sc.table1.scenes, tables, strict=True):
-        results = _sweeps(setup, runs, draws, dt, chunk, rows)
+        results = _sweeps(
+            setup,
+            runs,
+            draws,
+            dt,
+            chunk,
+            rows,
+            chunks_dir=chunks / f"scene-{spec.scene}",
+            backend=backend,
+            address=address,
+            resume=resume,
+        )
         res["scenes"].append(
             {
                 "scene": spec.scene,
@@ -484,6 +536,7 @@ def table1(
         write_text(stage / "table1.json", json.dumps(res, indent=2))
         write_text(stage / "table1.md", _table1_markdown(res, [s.paper for s in sc.table1.scenes]))
         write_text(stage / "samples.csv", buf.getvalue())
+    shutil.rmtree(chunks, ignore_errors=True)  # the result set is whole: no more resuming
     return res
 
 
@@ -576,12 +629,12 @@ def _ablation_markdown(res: dict[str, Any], sc: CrowdScenario) -> str:
         for i, s in enumerate(entry["scenes"]):
             p = papers.get(s["scene"])
             c, f = s["cbf-qp"], s["fs-cbf-qp"]
-            t1, t2 = f"{c['mean']:.2f} ({c['std']:.2f})", f"{f['mean']:.2f} ({f['std']:.2f})"
+            t1, t2 = _time_cell(c), _time_cell(f)
             if p is not None:
                 t1 += f" [{p.T1}]"
                 if a_index is not None:
                     t2 += f" [{p.T2[a_index]}]"
-            intr = f"{c['intrusion_rate']:.0%} / {f['intrusion_rate']:.0%}"
+            intr = f"{_rate_cell(c)} / {_rate_cell(f)}"
             lines.append(f"| {v if i == 0 else ''} | {s['scene']} | {t1} | {t2} | {intr} |")
     lines += ["", f"Wall time: {res['wall_s']:.1f} s (incl. compilation)."]
     return "\n".join(lines) + "\n"

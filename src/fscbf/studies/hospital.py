@@ -26,6 +26,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -57,7 +58,7 @@ from ..navigation import (
 from ..navigation import Path as PlannedPath
 from ..nominal import WaypointFollower
 from ..scene import Env, Group
-from ..sim import Applied, ParameterTable, SweepResult, Trajectory, sweep
+from ..sim import Applied, ParameterTable, SweepResult, Trajectory, check_backend, sweep
 from ._filters import make_filter
 from ._results import check_out, result_set, write_text
 from ._scenario import HospitalScenario
@@ -633,7 +634,8 @@ _COMPARE_ROWS = (
 
 
 def _summarise(r: SweepResult) -> dict[str, Any]:
-    mets = {k: np.asarray(v) for k, v in r.metrics.items()}
+    """The compare table over the runs with a result (not those of a failed batch)."""
+    mets = {k: np.asarray(v)[~r.failed] for k, v in r.metrics.items()}
     mets["runs_with_infeasible"] = mets["infeasible_steps"] > 0
     mets["runs_with_human_collision"] = mets["collisions_humans"] > 0
     mets["runs_with_wall_collision"] = mets["collisions_walls"] > 0
@@ -715,14 +717,21 @@ def compare(
     chunk: int = 4,
     scenario: str | os.PathLike | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Both controllers over `runs` scenes (the humans of seeds `seed .. seed + runs - 1`),
-    each controller one :func:`fscbf.sim.sweep` (chunks of `chunk` runs); writes
-    `compare.json` (per-run metrics and the table) and `compare.md` under `out`, all or
-    none."""
+    each controller one :func:`fscbf.sim.sweep` (chunks of `chunk` runs, on `backend`:
+    `"local"` or `"ray"` at `address`); writes `compare.json` (per-run metrics and the
+    table) and `compare.md` under `out`, all or none. Finished chunks are kept in
+    `out/.chunks/<controller>/` until the files are written; `resume=True` runs only
+    the chunks missing there (see :func:`fscbf.sim.sweep`). Runs of a batch that failed
+    twice read `{"seed": s, "failed": true}` and stay out of the table."""
     if not (isinstance(runs, int) and not isinstance(runs, bool) and runs >= 1):
         raise ValueError(f"`runs` must be an int >= 1; got {runs!r}.")
     _check_seed(seed)
+    check_backend(backend, address)
     for name in controllers:
         controller_class(name)
     if method is not None:
@@ -760,6 +769,7 @@ def compare(
         "on_infeasible": sc.on_infeasible,
         "controllers": {},
     }
+    chunks = Path(out) / ".chunks"
     for name in controllers:
         ctrl = controller(first, name, method=method)
         m = _batch(first, ctrl, record=False)
@@ -772,9 +782,15 @@ def compare(
             measure=measure,
             chunk=min(chunk, runs),
             progress=lambda i, n, name=name: say(name, i, n),
+            backend=backend,
+            address=address,
+            checkpoint_dir=chunks / name,
+            resume=resume,
         )
         per_run = [
-            {"seed": s, **_scalars({k: v[i] for k, v in r.metrics.items() if k != "min_h"})}
+            {"seed": s, "failed": True}
+            if r.failed[i]
+            else {"seed": s, **_scalars({k: v[i] for k, v in r.metrics.items() if k != "min_h"})}
             for i, s in enumerate(res["seeds"])
         ]
         entry: dict[str, Any] = {
@@ -789,4 +805,5 @@ def compare(
     with result_set(out) as stage:
         write_text(stage / "compare.json", json.dumps(res, indent=2))
         write_text(stage / "compare.md", _compare_markdown(res))
+    shutil.rmtree(chunks, ignore_errors=True)  # the result set is whole: no more resuming
     return res
