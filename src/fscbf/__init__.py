@@ -16,6 +16,8 @@ from . import humans as humans
 from . import nominal as nominal
 from . import scene as scene
 from .barriers import HOCBF as HOCBF
+from .compiled import CompiledStep as CompiledStep
+from .compiled import compile_step as compile_step
 from .constraints import feasible_polytope as feasible_polytope
 from .controllers import CBFQP as CBFQP
 from .controllers import CONTROLLERS as CONTROLLERS

@@ -53,3 +53,35 @@ def spd_solve(K: Array, rhs: Array) -> Array:
         return jnp.linalg.solve(K, rhs)
     x = cholesky_solve([[K[i, j] for j in range(n)] for i in range(n)], [rhs[i] for i in range(n)])
     return jnp.stack(x)
+
+
+def small_inverse(M: Sequence[Sequence[Array]]) -> list[list[Array]]:
+    """The inverse of a small square matrix by unrolled Gauss-Jordan elimination with
+    partial pivoting.
+
+    **Arguments:** `M`, `n x n` nested sequences of scalars (any batch dimensions).
+
+    **Returns:** `M^{-1}` as nested lists of scalars. A singular `M` gives non-finite
+    entries (as `jnp.linalg.inv` would); callers test for them. Traces to elementwise
+    ops only, so a `k x k` basis inverse inside a `while_loop` fuses with its neighbours
+    instead of being one LAPACK call per solve.
+    """
+    n = len(M)
+    one, zero = jnp.ones_like(M[0][0]), jnp.zeros_like(M[0][0])
+    # the augmented rows [M | I], as lists of scalars
+    eye = [[one if i == j else zero for j in range(n)] for i in range(n)]
+    R = [[M[i][j] for j in range(n)] + eye[i] for i in range(n)]
+    for j in range(n):
+        for i in range(j + 1, n):  # bring the largest |pivot| into row j
+            swap = jnp.abs(R[i][j]) > jnp.abs(R[j][j])
+            R[j], R[i] = (
+                [jnp.where(swap, ri, rj) for rj, ri in zip(R[j], R[i], strict=True)],
+                [jnp.where(swap, rj, ri) for rj, ri in zip(R[j], R[i], strict=True)],
+            )
+        inv_p = 1.0 / R[j][j]
+        R[j] = [v * inv_p for v in R[j]]
+        for i in range(n):
+            if i != j:
+                f = R[i][j]
+                R[i] = [vi - f * vj for vi, vj in zip(R[i], R[j], strict=True)]
+    return [row[n:] for row in R]

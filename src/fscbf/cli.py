@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -715,3 +716,80 @@ def hospital_compare(
         )
     console.print((out / "compare.md").read_text())
     console.print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}")
+
+
+class _Precision(enum.StrEnum):
+    float64 = "float64"
+    float32 = "float32"
+
+
+@app.command("bench")
+@_guarded
+def bench_cmd(
+    quick: Annotated[
+        bool,
+        typer.Option(
+            "--quick", help="Small sizes and few repetitions (under a minute; run by CI)."
+        ),
+    ] = False,
+    json_path: Annotated[
+        Path | None,
+        typer.Option("--json", help="Also write the report here as JSON (whole or not at all)."),
+    ] = None,
+    only: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--only",
+            help="Run only this entry (repeatable): cbf_qp_step, fs_cbf_qp_step, volume, table1.",
+        ),
+    ] = None,
+    precision: Annotated[
+        _Precision, typer.Option("--precision", help="Float precision of every entry.")
+    ] = _Precision.float64,
+    seed: Annotated[int, typer.Option(help="Seed of the sampled states and polytopes.")] = 0,
+) -> None:
+    """Benchmarks, each a ratio to a reference measured in the same run (needs the
+    references: pip install 'fscbf[bench]')."""
+    from . import bench
+
+    def tick(name: str) -> None:
+        console.print(f"[dim]running {name} ...[/dim]")
+
+    try:
+        report = bench.run(
+            quick=quick,
+            only=tuple(only or ()),
+            precision=precision.value,
+            seed=seed,
+            progress=tick,
+        )
+    except RuntimeError as err:
+        console.print(f"[red]Error:[/red] {err}", highlight=False)
+        raise typer.Exit(1) from None
+    import jax
+
+    report["machine"]["compilation_cache"] = jax.config.jax_compilation_cache_dir or None
+    mach = report["machine"]
+    table = Table(
+        title=f"fscbf bench ({mach['precision']}, {mach['cores']} cores, {mach['cpu']}, "
+        f"jax {mach['jax']} on {mach['backend']})"
+    )
+    for col in ("entry", "ours", "reference", "reference time", "ratio"):
+        table.add_column(col, justify="left" if col in ("entry", "reference") else "right")
+    for r in report["results"]:
+        table.add_row(
+            r["name"],
+            _us(r["ours_us"]),
+            r["reference"],
+            _us(r["reference_us"]),
+            f"{r['ratio']:.1f}x",
+        )
+    console.print(table)
+    console.print("ratio = reference time / ours (> 1: fscbf is faster)")
+    if json_path is not None:
+        bench.write_json(report, json_path)
+        console.print(f"wrote {json_path}")
+
+
+def _us(v: float) -> str:
+    return f"{v:.1f} us" if v < 1e4 else f"{v / 1e3:.1f} ms"

@@ -36,7 +36,16 @@ from jax import Array
 from .barriers import HOCBF, barrier_mask, barrier_values
 from .constraints import feasible_polytope
 from .dynamics import AbstractDynamics
-from .geometry import METHODS, GeometryStatus, chebyshev_ball, estimator, volume_result
+from .geometry import (
+    METHODS,
+    ChebyshevBall,
+    GeometryStatus,
+    VolumeResult,
+    chebyshev_ball,
+    ellipsoid_volume,
+    estimator,
+    volume_result,
+)
 from .polytope import Polytope
 from .qp import QPResult, QPStatus, cbf_qp
 
@@ -118,14 +127,21 @@ class FilterState(eqx.Module):
 
     - `u: (m,)` the previous step's filtered control (zero before the first);
     - `active: (N,)` bool, the previous QP's active rows of `U_c` (none before the first);
+    - `fs_active: ()` bool, whether the previous step's FS row was active;
+    - `basis: (m + 1,)` int32, the previous Chebyshev LP's optimal basis (`-1`: none);
     - `status: ()` int32, the previous step's :class:`StepStatus` (`NOT_RUN` before the first);
     - `steps: ()` int32, steps taken.
 
-    The seam for warm starts: a later solver may start from `active` and `u`.
+    The warm starts of the next step (with `warm_start=True`, the default): the QP starts
+    on the working set `active` (+ the FS row), the Chebyshev LP on `basis`. Each is used
+    only where it is a valid start for the new problem and gives the same answer as the
+    cold start, in fewer iterations.
     """
 
     u: Array
     active: Array
+    fs_active: Array
+    basis: Array
     status: Array
     steps: Array
 
@@ -216,6 +232,8 @@ class AbstractFilter(eqx.Module):
         return FilterState(
             u=jnp.zeros(self.dynamics.m, dtype),
             active=jnp.zeros(P.A.shape[0], dtype=bool),
+            fs_active=jnp.asarray(False),
+            basis=jnp.full(self.dynamics.m + 1, -1, jnp.int32),
             status=jnp.asarray(StepStatus.NOT_RUN, jnp.int32),
             steps=jnp.asarray(0, jnp.int32),
         )
@@ -224,8 +242,15 @@ class AbstractFilter(eqx.Module):
         self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
     ) -> tuple[FilterResult, FilterState]:
         """One filtered step: `(FilterResult, next FilterState)`."""
-        res = self._solve(state, t, x, env, u_ref)
-        nxt = FilterState(u=res.u, active=res.qp.active, status=res.status, steps=state.steps + 1)
+        res, basis = self._solve(state, t, x, env, u_ref)
+        nxt = FilterState(
+            u=res.u,
+            active=res.qp.active,
+            fs_active=res.fs.fs_active,
+            basis=basis,
+            status=res.status,
+            steps=state.steps + 1,
+        )
         return res, nxt
 
     def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:
@@ -234,7 +259,8 @@ class AbstractFilter(eqx.Module):
 
     def _solve(
         self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
-    ) -> FilterResult:
+    ) -> tuple[FilterResult, Array]:
+        """The step's result and the LP basis to carry (`state.basis` when none is solved)."""
         raise NotImplementedError
 
     def _result(
@@ -275,22 +301,28 @@ class CBFQP(AbstractFilter):
 
     - `dynamics`: the robot model; its `input_set` adds the bound rows.
     - `cbfs`: the HOCBF families, `K` rows each.
+    - `warm_start`: start each step's QP on the previous step's active rows (default
+      True; the same answers, fewer iterations; see :class:`FilterState`).
     """
 
     dynamics: AbstractDynamics
     cbfs: tuple[HOCBF, ...]
+    warm_start: bool = eqx.field(static=True)
     name: ClassVar[str] = "cbf-qp"
     label: ClassVar[str] = "CBF-QP"
 
-    def __init__(self, dynamics: AbstractDynamics, cbfs: Sequence[HOCBF]):
+    def __init__(
+        self, dynamics: AbstractDynamics, cbfs: Sequence[HOCBF], *, warm_start: bool = True
+    ):
         self.dynamics, self.cbfs = _checked(dynamics, cbfs)
+        self.warm_start = bool(warm_start)
 
     def _solve(
         self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
-    ) -> FilterResult:
+    ) -> tuple[FilterResult, Array]:
         P = self.constraints(t, x, env)
-        res = cbf_qp(P, u_ref)
-        return self._result(t, x, env, u_ref, res, P, FSInfo.none(P.A.dtype))
+        res = cbf_qp(P, u_ref, warm=state.active if self.warm_start else None)
+        return self._result(t, x, env, u_ref, res, P, FSInfo.none(P.A.dtype)), state.basis
 
 
 EnvRate = Callable[[Array, Any, Array], Any]
@@ -345,7 +377,10 @@ class FSCBFQP(AbstractFilter):
     - `volume_options`: keyword options of the estimator (see :func:`fscbf.volume`); kept
       as static (hashable) configuration.
     - `compute_radius`: also compute the signed Chebyshev radius of `U_c` each step (one
-      LP; `FSInfo.chebyshev_radius`, NaN when off; default True).
+      LP; `FSInfo.chebyshev_radius`, NaN when off; default True). With the ellipsoid the
+      LP's ball then also replaces the ellipsoid's phase I (one LP for both).
+    - `warm_start`: start each step's QP on the previous step's active rows and the LP on
+      its previous basis (default True; the same answers, fewer iterations).
     """
 
     dynamics: AbstractDynamics
@@ -358,6 +393,7 @@ class FSCBFQP(AbstractFilter):
     barrier: str = eqx.field(static=True)
     volume_options: tuple[tuple[str, Any], ...] = eqx.field(static=True)
     compute_radius: bool = eqx.field(static=True)
+    warm_start: bool = eqx.field(static=True)
     name: ClassVar[str] = "fs-cbf-qp"
     label: ClassVar[str] = "FS-CBF-QP"
 
@@ -374,6 +410,7 @@ class FSCBFQP(AbstractFilter):
         env_rate: EnvRate | None = None,
         volume_options: dict[str, Any] | None = None,
         compute_radius: bool = True,
+        warm_start: bool = True,
     ):
         self.dynamics, self.cbfs = _checked(dynamics, cbfs)
         est = estimator(method)  # an unknown name raises, listing the estimators
@@ -404,10 +441,16 @@ class FSCBFQP(AbstractFilter):
         self.env_rate = env_rate
         self.volume_options = tuple(sorted((volume_options or {}).items()))
         self.compute_radius = compute_radius
+        self.warm_start = bool(warm_start)
 
-    def _volume(self, t: Array, x: Array, env: Any) -> tuple[Array, tuple[Array, Polytope]]:
+    def _volume(
+        self, t: Array, x: Array, env: Any, ball: ChebyshevBall | None = None
+    ) -> tuple[Array, tuple[Array, Polytope]]:
         P = self.constraints(t, x, env)
-        r = volume_result(P, self.method, **dict(self.volume_options))
+        if ball is not None and self.method == "ellipsoid":
+            r = VolumeResult(*ellipsoid_volume(P.padded(1), ball=ball))
+        else:
+            r = volume_result(P, self.method, **dict(self.volume_options))
         return r.volume, (r.status, P)
 
     def volume(self, t: Array, x: Array, env: Any = None) -> tuple[Array, Array]:
@@ -416,12 +459,15 @@ class FSCBFQP(AbstractFilter):
         return V, status
 
     def volume_rate(
-        self, t: Array, x: Array, env: Any = None
+        self, t: Array, x: Array, env: Any = None, ball: ChebyshevBall | None = None
     ) -> tuple[Array, Array, Array, Array, Polytope]:
         r"""The pieces of $\dot V = c + L_g V\, u$: returns `(V, status, c, L_gV: (m,), U_c)`
-        with `c = dV/dt + grad_x V . f(x) + <grad_env V, env_rate>`."""
+        with `c = dV/dt + grad_x V . f(x) + <grad_env V, env_rate>`. `ball`: the Chebyshev
+        ball of `U_c(t, x)`, if already computed (the ellipsoid then starts from it)."""
         t = jnp.asarray(t, dtype=x.dtype)
-        V, pullback, (status, P) = eqx.filter_vjp(self._volume, t, x, env, has_aux=True)
+        V, pullback, (status, P) = eqx.filter_vjp(
+            lambda t_, x_, e_: self._volume(t_, x_, e_, ball), t, x, env, has_aux=True
+        )
         gt, gx, genv = pullback(jnp.ones_like(V))
         drift = gt + jnp.sum(gx * self.dynamics.f(x))  # elementwise: no tiny dots on CPU
         if self.env_rate is not None and env is not None:
@@ -430,8 +476,13 @@ class FSCBFQP(AbstractFilter):
 
     def _solve(
         self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
-    ) -> FilterResult:
-        V, vstatus, drift, lgv, P = self.volume_rate(t, x, env)
+    ) -> tuple[FilterResult, Array]:
+        ball = None
+        if self.compute_radius:  # one LP: the margin, and the ellipsoid's start
+            t_ = jnp.asarray(t, dtype=x.dtype)
+            P0 = jax.lax.stop_gradient(self.constraints(t_, x, env))
+            ball = chebyshev_ball(P0, basis=state.basis if self.warm_start else None)
+        V, vstatus, drift, lgv, P = self.volume_rate(t, x, env, ball)
         dtype = P.A.dtype
         N, m = P.A.shape
         eps = jnp.asarray(self.epsilon, dtype=dtype)
@@ -453,7 +504,10 @@ class FSCBFQP(AbstractFilter):
             jnp.concatenate([P.b, b_fs[None]]),
             jnp.concatenate([P.mask, ok[None]]),
         )
-        lifted = cbf_qp(Q, jnp.concatenate([jnp.asarray(u_ref, dtype), jnp.zeros(1, dtype)]))
+        warm = jnp.concatenate([state.active, state.fs_active[None]]) if self.warm_start else None
+        lifted = cbf_qp(
+            Q, jnp.concatenate([jnp.asarray(u_ref, dtype), jnp.zeros(1, dtype)]), warm=warm
+        )
         u, delta = lifted.u[:m], lifted.u[m] / root_m
         qp = QPResult(
             u=u,
@@ -468,7 +522,13 @@ class FSCBFQP(AbstractFilter):
         # the QP's dependence threshold) or where the CBF rows conflict: then the step is
         # the CBF-QP's, without the FS row (counted by `Trajectory.fs_dropped`)
         retry = ok & (lifted.status != QPStatus.SOLVED)
-        qp = jax.lax.cond(retry, lambda: cbf_qp(P, jnp.asarray(u_ref, dtype)), lambda: qp)
+        qp = jax.lax.cond(
+            retry,
+            lambda: cbf_qp(
+                P, jnp.asarray(u_ref, dtype), warm=state.active if self.warm_start else None
+            ),
+            lambda: qp,
+        )
         ok = ok & ~retry
         u, delta = qp.u, jnp.where(ok, delta, 0.0)
         nan = jnp.asarray(jnp.nan, dtype)
@@ -481,9 +541,10 @@ class FSCBFQP(AbstractFilter):
             fs_row=ok,
             fs_active=lifted.active[N] & ok,
             fs_multiplier=jnp.where(ok, lifted.multipliers[N], 0.0),
-            chebyshev_radius=chebyshev_ball(P).radius if self.compute_radius else nan,
+            chebyshev_radius=nan if ball is None else ball.radius,
         )
-        return self._result(t, x, env, u_ref, qp, P, fs)
+        basis = state.basis if ball is None else ball.basis
+        return self._result(t, x, env, u_ref, qp, P, fs), basis
 
 
 #: the filters by registry name; the one spelling used by studies, CLI and figures

@@ -93,10 +93,59 @@ def _tolerances(dtype: jnp.dtype) -> tuple[float, float]:
     return (1e-9, 100 * eps) if eps < 1e-10 else (1e-5, 100 * eps)
 
 
-def _projection_dual(
-    G: Array, h: Array, live: Array, z0: Array, max_iter: int, feas_tol: float, dep_tol: float
+def _warm_state(
+    G: Array, h: Array, live: Array, z0: Array, warm: Array, feas_tol: float, dep_tol: float
 ) -> _State:
-    """Goldfarb-Idnani for `min 0.5 ||z - z0||^2  s.t.  G z <= h` on the `live` rows.
+    """The dual-feasible start on a warm working set: the first `m` rows of `warm` (the
+    previous step's active rows), `z` the projection of `z0` onto their equality set and
+    `lambda` its multipliers; the cold start (no rows) unless those rows are live, linearly
+    independent (Gram determinant above `dep_tol`), met with equality and have
+    `lambda >= 0` -- the conditions under which Goldfarb-Idnani may start there."""
+    N, m = G.shape
+    want = warm & live
+    order = jnp.cumsum(want) - 1  # slot of each wanted row
+    take = want & (order < m)
+    W = (
+        jnp.full(m, -1, jnp.int32)
+        .at[jnp.where(take, order, m)]
+        .set(jnp.arange(N, dtype=jnp.int32), mode="drop")
+    )
+    valid = W >= 0
+    Wi = jnp.where(valid, W, 0)
+    GW = jnp.where(valid[:, None], G[Wi], 0.0)
+    hW = jnp.where(valid, h[Wi], 0.0)
+    K = jnp.sum(GW[:, None, :] * GW[None, :, :], axis=2) + jnp.diag(jnp.where(valid, 0.0, 1.0))
+    lamW = jnp.where(valid, spd_solve(K, jnp.sum(GW * z0[None, :], axis=1) - hW), 0.0)
+    z = z0 - jnp.sum(GW * lamW[:, None], axis=0)
+    res = jnp.where(valid, jnp.sum(GW * z[None, :], axis=1) - hW, 0.0)
+    ok = jnp.any(valid) & (jnp.linalg.det(K) > dep_tol) & jnp.all(lamW >= 0.0)
+    ok = ok & jnp.all(jnp.isfinite(z)) & jnp.all(jnp.abs(res) <= feas_tol * (1.0 + jnp.abs(hW)))
+    lam = jnp.zeros(N, G.dtype).at[jnp.where(valid, W, N)].set(lamW, mode="drop")
+    return _State(
+        z=jnp.where(ok, z, z0),
+        lam=jnp.where(ok, lam, 0.0),
+        W=jnp.where(ok, W, -1),
+        in_w=take & ok,
+        p=jnp.asarray(-1, dtype=jnp.int32),
+        it=jnp.asarray(0, dtype=jnp.int32),
+        status=jnp.asarray(-1, dtype=jnp.int32),
+        conflict=jnp.zeros(N, dtype=bool),
+    )
+
+
+def _projection_dual(
+    G: Array,
+    h: Array,
+    live: Array,
+    z0: Array,
+    max_iter: int,
+    feas_tol: float,
+    dep_tol: float,
+    warm: Array | None = None,
+) -> _State:
+    """Goldfarb-Idnani for `min 0.5 ||z - z0||^2  s.t.  G z <= h` on the `live` rows,
+    from the unconstrained minimum or, with `warm: (N,)` bool, from the working set of
+    those rows when it is a valid start (see `_warm_state`).
 
     Rows of `G` are unit norm (or zero); dead rows must be `G_i = 0, h_i = 1`.
     """
@@ -173,16 +222,19 @@ def _projection_dual(
         conflict = jnp.where(infeasible, conflict, s.conflict)
         return _State(z, lam, W, in_w, p_next, it, status, conflict)
 
-    init = _State(
-        z=z0,
-        lam=jnp.zeros(N, dtype=G.dtype),
-        W=jnp.full(m, -1, dtype=jnp.int32),
-        in_w=jnp.zeros(N, dtype=bool),
-        p=jnp.asarray(-1, dtype=jnp.int32),
-        it=jnp.asarray(0, dtype=jnp.int32),
-        status=jnp.asarray(-1, dtype=jnp.int32),
-        conflict=jnp.zeros(N, dtype=bool),
-    )
+    if warm is None:
+        init = _State(
+            z=z0,
+            lam=jnp.zeros(N, dtype=G.dtype),
+            W=jnp.full(m, -1, dtype=jnp.int32),
+            in_w=jnp.zeros(N, dtype=bool),
+            p=jnp.asarray(-1, dtype=jnp.int32),
+            it=jnp.asarray(0, dtype=jnp.int32),
+            status=jnp.asarray(-1, dtype=jnp.int32),
+            conflict=jnp.zeros(N, dtype=bool),
+        )
+    else:
+        init = _warm_state(G, h, live, z0, warm, feas_tol, dep_tol)
     return jax.lax.while_loop(cond, body, init)
 
 
@@ -217,6 +269,7 @@ def solve_qp(
     max_iter: int | None = None,
     tol: float | None = None,
     identity: bool = False,
+    warm: Array | None = None,
 ) -> QPResult:
     r"""Solve $\min_u \tfrac12 u^\top H u + c^\top u$ s.t. `P.A u <= P.b` (live rows).
 
@@ -229,6 +282,11 @@ def solve_qp(
     - `tol`: primal feasibility tolerance on unit-normalised rows, default `1e-9` in
       float64 and `1e-5` in float32.
     - `identity`: promise that `H` is the identity (static), skipping the whitening.
+    - `warm`: `(N,)` bool, optionally, a warm start: the `active` rows of a nearby QP
+      (the previous step's along a rollout). The solver starts on that working set when
+      it is a valid dual-feasible start (live, independent rows with multipliers >= 0)
+      and from the unconstrained minimum otherwise; the answer is the same (the QP has
+      one minimiser), only fewer iterations reach it.
 
     **Returns:** a :class:`QPResult`. Unbatched; use `jax.vmap` for batches. Jit-compiled
     (once per shape and dtype).
@@ -272,7 +330,15 @@ def solve_qp(
 
     if N == 0:  # no rows: the unconstrained minimiser (static shape, decided at trace time)
         G, h, live = jnp.zeros((1, m), dtype), jnp.ones(1, dtype), jnp.zeros(1, dtype=bool)
-    s = _projection_dual(G, h, live, z0, max_iter, feas_tol, dep_tol)
+    if warm is not None:
+        if warm.shape != (N,):
+            raise ValueError(
+                f"`warm` must have shape ({N},) to match `A` {A.shape}; got {warm.shape}."
+            )
+        warm = warm.astype(bool)
+    if N == 0:
+        warm = None
+    s = _projection_dual(G, h, live, z0, max_iter, feas_tol, dep_tol, warm)
     low = jnp.finfo(dtype).eps > 1e-10
     if low:  # float32: re-solve on the final working set (see _polish)
         z = _polish(G, h, z0, s)
@@ -301,12 +367,17 @@ def solve_qp(
 
 @functools.partial(jax.jit, static_argnames=("max_iter", "tol"))
 def cbf_qp(
-    P: Polytope, u_ref: Array, *, max_iter: int | None = None, tol: float | None = None
+    P: Polytope,
+    u_ref: Array,
+    *,
+    max_iter: int | None = None,
+    tol: float | None = None,
+    warm: Array | None = None,
 ) -> QPResult:
     r"""The CBF-QP (paper eq. (5)): $\arg\min_u \|u - u_{ref}\|^2$ s.t. `P.A u <= P.b`.
 
     **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`; `u_ref: (m,)`; keyword
-    options as :func:`solve_qp`.
+    options (`max_iter`, `tol`, `warm`) as :func:`solve_qp`.
 
     **Returns:** a :class:`QPResult` (`u`, `status`, `feasible`, `active`, `conflict`, ...).
     """
@@ -318,4 +389,6 @@ def cbf_qp(
         )
     dtype = jnp.result_type(P.A.dtype, u_ref.dtype)
     eye = jnp.eye(m, dtype=dtype)
-    return solve_qp(eye, -u_ref.astype(dtype), P, max_iter=max_iter, tol=tol, identity=True)
+    return solve_qp(
+        eye, -u_ref.astype(dtype), P, max_iter=max_iter, tol=tol, identity=True, warm=warm
+    )

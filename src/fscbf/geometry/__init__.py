@@ -14,6 +14,7 @@ from ._chebyshev import unit_ball_volume as unit_ball_volume
 from ._diagnostics import Diagnostics as Diagnostics
 from ._diagnostics import diagnose as diagnose
 from ._ellipsoid import Ellipsoid as Ellipsoid
+from ._ellipsoid import ellipsoid_volume as ellipsoid_volume
 from ._ellipsoid import inscribed_ellipsoid as inscribed_ellipsoid
 from ._status import GeometryStatus as GeometryStatus
 from ._status import flat_tol as flat_tol

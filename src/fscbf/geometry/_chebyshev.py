@@ -36,12 +36,15 @@ from ._status import (
 class ChebyshevBall(eqx.Module):
     """`center: (m,)`, `radius: ()` (signed: < 0 when empty), `status: ()` int32
     :class:`GeometryStatus`, `active: (N,)` bool the rows of the optimal basis with
-    positive multiplier (for an empty polytope: a conflicting subset of rows)."""
+    positive multiplier (for an empty polytope: a conflicting subset of rows),
+    `basis: (m + 1,)` int32 the LP's final basis (row indices; `>= N` for an artificial
+    slot), the warm start of the next, nearby ball (`chebyshev_ball(P, basis=...)`)."""
 
     center: Array
     radius: Array
     status: Array
     active: Array
+    basis: Array
 
 
 def unit_ball_volume(m: int) -> float:
@@ -50,10 +53,13 @@ def unit_ball_volume(m: int) -> float:
 
 
 @eqx.filter_jit
-def chebyshev_ball(P: Polytope) -> ChebyshevBall:
+def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     """The largest ball `{c + r v : ||v|| <= 1}` inside `P` (paper eq. (15)).
 
-    **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`.
+    **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`; `basis: (m + 1,)` int32,
+    optionally, a warm start: the `basis` of a nearby ball (the previous step's along a
+    rollout), used when it is a valid start for this `P` and ignored otherwise -- the
+    answer is the same, only cheaper to reach.
 
     **Returns:** a :class:`ChebyshevBall`; `radius` is `+inf` with status `UNBOUNDED` when
     balls of any size fit, and negative with status `EMPTY` when `P` is empty (the relaxed
@@ -68,7 +74,7 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     N, m = P.A.shape
     G = jnp.concatenate([rows.a, jnp.ones((N, 1), rows.a.dtype)], axis=1)
     c = jnp.zeros(m + 1, rows.a.dtype).at[m].set(1.0)
-    lp = jax.lax.stop_gradient(solve_lp(G, rows.b, rows.live, c))
+    lp = jax.lax.stop_gradient(solve_lp(G, rows.b, rows.live, c, basis=basis))
     basis = lp.basis
     real = basis < N
     # differentiable re-solve on the optimal basis rows (artificial slots: y_j = 0)
@@ -91,7 +97,7 @@ def chebyshev_ball(P: Polytope) -> ChebyshevBall:
     status = status_of(rows.bad, empty, unbounded, capped, stands & (radius <= tol))
     radius, status = finish(radius * s, status, keep=True)  # inf / NaN; kept otherwise
     active = binding & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)
-    return ChebyshevBall(center=y[:m] * s, radius=radius, status=status, active=active)
+    return ChebyshevBall(center=y[:m] * s, radius=radius, status=status, active=active, basis=basis)
 
 
 def chebyshev_volume(P: Polytope) -> tuple[Array, Array]:

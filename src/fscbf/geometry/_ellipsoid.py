@@ -67,7 +67,7 @@ from jax import Array
 
 from .._linalg import cholesky_solve
 from ..polytope import Polytope
-from ._chebyshev import bounding_box, unit_ball_volume
+from ._chebyshev import ChebyshevBall, bounding_box, unit_ball_volume
 from ._status import GeometryStatus, Rows, clean_rows, finish, flat_tol, local_scale, rescaled
 
 GAP = 1e-9  # final duality gap in log det B (float64; see _tolerances)
@@ -242,9 +242,11 @@ def _newton(  # type: ignore[no-untyped-def]
     return g, H, (B, y, s, q, det, Hld)
 
 
-def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array, Array]:
-    """Barrier path following from a strictly feasible `z0`; returns
-    `(z, t, iterations, converged)`."""
+def _solve(
+    a: Array, b: Array, live: Array, z0: Array, m: int, t0: Array | float = T0
+) -> tuple[Array, Array, Array, Array]:
+    """Barrier path following from a strictly feasible `z0` at barrier parameter `t0`;
+    returns `(z, t, iterations, converged)`."""
     nz = z0.shape[0]
     nb = nz - m
     ac = [a[:, j] for j in range(m)]
@@ -292,7 +294,7 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
 
     init = _N(
         z=z0,
-        t=jnp.asarray(T0, a.dtype),
+        t=jnp.minimum(jnp.asarray(t0, a.dtype), t_max),
         it=jnp.asarray(0, jnp.int32),
         done=jnp.asarray(False),
         dec=jnp.asarray(jnp.inf, a.dtype),
@@ -428,11 +430,40 @@ def _recession(rows: Rows) -> Array:
     return ~jnp.any(rows.live) | jnp.any(rows.live & (fwd | bwd))
 
 
+def _phase1_status(  # type: ignore[no-untyped-def]
+    rows: Rows, substitute, run1: Array, rec: Array, pre: Array, m: int
+):
+    """Phase I on the rows and the status it decides: `(c0, r0, iterations, status)`."""
+    a1, b1, live1 = substitute(run1, rows)
+    c0, r0, r_hi, empty, it1, capped, tol1 = _phase1(
+        a1, b1, live1, jnp.where(run1 & rec, RHO32 if _low(a1.dtype) else RHO, 0.0), m
+    )
+    status = jnp.where(
+        ~run1,
+        pre,
+        jnp.where(
+            empty,
+            # r* <= flat_tol: EMPTY where even its upper bound is below -flat_tol
+            jnp.where(r_hi < -tol1, GeometryStatus.EMPTY, GeometryStatus.DEGENERATE),
+            jnp.where(
+                capped, GeometryStatus.NOT_CONVERGED, jnp.where(rec, GeometryStatus.UNBOUNDED, pre)
+            ),
+        ),
+    ).astype(jnp.int32)
+    return c0, r0, it1, status
+
+
 @eqx.filter_jit
-def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
+def inscribed_ellipsoid(P: Polytope, ball: ChebyshevBall | None = None) -> Ellipsoid:
     """The maximum-volume ellipsoid `{B v + d : ||v|| <= 1}` inside `P` (paper eq. (16)).
 
-    **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`.
+    **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`; `ball`, optionally, the
+    :func:`~fscbf.geometry.chebyshev_ball` of the same `P`, computed anyway for the margin:
+    it replaces phase I (its status decides `EMPTY` / `DEGENERATE` / `NOT_CONVERGED`, its
+    centre and radius give phase II's start `B = 0.7 r I`), so the LP is solved once for
+    both. The optimum is the same either way (the problem has one maximiser); the ball's
+    verdict on thin sets is the LP's instead of phase I's (the two agree away from the
+    `flat_tol` threshold).
 
     **Returns:** an :class:`Ellipsoid`; for an empty, unbounded or bad polytope, `status`
     says so and `B = 0`, `d` = the phase-I point (for an empty polytope: an approximate
@@ -470,22 +501,17 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
         jnp.where(rows.empty_zero_row, GeometryStatus.EMPTY, pre),
     )
     run1 = pre == GeometryStatus.OK
-    a1, b1, live1 = substitute(run1, rows)
-    c0, r0, r_hi, empty, it1, capped, tol1 = _phase1(
-        a1, b1, live1, jnp.where(run1 & rec, RHO32 if _low(a1.dtype) else RHO, 0.0), m
-    )
-    status = jnp.where(
-        ~run1,
-        pre,
-        jnp.where(
-            empty,
-            # r* <= flat_tol: EMPTY where even its upper bound is below -flat_tol
-            jnp.where(r_hi < -tol1, GeometryStatus.EMPTY, GeometryStatus.DEGENERATE),
-            jnp.where(
-                capped, GeometryStatus.NOT_CONVERGED, jnp.where(rec, GeometryStatus.UNBOUNDED, pre)
-            ),
-        ),
-    ).astype(jnp.int32)
+    if ball is not None:  # the LP's ball replaces phase I
+        ball = jax.lax.stop_gradient(ball)
+        c0, r0, bs = ball.center / scale, ball.radius / scale, ball.status
+        status = jnp.where(
+            ~run1,
+            pre,
+            jnp.where(bs != GeometryStatus.OK, bs, jnp.where(rec, GeometryStatus.UNBOUNDED, pre)),
+        ).astype(jnp.int32)
+        it1 = jnp.asarray(0, jnp.int32)
+    else:
+        c0, r0, it1, status = _phase1_status(rows, substitute, run1, rec, pre, m)
     ok = status == GeometryStatus.OK
     a, b, live = substitute(ok, rows_d)
     z0 = _pack(START_B * jnp.where(ok, r0, 1.0) * eye, jnp.where(ok, c0, 0.0))
@@ -500,10 +526,10 @@ def inscribed_ellipsoid(P: Polytope) -> Ellipsoid:
     )
 
 
-def ellipsoid_volume(P: Polytope) -> tuple[Array, Array]:
+def ellipsoid_volume(P: Polytope, ball: ChebyshevBall | None = None) -> tuple[Array, Array]:
     """`(kappa_m det B, status)`; 0 when empty, `inf` when unbounded; the last iterate's
-    volume when `NOT_CONVERGED`."""
-    E = inscribed_ellipsoid(P)
+    volume when `NOT_CONVERGED`. `ball`: see :func:`inscribed_ellipsoid`."""
+    E = inscribed_ellipsoid(P, ball)
     m = P.A.shape[1]
     good = (E.status == GeometryStatus.OK) | (E.status == GeometryStatus.NOT_CONVERGED)
     Bs = jnp.where(good, E.B, jnp.eye(m, dtype=E.B.dtype))

@@ -5,6 +5,14 @@ $\min h^\top\lambda$ s.t. $G^\top\lambda = c$, $\lambda \ge 0$ (k = len(y) equal
 N columns), which has a `k x k` basis for `k <= 5` variables and any number of rows. Its
 simplex multipliers are the primal solution `y`. Every iterate is a fixed-size pytree, so
 the solver runs under `jit` and `vmap`.
+
+Each iteration inverts the `k x k` basis once, unrolled into elementwise ops
+(:func:`fscbf._linalg.small_inverse`): three LAPACK solves per pivot cost several times
+more on XLA:CPU than the whole rest of the iteration. A *warm basis* (the optimal basis of
+a nearby LP, e.g. the previous step's along a rollout) starts phase 2 directly when it is
+a valid start -- `k` distinct live rows, a nonsingular basis, `B^{-1} c >= 0` (primal
+feasible in the standard form) -- and is ignored otherwise; the LP's optimum is the same
+either way, only the pivots to reach it differ.
 """
 
 from __future__ import annotations
@@ -15,6 +23,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import Array
+
+from .._linalg import small_inverse
 
 
 class LPStatus(enum.IntEnum):
@@ -38,8 +48,27 @@ class _S(eqx.Module):
     status: Array
 
 
-def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = None) -> LPResult:
-    """`max c^T y  s.t.  G[i] y <= h[i]` for live rows; `G: (N, k)`, `h: (N,)`, `c: (k,)`."""
+def _inverse(Bm: Array) -> Array:
+    k = Bm.shape[0]
+    inv = small_inverse([[Bm[i, j] for j in range(k)] for i in range(k)])
+    return jnp.stack([jnp.stack(r) for r in inv])
+
+
+def _mv(M: Array, v: Array) -> Array:
+    """`M @ v` as an elementwise reduction (no tiny dot kernel)."""
+    return jnp.sum(M * v[None, :], axis=1)
+
+
+def solve_lp(
+    G: Array,
+    h: Array,
+    live: Array,
+    c: Array,
+    max_iter: int | None = None,
+    basis: Array | None = None,
+) -> LPResult:
+    """`max c^T y  s.t.  G[i] y <= h[i]` for live rows; `G: (N, k)`, `h: (N,)`, `c: (k,)`;
+    `basis: (k,)` int32 an optional warm basis (see the module docstring)."""
     N, k = G.shape
     dtype = G.dtype
     max_iter = 20 * (N + k) if max_iter is None else max_iter
@@ -61,16 +90,16 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
     allowed = jnp.concatenate([live, jnp.zeros(k, dtype=bool)])
 
     def body(s: _S) -> _S:
-        Bm = cols[:, s.B]
-        xB = jnp.linalg.solve(Bm, c)
+        Binv = _inverse(cols[:, s.B])
+        xB = _mv(Binv, c)
         cost = jnp.where(s.phase == 1, cost1, cost2)
-        y = jnp.linalg.solve(Bm.T, cost[s.B])
-        d = cost - cols.T @ y
+        y = _mv(Binv.T, cost[s.B])
+        d = cost - jnp.sum(cols * y[:, None], axis=0)
         in_b = jnp.zeros(N + k, dtype=bool).at[s.B].set(True)
         enter_ok = allowed & ~in_b & (d < -tol_d)
         any_enter = jnp.any(enter_ok)
         j = jnp.argmax(enter_ok)  # Bland: lowest eligible index
-        alpha = jnp.linalg.solve(Bm, cols[:, j])
+        alpha = _mv(Binv, cols[:, j])
         art = s.B >= N
         forced = art & (s.phase == 2) & (jnp.abs(alpha) > tol_piv)
         pos = alpha > tol_piv
@@ -82,7 +111,7 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
         ties = ratio <= rmin + tol_piv * (1.0 + rmin)
         leave = jnp.argmin(jnp.where(ties, s.B, N + k + 1))
         unbounded_dir = ~jnp.isfinite(rmin)
-        phase1_obj = cost1[s.B] @ xB
+        phase1_obj = jnp.sum(cost1[s.B] * xB)
         # phase transitions and stops
         done_phase = ~any_enter
         infeasible_dual = done_phase & (s.phase == 1) & (phase1_obj > tol_p1)
@@ -108,16 +137,25 @@ def solve_lp(G: Array, h: Array, live: Array, c: Array, max_iter: int | None = N
         phase = jnp.where(to_phase2, 2, s.phase)
         return _S(B=B, phase=phase, it=it, status=status)
 
+    cold = jnp.arange(N, N + k, dtype=jnp.int32)
+    warm = jnp.asarray(False)
+    if basis is not None:
+        wb = jnp.clip(basis.astype(jnp.int32), 0, N - 1)
+        Winv = _inverse(cols[:, wb])
+        distinct = jnp.all(jnp.sum(wb[:, None] == wb[None, :], axis=1) == 1)
+        warm = jnp.all((basis >= 0) & (basis < N)) & distinct & jnp.all(live[wb])
+        warm = warm & jnp.all(jnp.isfinite(Winv)) & jnp.all(_mv(Winv, c) >= -tol_piv)
+        cold = jnp.where(warm, wb, cold)
     init = _S(
-        B=jnp.arange(N, N + k, dtype=jnp.int32),
-        phase=jnp.asarray(1, jnp.int32),
+        B=cold,
+        phase=jnp.where(warm, 2, 1).astype(jnp.int32),
         it=jnp.asarray(0, jnp.int32),
         status=jnp.asarray(-1, jnp.int32),
     )
     s = jax.lax.while_loop(lambda s: s.status < 0, body, init)
-    Bm = cols[:, s.B]
-    y = jnp.linalg.solve(Bm.T, cost2[s.B])
-    xB = jnp.linalg.solve(Bm, c)
+    Binv = _inverse(cols[:, s.B])
+    y = _mv(Binv.T, cost2[s.B])
+    xB = _mv(Binv, c)
     lam = jnp.zeros(N + k, dtype).at[s.B].set(xB)[:N]
     return LPResult(
         y=y, lam=jnp.where(live, jnp.maximum(lam, 0.0), 0.0), basis=s.B, status=s.status

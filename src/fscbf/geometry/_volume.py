@@ -114,6 +114,11 @@ def _register(
     return Estimator(name, differentiable, dims, options, required, fn)
 
 
+def _ellipsoid(P: Polytope) -> tuple[Array, Array]:
+    # the registry's ellipsoid takes no options (`ball` is the FS filter's own seam)
+    return ellipsoid_volume(P)
+
+
 #: the estimators by name (read-only), in the order of :data:`METHODS`
 ESTIMATORS: Mapping[str, Estimator] = types.MappingProxyType(
     {
@@ -122,7 +127,7 @@ ESTIMATORS: Mapping[str, Estimator] = types.MappingProxyType(
             _register("exact", exact_volume, dims=EXACT_DIMS),
             _register("monte_carlo", monte_carlo_volume, differentiable=False, required=("key",)),
             _register("chebyshev", chebyshev_volume),
-            _register("ellipsoid", ellipsoid_volume),
+            _register("ellipsoid", _ellipsoid),
             _register("smooth", smooth_volume),
         )
     }

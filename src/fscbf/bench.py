@@ -1,0 +1,569 @@
+r"""`fscbf bench`: the benchmark suite. Every entry is a ratio to a reference measured in
+the same run (or, for Table 1, the authors' published per-step time):
+
+- `cbf_qp_step`: one CBF-QP step (rows + QP, ahead-of-time compiled) against cvxpy + OSQP
+  and against `daqp` called from Python, both solving the same QP (rows given);
+- `fs_cbf_qp_step`: one FS-CBF-QP step of the crowd scene (ellipsoid + gradient + QP,
+  compiled, the previous step's state) against the same step with cvxpylayers (ellipsoid)
+  + cvxpy/Clarabel (QP); `fs_cbf_qp_step_batched`: per robot in a vmapped batch;
+- `volume_<method>_m<m>_N<N>`: value + gradient of the volume against cvxpylayers (value +
+  gradient; chebyshev, ellipsoid) or scipy's qhull (value only; exact);
+- `table1`: Table 1 end to end per robot-step (3 scenes x samples x 4 controllers,
+  compilation included) against the authors' ~49 ms per step (:data:`AUTHORS_STEP_S`).
+
+`ratio = reference_us / ours_us` (> 1: fscbf is faster). Times are medians of repeated
+calls after a warm-up call (compilation excluded, except in `table1`, which is end to
+end). Before timing, each entry checks that ours and the reference give the same answer
+(the tolerance is in the entry's `agreement`) and refuses to report a ratio otherwise.
+
+The references (cvxpy, cvxpylayers, diffcp, clarabel, osqp, daqp) are imported only here,
+when the suite runs (`pip install 'fscbf[bench]'`); the library never imports them.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["AUTHORS_STEP_S", "ENTRIES", "machine", "run"]
+
+#: the authors' measured controller time per step of their prototype (cvxpylayers +
+#: cvxpy, paper case study 2): about 49 ms, the reference of the `table1` entry
+AUTHORS_STEP_S = 49e-3
+
+ENTRIES = ("cbf_qp_step", "fs_cbf_qp_step", "volume", "table1")
+
+
+def _need(*modules: str) -> list[Any]:
+    import importlib
+
+    out = []
+    for name in modules:
+        try:
+            out.append(importlib.import_module(name))
+        except ImportError:
+            raise RuntimeError(
+                f"`fscbf bench` needs the benchmark references ({name} is missing): "
+                "pip install 'fscbf[bench]'"
+            ) from None
+    return out
+
+
+def _median(fn: Callable[[], object], reps: int) -> float:
+    """Median wall time (s) of `fn()` over `reps` calls, after one warm-up call."""
+    fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def machine(precision: str) -> dict[str, Any]:
+    """The facts a timing depends on."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import jaxlib
+
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0]),
+        "precision": precision,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _entry(
+    name: str, ours: float, reference: str, ref: float, precision: str, **extra: Any
+) -> dict[str, Any]:
+    return {
+        "name": name,
+        "ours_us": ours * 1e6,
+        "reference": reference,
+        "reference_us": ref * 1e6,
+        "ratio": ref / ours,
+        "precision": precision,
+        **extra,
+    }
+
+
+# --- cbf_qp_step ---------------------------------------------------------------------
+
+
+def _qp_scene() -> tuple[Any, np.ndarray]:
+    import fscbf
+    from fscbf.barriers import Circle
+
+    centers = np.array([[x, y] for x in (-1.0, 0.0, 1.0) for y in (-1.2, 0.0, 1.2)]) * 1.6
+    cbfs = [fscbf.HOCBF(Circle(jnp.asarray(centers), 0.4), (2.0, 6.0))]  # one family of 9
+    return fscbf.CBFQP(fscbf.dynamics.DynamicUnicycle(), cbfs), centers
+
+
+def bench_cbf_qp(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
+    """One CBF-QP step (dynamic unicycle, 9 circle HOCBFs + 4 bound rows): ours (rows +
+    QP, compiled) against cvxpy + OSQP and daqp solving the same QP (rows given)."""
+    cp, daqp = _need("cvxpy", "daqp")
+    import fscbf
+
+    ctrl, centers = _qp_scene()
+    rng = np.random.default_rng(seed)
+    count = 50 if quick else 300
+    xs = []
+    while len(xs) < count:
+        p = rng.uniform(-2.5, 2.5, size=2)
+        if np.min(np.linalg.norm(centers - p, axis=1)) > 0.6:
+            xs.append([p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 1.0)])
+    # one device array per instance, made before timing (indexing one would time a slice)
+    X = list(jnp.asarray(np.asarray(xs), dtype))
+    U = list(jnp.asarray(rng.uniform(-3.0, 3.0, size=(count, 2)), dtype))
+    Un = [-np.asarray(u, float) for u in U]  # the references' linear term, made once
+    t0 = jnp.asarray(0.0, dtype)
+    step = fscbf.compile_step(ctrl, t0, X[0], None, U[0])
+    rows = jax.jit(lambda x: ctrl.constraints(jnp.asarray(0.0, dtype), x, None))
+    A = np.stack([np.asarray(rows(x).A, float) for x in X])
+    b = np.stack([np.asarray(rows(x).b, float) for x in X])
+    N = A.shape[1]
+    u_v, A_p, b_p, r_p = cp.Variable(2), cp.Parameter((N, 2)), cp.Parameter(N), cp.Parameter(2)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u_v - r_p)), [A_p @ u_v <= b_p])
+    err, n_ok, mismatch = 0.0, 0, 0
+    init = step.init
+    for i in range(count):
+        res, _ = step(init, t0, X[i], None, U[i])
+        xd, _, flag, _ = daqp.solve(np.eye(2), Un[i], A[i], b[i])
+        ok = int(res.status) == fscbf.QPStatus.SOLVED
+        mismatch += int(ok != (flag == 1))
+        if ok and flag == 1:
+            n_ok += 1
+            err = max(err, float(np.abs(np.asarray(res.u, float) - xd).max()))
+    tol = 1e-6 if precision == "float64" else 1e-3
+    if mismatch or err > tol:
+        raise RuntimeError(
+            f"cbf_qp_step: fscbf and daqp disagree (max |du| = {err:.1e}, tolerance {tol:.0e}; "
+            f"{mismatch} verdict mismatches): no ratio reported"
+        )
+    it = iter(range(10**9))
+    reps = 200 if quick else 1000
+    H2 = np.eye(2)
+
+    def ours() -> None:
+        i = next(it) % count
+        jax.block_until_ready(step(init, t0, X[i], None, U[i])[0].u)
+
+    def run_daqp() -> None:
+        i = next(it) % count
+        daqp.solve(H2, Un[i], A[i], b[i])
+
+    def run_osqp() -> None:
+        i = next(it) % count
+        A_p.value, b_p.value, r_p.value = A[i], b[i], -Un[i]
+        prob.solve(solver=cp.OSQP, warm_start=True)
+
+    t_ours = _median(ours, reps)
+    t_daqp = _median(run_daqp, reps)
+    t_osqp = _median(run_osqp, max(20, reps // 10))
+    agree = {"instances": count, "solved_both": n_ok, "max_abs_du_daqp": err, "tolerance": tol}
+    note = f"N = {N} rows, m = 2; ours: rows + QP; references: the QP only (rows given)"
+    return [
+        _entry("cbf_qp_step", t_ours, "cvxpy+osqp", t_osqp, precision, agreement=agree, note=note),
+        _entry("cbf_qp_step", t_ours, "daqp", t_daqp, precision, agreement=agree, note=note),
+    ]
+
+
+# --- fs_cbf_qp_step ------------------------------------------------------------------
+
+
+class _FSReference:
+    """The same FS-CBF-QP step as the authors' prototype computes it: rows and their
+    pullback in JAX (jit-compiled), the ellipsoid and its gradient through cvxpylayers
+    (diffcp + SCS), the chain rule to dV/dt, the QP in (u, delta) by cvxpy + Clarabel."""
+
+    def __init__(self, scene: Any, ctrl: Any):
+        import equinox as eqx
+
+        cp, cvl = _need("cvxpy", "cvxpylayers.jax")
+        self.cp = cp
+        n_rows = ctrl.constraints(0.0, scene.x0, scene.env).A.shape[0]
+        A, b = cp.Parameter((n_rows, 2)), cp.Parameter(n_rows)
+        B, d = cp.Variable((2, 2), PSD=True), cp.Variable(2)
+        cons = [cp.norm(B @ A[i]) + A[i] @ d <= b[i] for i in range(n_rows)]
+        layer = cvl.CvxpyLayer(
+            cp.Problem(cp.Maximize(cp.log_det(B)), cons), parameters=[A, b], variables=[B, d]
+        )
+
+        def vol(A_: jax.Array, b_: jax.Array) -> jax.Array:
+            B_, _ = layer(A_, b_)
+            return jnp.pi * jnp.linalg.det(B_)
+
+        self.vol = jax.value_and_grad(vol, argnums=(0, 1))
+        dyn = scene.dynamics
+
+        @jax.jit
+        def rows(t: jax.Array, x: jax.Array, env: Any) -> tuple[jax.Array, jax.Array]:
+            P = ctrl.constraints(t, x, env)
+            return P.A, P.b
+
+        @eqx.filter_jit
+        def chain(t: Any, x: jax.Array, env: Any, gA: jax.Array, gb: jax.Array) -> Any:
+            t = jnp.asarray(t, dtype=x.dtype)
+            _, pull = eqx.filter_vjp(rows, t, x, env)
+            gt, gx, genv = pull((gA, gb))
+            rate = scene.crowd.rate(t, env, x)
+            c = gt + gx @ dyn.f(x) + genv.time * rate.time
+            g, r = genv["humans"], rate["humans"]
+            c = c + jnp.sum(g.positions * r.positions) + jnp.sum(g.velocities * r.velocities)
+            return c, gx @ dyn.g(x)
+
+        self.ctrl, self.rows, self.chain = ctrl, rows, chain
+        self.qA, self.qb = cp.Parameter((n_rows, 2)), cp.Parameter(n_rows)
+        self.qa, self.qc, self.uref = cp.Parameter(2), cp.Parameter(), cp.Parameter(2)
+        self.u, self.delta = cp.Variable(2), cp.Variable()
+        self.qp = cp.Problem(
+            cp.Minimize(cp.sum_squares(self.u - self.uref) + ctrl.penalty * self.delta**2),
+            [self.qA @ self.u <= self.qb, self.qa @ self.u - self.delta >= self.qc],
+        )
+
+    def __call__(self, t: Any, x: jax.Array, env: Any, u_ref: np.ndarray) -> tuple:
+        A, b = self.rows(t, x, env)
+        V, (gA, gb) = self.vol(A, b)
+        c, lgv = self.chain(t, x, env, gA, gb)
+        h = float(V) - float(self.ctrl.epsilon)
+        self.qA.value, self.qb.value = np.asarray(A), np.asarray(b)
+        self.qa.value = np.asarray(lgv)
+        self.qc.value = -float(self.ctrl.alpha_v) * h - float(c)
+        self.uref.value = np.asarray(u_ref)
+        self.qp.solve(solver=self.cp.CLARABEL)
+        return self.u.value, float(V)
+
+
+def bench_fs(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
+    """One FS-CBF-QP step of the crowd scene, single call (compiled, the state of the
+    previous step) and per robot in a batch, against the cvxpylayers reference."""
+    import equinox as eqx
+
+    import fscbf
+    from fscbf.studies import crowd
+
+    scene = crowd.build()
+    ctrl = crowd.controller(scene, "fs-cbf-qp")
+    dt = 0.01
+    cast = lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a  # noqa: E731
+    x, env = cast(jnp.asarray(scene.x0)), jax.tree_util.tree_map(cast, scene.env)
+    t = jnp.asarray(0.0, dtype)
+    nominal = eqx.filter_jit(scene.nominal)
+    step = fscbf.compile_step(ctrl, t, x, env, nominal(t, x, env))
+    # the states of a rollout, walked with the compiled step itself (no rollout to
+    # compile); each kept with the state the step before it left (the warm start)
+    move = eqx.filter_jit(lambda x, u: x + dt * scene.dynamics(x, u))
+    env_step = eqx.filter_jit(scene.crowd.step)
+    keep = set(np.linspace(20, 150, 5 if quick else 10).astype(int).tolist())
+    sts, warm, state = [], [], step.init
+    for k in range(max(keep) + 1):
+        u_ref = nominal(t, x, env)
+        if k in keep:
+            sts.append((t, x, env, u_ref))
+            warm.append(state)
+        res, state = step(state, t, x, env, u_ref)
+        u = jnp.where(res.status == 0, res.u, scene.dynamics.brake(x, dt).astype(dtype))
+        x, env, t = move(x, u), env_step(t, env, x, u, dt), t + dt
+    ref = _FSReference(scene, ctrl)
+    du, dv = 0.0, 0.0
+    for (t, x, env, u), s in zip(sts, warm, strict=True):
+        res, _ = step(s, t, x, env, u)
+        u_r, V_r = ref(t, x, env, np.asarray(u, float))
+        du = max(du, float(np.abs(np.asarray(res.u, float) - u_r).max()))
+        dv = max(dv, abs(float(res.fs.volume) - V_r) / V_r)
+    # SCS's default accuracy bounds the agreement
+    if du > 1e-3 or dv > 1e-2:
+        raise RuntimeError(
+            f"fs_cbf_qp_step: fscbf and the reference disagree (|du| = {du:.1e} > 1e-3 or "
+            f"relative |dV| = {dv:.1e} > 1e-2): no ratio reported"
+        )
+    agree = {"states": len(sts), "max_abs_du": du, "max_rel_dV": dv, "tolerance": [1e-3, 1e-2]}
+    reps = 100 if quick else 500
+    ts = []
+    for (t, x, env, u), s in zip(sts, warm, strict=True):
+        ts.append(_median(lambda a=(s, t, x, env, u): jax.block_until_ready(step(*a)[0].u), reps))
+    t_ours = float(np.median(ts))
+    t_ref = float(
+        np.median(
+            [
+                _median(
+                    lambda a=a: ref(a[0], a[1], a[2], np.asarray(a[3], float)), 3 if quick else 10
+                )
+                for a in sts[:3]
+            ]
+        )
+    )
+    batch = 100 if quick else 1000
+    rng = np.random.default_rng(seed)
+    idx = np.arange(batch) % len(sts)
+    X = jnp.stack([sts[i][1] for i in idx]) + jnp.asarray(1e-3 * rng.normal(size=(batch, 4)), dtype)
+    T = jnp.stack([sts[i][0] for i in idx])
+    E = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[sts[i][2] for i in idx])
+    S = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[warm[i] for i in idx])
+    Ub = jax.vmap(scene.nominal)(T, X, E)
+    batched = eqx.filter_jit(jax.vmap(ctrl.step))
+    t_batch = _median(
+        lambda: jax.block_until_ready(batched(S, T, X, E, Ub)[0].u), 5 if quick else 20
+    )
+    solved = float(np.mean(np.asarray(batched(S, T, X, E, Ub)[0].status) == 0))
+    note = "crowd scene (4 zones + 5 humans + 4 bounds), ellipsoid, radius LP on, warm state"
+    return [
+        _entry(
+            "fs_cbf_qp_step",
+            t_ours,
+            "cvxpylayers+cvxpy",
+            t_ref,
+            precision,
+            agreement=agree,
+            note=note,
+        ),
+        _entry(
+            "fs_cbf_qp_step_batched",
+            t_batch / batch,
+            "cvxpylayers+cvxpy",
+            t_ref,
+            precision,
+            agreement=agree,
+            batch=batch,
+            solved=solved,
+            note=note + ", per robot",
+        ),
+    ]
+
+
+# --- volumes -------------------------------------------------------------------------
+
+
+def _polytopes(rng: np.random.Generator, N: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """A random bounded polytope: N - 2m random rows around the origin plus a box."""
+    k = N - 2 * m
+    A = rng.normal(size=(k, m))
+    b = rng.exponential(1.0, size=k) + 0.05
+    box = np.concatenate([np.eye(m), -np.eye(m)])
+    return np.concatenate([A, box]), np.concatenate([b, np.full(2 * m, 2.0)])
+
+
+def _cvxpylayers_volume(method: str, N: int, m: int) -> Callable:
+    cp, cvl = _need("cvxpy", "cvxpylayers.jax")
+    import math
+
+    A, b = cp.Parameter((N, m)), cp.Parameter(N)
+    kappa = math.pi ** (m / 2) / math.gamma(m / 2 + 1)
+    if method == "chebyshev":
+        nrm = cp.Parameter(N)
+        c, r = cp.Variable(m), cp.Variable()
+        prob = cp.Problem(cp.Maximize(r), [A @ c + cp.multiply(nrm, r) <= b])
+        layer = cvl.CvxpyLayer(prob, parameters=[A, b, nrm], variables=[c, r])
+
+        def vol(A_: jax.Array, b_: jax.Array) -> jax.Array:
+            return kappa * layer(A_, b_, jnp.linalg.norm(A_, axis=1))[1] ** m
+    else:
+        B, d = cp.Variable((m, m), PSD=True), cp.Variable(m)
+        cons = [cp.norm(B @ A[i]) + A[i] @ d <= b[i] for i in range(N)]
+        layer = cvl.CvxpyLayer(
+            cp.Problem(cp.Maximize(cp.log_det(B)), cons), parameters=[A, b], variables=[B, d]
+        )
+
+        def vol(A_: jax.Array, b_: jax.Array) -> jax.Array:
+            return kappa * jnp.linalg.det(layer(A_, b_)[0])
+
+    return jax.value_and_grad(vol, argnums=(0, 1))
+
+
+def _qhull_volume(A: np.ndarray, b: np.ndarray) -> float:
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+    m = A.shape[1]
+    nrm = np.linalg.norm(A, axis=1)
+    lp = linprog(
+        np.r_[np.zeros(m), -1.0],
+        A_ub=np.c_[A, nrm],
+        b_ub=b,
+        bounds=[(None, None)] * m + [(0, None)],
+    )
+    hs = HalfspaceIntersection(np.c_[A, -b], lp.x[:m])
+    return float(ConvexHull(hs.intersections).volume)
+
+
+def bench_volume(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
+    """Value + gradient of each volume method (single call) against cvxpylayers (chebyshev,
+    ellipsoid: value + gradient) and qhull (exact: value only)."""
+    import fscbf
+
+    rng = np.random.default_rng(seed)
+    sizes = [(2, 15)] if quick else [(2, 15), (2, 30), (3, 15), (3, 30)]
+    out = []
+    reps = 50 if quick else 300
+    for m, N in sizes:
+        A, b = _polytopes(rng, N, m)
+        Aj, bj = jnp.asarray(A, dtype), jnp.asarray(b, dtype)
+        for method in ("chebyshev", "ellipsoid", "exact"):
+            vg = jax.jit(
+                jax.value_and_grad(
+                    lambda A_, b_, meth=method: fscbf.volume(fscbf.Polytope(A_, b_), meth),
+                    argnums=(0, 1),
+                )
+            )
+            v, (_, gb) = vg(Aj, bj)
+            t_ours = _median(lambda f=vg, a=(Aj, bj): jax.block_until_ready(f(*a)), reps)
+            if method == "exact":
+                ref_v = _qhull_volume(A, b)
+                t_ref = _median(lambda a=(A, b): _qhull_volume(*a), max(10, reps // 5))
+                agree = {"rel_dV": abs(float(v) - ref_v) / ref_v}
+                reference, tol = "scipy qhull (value only)", 1e-9
+            else:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    ref_fn = _cvxpylayers_volume(method, N, m)
+                    A64, b64 = jnp.asarray(A), jnp.asarray(b)
+                    rv, (_, rb) = ref_fn(A64, b64)
+                    t_ref = _median(
+                        lambda f=ref_fn, a=(A64, b64): jax.block_until_ready(f(*a)),
+                        3 if quick else 10,
+                    )
+                agree = {
+                    "rel_dV": abs(float(v) - float(rv)) / float(rv),
+                    "rel_dgrad_b": float(
+                        np.max(np.abs(np.asarray(gb, float) - np.asarray(rb)))
+                        / np.max(np.abs(np.asarray(gb, float)))
+                    ),
+                }
+                reference, tol = "cvxpylayers (value + gradient)", 1e-2
+            if precision == "float32":
+                tol = max(tol, 1e-3)
+            if agree["rel_dV"] > tol or agree.get("rel_dgrad_b", 0.0) > 10 * tol:
+                raise RuntimeError(
+                    f"volume {method} m={m} N={N}: disagrees with {reference}: {agree}"
+                )
+            out.append(
+                _entry(
+                    f"volume_{method}_m{m}_N{N}",
+                    t_ours,
+                    reference,
+                    t_ref,
+                    precision,
+                    agreement={**agree, "tolerance": tol},
+                    note="value + gradient in A and b, single call",
+                )
+            )
+    return out
+
+
+# --- table1 --------------------------------------------------------------------------
+
+
+def bench_table1(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
+    """Table 1 end to end (compilation included) per robot-step, against the authors'
+    ~49 ms per step."""
+    import tempfile
+
+    from fscbf.studies import crowd
+
+    samples, dt = (4, 0.05) if quick else (100, 0.01)
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        res = crowd.table1(out, samples=samples, seed=seed, dt=dt)
+        wall = time.perf_counter() - t0
+    sc = crowd.CrowdScenario.load(None)
+    controllers = 1 + len(sc.table1.alpha_v)
+    steps = len(res["scenes"]) * samples * controllers * round(sc.horizon / dt)
+    return [
+        _entry(
+            "table1",
+            wall / steps,
+            "authors' prototype, ~49 ms per step (published)",
+            AUTHORS_STEP_S,
+            precision,
+            wall_s=wall,
+            robot_steps=steps,
+            samples=samples,
+            dt=dt,
+            note=f"{len(res['scenes'])} scenes x {samples} samples x {controllers} controllers, "
+            "end to end, compilation included",
+        )
+    ]
+
+
+_BENCHES = {
+    "cbf_qp_step": bench_cbf_qp,
+    "fs_cbf_qp_step": bench_fs,
+    "volume": bench_volume,
+    "table1": bench_table1,
+}
+
+
+def run(
+    *,
+    quick: bool = False,
+    only: tuple[str, ...] = (),
+    precision: str = "float64",
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run the suite (or the entries in `only`) and return
+    `{"machine": {...}, "results": [{"name", "ours_us", "reference", "reference_us",
+    "ratio", ...}, ...]}`. `precision`: `"float64"` (enables JAX's x64 for this process)
+    or `"float32"`."""
+    unknown = [o for o in only if o not in _BENCHES]
+    if unknown:
+        raise ValueError(f"unknown benchmark {unknown}; choose from {list(_BENCHES)}.")
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"`precision` must be 'float32' or 'float64'; got {precision!r}.")
+    saved = {k: jax.config.values[k] for k in ("jax_enable_x64", "jax_cpu_enable_async_dispatch")}
+    # the suite is an application: it picks the precision, and runs single calls without
+    # CPU async dispatch (the real-time setting; see fscbf.compiled), restored afterwards
+    jax.config.update("jax_enable_x64", precision == "float64")
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    dtype = jnp.float64 if precision == "float64" else jnp.float32
+    results = []
+    try:
+        for name, fn in _BENCHES.items():
+            if only and name not in only:
+                continue
+            if progress is not None:
+                progress(name)
+            t0 = time.perf_counter()
+            entries = fn(quick, dtype, precision, seed)
+            for e in entries:
+                e["entry_wall_s"] = time.perf_counter() - t0
+            results += entries
+        info = machine(precision)
+    finally:
+        for k, v in saved.items():
+            jax.config.update(k, v)
+    info["cpu_async_dispatch"] = False
+    return {"machine": info, "quick": quick, "seed": seed, "results": results}
+
+
+def write_json(report: dict[str, Any], path: str | os.PathLike) -> None:
+    """Write the report whole or not at all."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, path)
