@@ -82,8 +82,12 @@ class CompiledStep:
                         f"got shape {v.shape} and dtype {v.dtype}. Compile another step "
                         "for new shapes."
                     )
+        # python scalars, numpy arrays and weak-typed arrays would each make jit trace
+        # again: pass every leaf as a strongly typed JAX array of the compiled dtype
         leaves = [
-            v if getattr(v, "dtype", None) == dt else np.asarray(v, dt)
+            v
+            if getattr(v, "dtype", None) == dt and not getattr(v, "weak_type", True)
+            else jnp.asarray(v, dt)
             for v, (_, dt) in zip(leaves, self._avals, strict=True)
         ]
         return jax.tree_util.tree_unflatten(self._out_tree, self._fn(*leaves))
