@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-dev
 
-.PHONY: demo test test-slow lint bench clean
+.PHONY: demo test test-slow lint bench bench-quick clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,11 +30,13 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check src tests benchmarks
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_qp.py
-	$(BIN)/python benchmarks/bench_geometry.py
-	$(BIN)/python benchmarks/bench_fs.py
+	$(BIN)/fscbf --no-cache bench --json results/bench/bench.json
 	$(BIN)/python benchmarks/bench_compile.py --json results/bench/compile.json
 	$(BIN)/python benchmarks/bench_hospital.py --json results/bench/hospital.json
+
+# the suite at small sizes, under a minute (CI runs it after the tests)
+bench-quick: $(STAMP)
+	$(BIN)/fscbf --no-cache bench --quick --json results/bench/bench-quick.json
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -83,3 +83,15 @@ def test_compiled_step_in_float32() -> None:
     r64 = fscbf.compile_step(ctrl, t, x, env, u)(ctrl.init(t, x, env), t, x, env, u)[0]
     assert r32.u.dtype == jnp.float32 and int(r32.status) == int(r64.status) == 0
     np.testing.assert_allclose(r32.u, r64.u, atol=1e-4)
+
+
+def test_weak_typed_and_integer_example_leaves_compile_once() -> None:
+    """Examples with python ints and weak-typed arrays (a hand-made state, an int in the
+    scene) compile once: the first live call does not compile again."""
+    ctrl = crowd.controller(SCENE, "cbf-qp")
+    t, x, env, u = _state()
+    state = eqx.tree_at(lambda s: s.steps, ctrl.init(t, x, env), jnp.asarray(0))  # weak int
+    step = fscbf.compile_step(ctrl, 0.0, x, env, u, state=state)
+    _, s1 = step(state, 0.0, x, env, u)
+    step(s1, t, x, env, u)
+    assert step._fn._cache_size() == 1

@@ -2,11 +2,12 @@
 cold path's answers: against the cold solves of the same problems and daqp."""
 
 import daqp
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_polytope, random_qp
+from helpers import cast_floats, random_polytope, random_qp
 
 import fscbf
 from fscbf import Polytope, QPStatus, cbf_qp, chebyshev_ball, inscribed_ellipsoid
@@ -52,24 +53,26 @@ def test_qp_warm_shape_is_checked() -> None:
     P = Polytope(jnp.eye(2), jnp.ones(2))
     with pytest.raises(ValueError, match="`warm` must have shape"):
         cbf_qp(P, jnp.zeros(2), warm=jnp.ones(3, bool))
-
-
-def _polytopes(k: int = 12) -> list[Polytope]:
-    """Polytopes `U_c` along the FS-CBF-QP rollout of the crowd scene, every 5th step."""
-    ctrl = crowd.controller(SCENE, "fs-cbf-qp")
-    tr = crowd.simulate(SCENE, ctrl, dt=0.03)
-    steps = int(tr.steps_run)
-    out = []
-    for j in range(0, min(steps, 5 * k), 5):
-        for i in (j, j + 1):
-            env = jax.tree_util.tree_map(lambda a, i=i: a[i], tr.env)
-            out.append(ctrl.constraints(tr.t[i], tr.x[i], env))
-    return out
+    with pytest.raises(ValueError, match="`basis` must have shape"):
+        chebyshev_ball(P, basis=jnp.zeros(2, jnp.int32))
 
 
 @pytest.fixture(scope="module")
-def polys() -> list[Polytope]:
-    return _polytopes()
+def rollout() -> fscbf.Trajectory:
+    """The FS-CBF-QP rollout of the crowd scene (dt 0.03): the states of these tests."""
+    return crowd.simulate(SCENE, crowd.controller(SCENE, "fs-cbf-qp"), dt=0.03)
+
+
+@pytest.fixture(scope="module")
+def polys(rollout: fscbf.Trajectory) -> list[Polytope]:
+    """Polytopes `U_c` along the rollout: pairs of consecutive steps, every 5th step."""
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp")
+    out = []
+    for j in range(0, min(int(rollout.steps_run), 60), 5):
+        for i in (j, j + 1):
+            env = jax.tree_util.tree_map(lambda a, i=i: a[i], rollout.env)
+            out.append(ctrl.constraints(rollout.t[i], rollout.x[i], env))
+    return out
 
 
 @jax.jit
@@ -106,6 +109,7 @@ def test_invalid_or_foreign_warm_basis_is_ignored(basis: list[int]) -> None:
     P = Polytope(jnp.asarray(A), jnp.asarray(b))
     cold, warm = _balls(P, jnp.asarray(basis, jnp.int32))
     np.testing.assert_allclose(warm.radius, cold.radius, rtol=1e-12)
+    np.testing.assert_allclose(warm.center, cold.center, atol=1e-10)  # unique here
     assert int(warm.status) == int(cold.status)
 
 
@@ -125,10 +129,9 @@ def test_ball_start_keeps_the_verdicts(b: list[float], status: GeometryStatus) -
     assert int(e1.status) == int(e2.status) == status
 
 
-def _walk(ctrl_cold, ctrl_warm, steps: int = 60):
-    """Both filters' compiled steps at the states of the cold filter's rollout, each
-    threading its own state."""
-    tr = crowd.simulate(SCENE, ctrl_cold, dt=0.03)
+def _walk(tr, ctrl_cold, ctrl_warm, steps: int = 60):
+    """Both filters' compiled steps at the states of a rollout, each threading its own
+    state."""
     at = lambda k: (  # noqa: E731
         tr.t[k],
         tr.x[k],
@@ -148,32 +151,90 @@ def _walk(ctrl_cold, ctrl_warm, steps: int = 60):
     return out
 
 
-def test_warm_filter_steps_equal_the_cold_ones_along_a_rollout() -> None:
-    """The FS-CBF-QP (ellipsoid, radius LP) warm-started step by step gives the cold
-    step's u, V and Chebyshev radius at every state of a crowd rollout (1e-8), and so
-    does the CBF-QP's u."""
+def test_warm_filter_steps_equal_the_cold_ones_along_a_rollout(
+    rollout: fscbf.Trajectory,
+) -> None:
+    """The FS-CBF-QP (ellipsoid, radius LP) warm-started step by step -- the QP on the
+    previous working set, the LP on the previous basis, its ball as the ellipsoid's start
+    -- gives the cold pipeline's u, V and Chebyshev radius at every state of a crowd
+    rollout (1e-8), in fewer QP iterations and LP pivots; so does the CBF-QP's u."""
     for name in ("fs-cbf-qp", "cbf-qp"):
-        ctrl = crowd.controller(SCENE, name)
-        cold = type(ctrl)(
-            **{
-                **{k: getattr(ctrl, k) for k in ("dynamics", "cbfs")},
-                **(
-                    {
-                        k: getattr(ctrl, k)
-                        for k in ("method", "alpha_v", "epsilon", "penalty", "env_rate")
-                    }
-                    if name == "fs-cbf-qp"
-                    else {}
-                ),
-            },
-            warm_start=False,
-        )
-        assert ctrl.warm_start and not cold.warm_start
-        for rc, rw in _walk(cold, ctrl):
+        warm = crowd.controller(SCENE, name)
+        cold = crowd.controller(SCENE, name, warm_start=False)
+        assert warm.warm_start and not cold.warm_start
+        its = {"cold": 0, "warm": 0}
+        for rc, rw in _walk(rollout, cold, warm):
             assert int(rw.status) == int(rc.status)
             np.testing.assert_allclose(rw.u, rc.u, atol=1e-8)
+            its["cold"] += int(rc.qp.iterations)
+            its["warm"] += int(rw.qp.iterations)
             if name == "fs-cbf-qp":
                 np.testing.assert_allclose(rw.fs.volume, rc.fs.volume, rtol=1e-8)
                 np.testing.assert_allclose(
                     rw.fs.chebyshev_radius, rc.fs.chebyshev_radius, rtol=1e-10
                 )
+        assert its["warm"] < its["cold"], its
+
+
+def test_lp_warm_basis_is_taken_and_saves_pivots(polys: list[Polytope]) -> None:
+    """The previous step's basis is accepted as a start where it is still primal
+    feasible (most steps: far fewer simplex iterations than the cold two-phase start;
+    elsewhere the cold start), in float64 and float32."""
+    for dtype in (jnp.float64, jnp.float32):
+        its = np.array(
+            [
+                [int(b.iterations) for b in _balls(P1, chebyshev_ball(P0).basis)]
+                for P0, P1 in (
+                    cast_floats(pair, dtype) for pair in zip(polys[::2], polys[1::2], strict=True)
+                )
+            ]
+        )
+        cold, warm = its[:, 0], its[:, 1]
+        assert np.mean(warm < cold) >= 0.75 and warm.sum() < 0.5 * cold.sum(), its
+        assert np.all(warm <= cold), its
+
+
+def test_ball_start_verdicts_on_unbounded_and_three_dimensional_sets() -> None:
+    """Unbounded (a strip: finite ball, infinite ellipsoid; a half-plane) and m = 3 (the
+    bounding-box pre-check) get the phase-I path's status and ellipsoid."""
+    strip = Polytope(jnp.asarray([[0.0, 1.0], [0.0, -1.0]]), jnp.asarray([1.0, 1.0]))
+    half = Polytope(jnp.asarray([[1.0, 0.0]]), jnp.asarray([1.0]))
+    for P in (strip, half):
+        e1, e2 = _ellipsoids(P, jnp.full(3, -1, jnp.int32))
+        assert int(e1.status) == int(e2.status) == GeometryStatus.UNBOUNDED
+    A, b = random_polytope(np.random.default_rng(3), 3, 12)
+    P = Polytope(jnp.asarray(A), jnp.asarray(b))
+    e1, e2 = jax.jit(lambda P: (inscribed_ellipsoid(P), inscribed_ellipsoid(P, chebyshev_ball(P))))(
+        P
+    )
+    assert int(e1.status) == int(e2.status) == GeometryStatus.OK
+    np.testing.assert_allclose(e2.B, e1.B, atol=1e-8)
+    np.testing.assert_allclose(e2.d, e1.d, atol=1e-8)
+
+
+def test_a_ball_of_another_polytope_cannot_start_outside() -> None:
+    """A ball that does not fit (another polytope's) is clamped to the centre's slack:
+    the same ellipsoid, or NOT_CONVERGED when the centre is outside -- never a wrong OK."""
+    box = Polytope(jnp.asarray([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]), jnp.ones(4))
+    ref = inscribed_ellipsoid(box)
+    good = chebyshev_ball(box)
+    big = eqx.tree_at(lambda b: b.radius, good, jnp.asarray(3.0))
+    out = eqx.tree_at(lambda b: b.center, good, jnp.asarray([5.0, 0.0]))
+    e_big = inscribed_ellipsoid(box, big)
+    assert int(e_big.status) == GeometryStatus.OK
+    np.testing.assert_allclose(e_big.B, ref.B, atol=1e-8)
+    assert int(inscribed_ellipsoid(box, out).status) == GeometryStatus.NOT_CONVERGED
+
+
+def test_qp_warm_start_in_float32() -> None:
+    """float32: the warm start keeps the cold answer to float32's tolerance."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        A, b, u = random_qp(rng, 3, 12, infeasible=False)
+        P = Polytope(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32), jnp.ones(12, bool))
+        u = jnp.asarray(u, jnp.float32)
+        prev = cbf_qp(P, u).active
+        cold, hot = _qp(P, u, prev)
+        assert int(hot.status) == int(cold.status)
+        if int(cold.status) == QPStatus.SOLVED:
+            np.testing.assert_allclose(hot.u, cold.u, atol=1e-4)

@@ -36,13 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["AUTHORS_STEP_S", "ENTRIES", "machine", "run"]
+__all__ = ["AUTHORS_STEP_S", "ENTRIES", "machine", "run", "write_json"]
 
 #: the authors' measured controller time per step of their prototype (cvxpylayers +
 #: cvxpy, paper case study 2): about 49 ms, the reference of the `table1` entry
 AUTHORS_STEP_S = 49e-3
-
-ENTRIES = ("cbf_qp_step", "fs_cbf_qp_step", "volume", "table1")
 
 
 def _need(*modules: str) -> list[Any]:
@@ -422,7 +420,7 @@ def bench_volume(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
     for m, N in sizes:
         A, b = _polytopes(rng, N, m)
         Aj, bj = jnp.asarray(A, dtype), jnp.asarray(b, dtype)
-        for method in ("chebyshev", "ellipsoid", "exact"):
+        for method in ("ellipsoid", "exact") if quick else ("chebyshev", "ellipsoid", "exact"):
             vg = jax.jit(
                 jax.value_and_grad(
                     lambda A_, b_, meth=method: fscbf.volume(fscbf.Polytope(A_, b_), meth),
@@ -454,11 +452,29 @@ def bench_volume(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
                     ),
                 }
                 reference, tol = "cvxpylayers (value + gradient)", 1e-2
+            # our gradient against central differences of our own value (the reference's
+            # gradient is SCS-accurate only: off by 10% for the m = 3, N = 30 ellipsoid)
+            val = jax.jit(lambda b_, a=Aj, meth=method: fscbf.volume(fscbf.Polytope(a, b_), meth))
+            h = 1e-6 if precision == "float64" else 1e-2
+            fd = np.array(
+                [
+                    (float(val(bj.at[i].add(h))) - float(val(bj.at[i].add(-h)))) / (2 * h)
+                    for i in range(N)
+                ]
+            )
+            agree["rel_dgrad_b_fd"] = float(
+                np.max(np.abs(np.asarray(gb, float) - fd)) / max(np.max(np.abs(fd)), 1e-300)
+            )
+            if "rel_dgrad_b" in agree:
+                agree["rel_dgrad_b_reference"] = agree.pop("rel_dgrad_b")
+            fd_tol = 1e-5 if precision == "float64" else 5e-2
             if precision == "float32":
                 tol = max(tol, 1e-3)
-            if agree["rel_dV"] > tol or agree.get("rel_dgrad_b", 0.0) > 10 * tol:
+            if agree["rel_dV"] > tol or agree["rel_dgrad_b_fd"] > fd_tol:
                 raise RuntimeError(
-                    f"volume {method} m={m} N={N}: disagrees with {reference}: {agree}"
+                    f"volume {method} m={m} N={N}: disagrees with {reference} (value, "
+                    f"tolerance {tol:.0e}) or with finite differences (gradient, {fd_tol:.0e}): "
+                    f"{agree}"
                 )
             out.append(
                 _entry(
@@ -467,7 +483,7 @@ def bench_volume(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
                     reference,
                     t_ref,
                     precision,
-                    agreement={**agree, "tolerance": tol},
+                    agreement={**agree, "tolerance": tol, "fd_tolerance": fd_tol},
                     note="value + gradient in A and b, single call",
                 )
             )
@@ -484,7 +500,7 @@ def bench_table1(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
 
     from fscbf.studies import crowd
 
-    samples, dt = (4, 0.05) if quick else (100, 0.01)
+    samples, dt = (2, 0.1) if quick else (100, 0.01)
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
         res = crowd.table1(out, samples=samples, seed=seed, dt=dt)
@@ -515,6 +531,8 @@ _BENCHES = {
     "volume": bench_volume,
     "table1": bench_table1,
 }
+#: the suite's entries, in the order they run (`--only` takes these names)
+ENTRIES = tuple(_BENCHES)
 
 
 def run(

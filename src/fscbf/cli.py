@@ -718,6 +718,9 @@ def hospital_compare(
     console.print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}")
 
 
+_BENCH_ENTRIES = ("cbf_qp_step", "fs_cbf_qp_step", "volume", "table1")  # fscbf.bench.ENTRIES
+
+
 class _Precision(enum.StrEnum):
     float64 = "float64"
     float32 = "float32"
@@ -740,7 +743,7 @@ def bench_cmd(
         list[str] | None,
         typer.Option(
             "--only",
-            help="Run only this entry (repeatable): cbf_qp_step, fs_cbf_qp_step, volume, table1.",
+            help="Run only this entry (repeatable): " + ", ".join(_BENCH_ENTRIES) + ".",
         ),
     ] = None,
     precision: Annotated[

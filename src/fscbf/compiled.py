@@ -144,7 +144,11 @@ def compile_step(
         env,
     )
     state = filt.init(t, x, env) if state is None else state
-    example = (state, t, x, env, u_ref)
+    # every leaf strongly typed, as each call passes them (a weak-typed or python leaf
+    # here would make the first live call compile again)
+    example = jax.tree_util.tree_map(
+        lambda v: jnp.asarray(v, jnp.asarray(v).dtype), (state, t, x, env, u_ref)
+    )
     dynamic, static = eqx.partition(filt, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(example)
 
@@ -154,5 +158,7 @@ def compile_step(
 
     fn = jax.jit(flat_step)
     out_tree = jax.tree_util.tree_structure(jax.eval_shape(lambda: filt.step(*example)))
+    state = example[0]
+    state = example[0]
     jax.block_until_ready(fn(*leaves))  # compile now, never during a later call
     return CompiledStep(filt, example, fn, out_tree)

@@ -7,9 +7,10 @@ collapsing.
 - `dynamics`: the robot model (the rollout integrates it);
 - `init(t, x, env) -> FilterState`: the state carried from step to step (as a diffrax
   solver carries its `solver_state`);
-- `step(state, t, x, env, u_ref) -> (FilterResult, FilterState)`: one filtered step;
+- `step(state, t, x, env, u_ref) -> (FilterResult, FilterState)`: one filtered step,
+  warm-started from `state` (the filters' `warm_start=False` turns that off);
 - `__call__(t, x, env, u_ref) -> FilterResult`: the stateless convenience, a `step` from
-  a fresh `init`;
+  a fresh `init` (so always a cold start);
 - `barrier_values(t, x, env) -> (K,)` and `barrier_mask(env) -> (K,)`: the barriers at
   any state (the rollout records them at the final state, where no step is taken);
 - `check(t, x, env)`: eager argument checks before a rollout.
@@ -134,8 +135,10 @@ class FilterState(eqx.Module):
 
     The warm starts of the next step (with `warm_start=True`, the default): the QP starts
     on the working set `active` (+ the FS row), the Chebyshev LP on `basis`. Each is used
-    only where it is a valid start for the new problem and gives the same answer as the
-    cold start, in fewer iterations.
+    only where it is a valid start for the new problem; the minimiser, the optimal value
+    and the status are the cold start's (away from tolerance thresholds), reached in fewer
+    iterations, while a non-unique part (a degenerate active set, an infeasibility
+    certificate, a Chebyshev centre of a strip) may differ.
     """
 
     u: Array
@@ -377,10 +380,13 @@ class FSCBFQP(AbstractFilter):
     - `volume_options`: keyword options of the estimator (see :func:`fscbf.volume`); kept
       as static (hashable) configuration.
     - `compute_radius`: also compute the signed Chebyshev radius of `U_c` each step (one
-      LP; `FSInfo.chebyshev_radius`, NaN when off; default True). With the ellipsoid the
-      LP's ball then also replaces the ellipsoid's phase I (one LP for both).
-    - `warm_start`: start each step's QP on the previous step's active rows and the LP on
-      its previous basis (default True; the same answers, fewer iterations).
+      LP; `FSInfo.chebyshev_radius`, NaN when off; default True; not differentiated).
+    - `warm_start` (default True): start each step's QP on the previous step's active
+      rows (+ the FS row) and, with `compute_radius`, the LP on its previous basis, and let
+      that LP's ball replace the ellipsoid's phase I (one LP for both). `False` is the cold
+      pipeline (phase I, a separate cold LP, cold QPs). Both give the same `u`, `V`,
+      radius and statuses away from tolerance thresholds (tested to 1e-8 along crowd
+      rollouts); active sets and certificates may differ on degenerate steps.
     """
 
     dynamics: AbstractDynamics
@@ -444,45 +450,53 @@ class FSCBFQP(AbstractFilter):
         self.warm_start = bool(warm_start)
 
     def _volume(
-        self, t: Array, x: Array, env: Any, ball: ChebyshevBall | None = None
-    ) -> tuple[Array, tuple[Array, Polytope]]:
+        self, t: Array, x: Array, env: Any, basis: Array | None = None
+    ) -> tuple[Array, tuple[Array, Polytope, ChebyshevBall | None]]:
         P = self.constraints(t, x, env)
+        ball = None
+        if basis is not None:  # one LP (warm-started on `basis`): the margin, and the
+            # ellipsoid's start in place of its phase I
+            ball = chebyshev_ball(jax.lax.stop_gradient(P), basis=basis)
         if ball is not None and self.method == "ellipsoid":
             r = VolumeResult(*ellipsoid_volume(P.padded(1), ball=ball))
         else:
             r = volume_result(P, self.method, **dict(self.volume_options))
-        return r.volume, (r.status, P)
+        return r.volume, (r.status, P, ball)
 
     def volume(self, t: Array, x: Array, env: Any = None) -> tuple[Array, Array]:
         """`V(t, x)` and its :class:`~fscbf.GeometryStatus`."""
-        V, (status, _) = self._volume(t, x, env)
+        V, (status, _, _) = self._volume(t, x, env)
         return V, status
 
     def volume_rate(
-        self, t: Array, x: Array, env: Any = None, ball: ChebyshevBall | None = None
+        self, t: Array, x: Array, env: Any = None
     ) -> tuple[Array, Array, Array, Array, Polytope]:
         r"""The pieces of $\dot V = c + L_g V\, u$: returns `(V, status, c, L_gV: (m,), U_c)`
-        with `c = dV/dt + grad_x V . f(x) + <grad_env V, env_rate>`. `ball`: the Chebyshev
-        ball of `U_c(t, x)`, if already computed (the ellipsoid then starts from it)."""
+        with `c = dV/dt + grad_x V . f(x) + <grad_env V, env_rate>`."""
+        return self._volume_rate(t, x, env)[:5]
+
+    def _volume_rate(
+        self, t: Array, x: Array, env: Any, basis: Array | None = None
+    ) -> tuple[Array, Array, Array, Array, Polytope, ChebyshevBall | None]:
         t = jnp.asarray(t, dtype=x.dtype)
-        V, pullback, (status, P) = eqx.filter_vjp(
-            lambda t_, x_, e_: self._volume(t_, x_, e_, ball), t, x, env, has_aux=True
+        V, pullback, (status, P, ball) = eqx.filter_vjp(
+            lambda t_, x_, e_: self._volume(t_, x_, e_, basis), t, x, env, has_aux=True
         )
         gt, gx, genv = pullback(jnp.ones_like(V))
         drift = gt + jnp.sum(gx * self.dynamics.f(x))  # elementwise: no tiny dots on CPU
         if self.env_rate is not None and env is not None:
             drift = drift + _tree_dot(genv, self.env_rate(t, env, x))
-        return V, status, drift, jnp.sum(gx[:, None] * self.dynamics.g(x), axis=0), P
+        return V, status, drift, jnp.sum(gx[:, None] * self.dynamics.g(x), axis=0), P, ball
 
     def _solve(
         self, state: FilterState, t: Array, x: Array, env: Any, u_ref: Array
     ) -> tuple[FilterResult, Array]:
-        ball = None
-        if self.compute_radius:  # one LP: the margin, and the ellipsoid's start
-            t_ = jnp.asarray(t, dtype=x.dtype)
-            P0 = jax.lax.stop_gradient(self.constraints(t_, x, env))
-            ball = chebyshev_ball(P0, basis=state.basis if self.warm_start else None)
-        V, vstatus, drift, lgv, P = self.volume_rate(t, x, env, ball)
+        # warm: one LP (from the previous basis) for the margin and the ellipsoid's start;
+        # cold: the ellipsoid's own phase I and a separate cold LP for the margin
+        basis = state.basis if (self.warm_start and self.compute_radius) else None
+        V, vstatus, drift, lgv, P, ball = self._volume_rate(t, x, env, basis)
+        if ball is None and self.compute_radius:
+            ball = chebyshev_ball(P)
         dtype = P.A.dtype
         N, m = P.A.shape
         eps = jnp.asarray(self.epsilon, dtype=dtype)

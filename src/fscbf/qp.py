@@ -7,7 +7,9 @@ $$\min_u \tfrac12 u^\top H u + c^\top u \quad \text{s.t.}\quad a_i u \le b_i
 
 with `H` symmetric positive definite, `m` small (1 to ~6) and `N` up to ~100 rows, by the
 dual active-set method of Goldfarb & Idnani (1983). It starts from the unconstrained
-minimum and adds violated rows one at a time, keeping every iterate dual feasible, so
+minimum (or from a warm working set, the `warm` rows of a nearby QP, when that is a valid
+dual-feasible start) and adds violated rows one at a time, keeping every iterate dual
+feasible, so
 
 - the answer is exact up to round-off (no iteration tolerance on the solution);
 - infeasibility is *detected*, not guessed: the method stops with a Farkas certificate
@@ -285,8 +287,9 @@ def solve_qp(
     - `warm`: `(N,)` bool, optionally, a warm start: the `active` rows of a nearby QP
       (the previous step's along a rollout). The solver starts on that working set when
       it is a valid dual-feasible start (live, independent rows with multipliers >= 0)
-      and from the unconstrained minimum otherwise; the answer is the same (the QP has
-      one minimiser), only fewer iterations reach it.
+      and from the unconstrained minimum otherwise; the minimiser and the status are the
+      same (the QP has one minimiser), reached in fewer iterations; on a degenerate or
+      infeasible QP the final active set and the certificate rows may differ.
 
     **Returns:** a :class:`QPResult`. Unbatched; use `jax.vmap` for batches. Jit-compiled
     (once per shape and dtype).

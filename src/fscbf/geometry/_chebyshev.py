@@ -37,14 +37,17 @@ class ChebyshevBall(eqx.Module):
     """`center: (m,)`, `radius: ()` (signed: < 0 when empty), `status: ()` int32
     :class:`GeometryStatus`, `active: (N,)` bool the rows of the optimal basis with
     positive multiplier (for an empty polytope: a conflicting subset of rows),
-    `basis: (m + 1,)` int32 the LP's final basis (row indices; `>= N` for an artificial
-    slot), the warm start of the next, nearby ball (`chebyshev_ball(P, basis=...)`)."""
+    `basis: (m + 1,)` int32 the LP's final basis (row indices; `>= max(N, 1)` for an
+    artificial slot), the warm start of the next, nearby ball
+    (`chebyshev_ball(P, basis=...)`), `iterations: ()` int32 the LP's simplex iterations."""
 
     center: Array
     radius: Array
     status: Array
     active: Array
     basis: Array
+    iterations: Array
+    iterations: Array
 
 
 def unit_ball_volume(m: int) -> float:
@@ -59,7 +62,8 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     **Arguments:** `P` with `A: (N, m)`, `b: (N,)`, `mask: (N,)`; `basis: (m + 1,)` int32,
     optionally, a warm start: the `basis` of a nearby ball (the previous step's along a
     rollout), used when it is a valid start for this `P` and ignored otherwise -- the
-    answer is the same, only cheaper to reach.
+    radius and status are the cold start's (the centre too where it is unique: a strip's
+    is not), only cheaper to reach.
 
     **Returns:** a :class:`ChebyshevBall`; `radius` is `+inf` with status `UNBOUNDED` when
     balls of any size fit, and negative with status `EMPTY` when `P` is empty (the relaxed
@@ -97,7 +101,14 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     status = status_of(rows.bad, empty, unbounded, capped, stands & (radius <= tol))
     radius, status = finish(radius * s, status, keep=True)  # inf / NaN; kept otherwise
     active = binding & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)
-    return ChebyshevBall(center=y[:m] * s, radius=radius, status=status, active=active, basis=basis)
+    return ChebyshevBall(
+        center=y[:m] * s,
+        radius=radius,
+        status=status,
+        active=active,
+        basis=basis,
+        iterations=lp.iterations,
+    )
 
 
 def chebyshev_volume(P: Polytope) -> tuple[Array, Array]:

@@ -59,6 +59,7 @@ iteration.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -242,11 +243,9 @@ def _newton(  # type: ignore[no-untyped-def]
     return g, H, (B, y, s, q, det, Hld)
 
 
-def _solve(
-    a: Array, b: Array, live: Array, z0: Array, m: int, t0: Array | float = T0
-) -> tuple[Array, Array, Array, Array]:
-    """Barrier path following from a strictly feasible `z0` at barrier parameter `t0`;
-    returns `(z, t, iterations, converged)`."""
+def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, Array, Array, Array]:
+    """Barrier path following from a strictly feasible `z0`; returns
+    `(z, t, iterations, converged)`."""
     nz = z0.shape[0]
     nb = nz - m
     ac = [a[:, j] for j in range(m)]
@@ -294,7 +293,7 @@ def _solve(
 
     init = _N(
         z=z0,
-        t=jnp.minimum(jnp.asarray(t0, a.dtype), t_max),
+        t=jnp.asarray(T0, a.dtype),
         it=jnp.asarray(0, jnp.int32),
         done=jnp.asarray(False),
         dec=jnp.asarray(jnp.inf, a.dtype),
@@ -430,9 +429,14 @@ def _recession(rows: Rows) -> Array:
     return ~jnp.any(rows.live) | jnp.any(rows.live & (fwd | bwd))
 
 
-def _phase1_status(  # type: ignore[no-untyped-def]
-    rows: Rows, substitute, run1: Array, rec: Array, pre: Array, m: int
-):
+def _phase1_status(
+    rows: Rows,
+    substitute: Callable[[Array, Rows], tuple[Array, Array, Array]],
+    run1: Array,
+    rec: Array,
+    pre: Array,
+    m: int,
+) -> tuple[Array, Array, Array, Array]:
     """Phase I on the rows and the status it decides: `(c0, r0, iterations, status)`."""
     a1, b1, live1 = substitute(run1, rows)
     c0, r0, r_hi, empty, it1, capped, tol1 = _phase1(
@@ -466,9 +470,10 @@ def inscribed_ellipsoid(P: Polytope, ball: ChebyshevBall | None = None) -> Ellip
     `flat_tol` threshold).
 
     **Returns:** an :class:`Ellipsoid`; for an empty, unbounded or bad polytope, `status`
-    says so and `B = 0`, `d` = the phase-I point (for an empty polytope: an approximate
-    least-violating centre; 0 for bad input). `iterations` counts the Newton steps of
-    both phases. Differentiable in `P.A`, `P.b` by implicit differentiation.
+    says so and `B = 0`, `d` = the phase-I point or the ball's centre (for an empty
+    polytope: an approximate least-violating centre; 0 for bad input). `iterations`
+    counts the Newton steps of both phases (phase II only with a `ball`; the LP's pivots
+    are the ball's own `iterations`). Differentiable in `P.A`, `P.b` by implicit differentiation.
     """
     P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
     P, scale = rescaled(P)
@@ -503,7 +508,13 @@ def inscribed_ellipsoid(P: Polytope, ball: ChebyshevBall | None = None) -> Ellip
     run1 = pre == GeometryStatus.OK
     if ball is not None:  # the LP's ball replaces phase I
         ball = jax.lax.stop_gradient(ball)
-        c0, r0, bs = ball.center / scale, ball.radius / scale, ball.status
+        c0, bs = ball.center / scale, ball.status
+        # a ball of another P must not start phase II outside this one: never larger
+        # than the centre's own slack (for the ball of this P a no-op up to round-off);
+        # no slack left -> NOT_CONVERGED, never a wrong answer
+        slack = jnp.min(jnp.where(rows.live, rows.b - jnp.sum(rows.a * c0[None], axis=1), jnp.inf))
+        r0 = jnp.minimum(ball.radius / scale, slack)
+        bs = jnp.where((bs == GeometryStatus.OK) & ~(r0 > 0), GeometryStatus.NOT_CONVERGED, bs)
         status = jnp.where(
             ~run1,
             pre,

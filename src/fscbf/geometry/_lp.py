@@ -11,8 +11,9 @@ Each iteration inverts the `k x k` basis once, unrolled into elementwise ops
 more on XLA:CPU than the whole rest of the iteration. A *warm basis* (the optimal basis of
 a nearby LP, e.g. the previous step's along a rollout) starts phase 2 directly when it is
 a valid start -- `k` distinct live rows, a nonsingular basis, `B^{-1} c >= 0` (primal
-feasible in the standard form) -- and is ignored otherwise; the LP's optimum is the same
-either way, only the pivots to reach it differ.
+feasible in the standard form, well conditioned) -- and is ignored otherwise; the optimal
+value is the same either way (the optimal vertex too where it is unique), only the pivots
+to reach it differ.
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ class LPResult(eqx.Module):
     lam: Array  # (N,) dual solution (multipliers of G y <= h)
     basis: Array  # (k,) int32 basis columns; >= N are artificial
     status: Array  # () int32 LPStatus
+    iterations: Array  # () int32 simplex iterations (pivots and phase changes)
+    iterations: Array  # () int32 simplex iterations (pivots and phase changes)
 
 
 class _S(eqx.Module):
@@ -142,9 +145,15 @@ def solve_lp(
     if basis is not None:
         wb = jnp.clip(basis.astype(jnp.int32), 0, N - 1)
         Winv = _inverse(cols[:, wb])
+        if basis.shape != (k,):
+            raise ValueError(f"`basis` must have shape ({k},); got {basis.shape}.")
         distinct = jnp.all(jnp.sum(wb[:, None] == wb[None, :], axis=1) == 1)
         warm = jnp.all((basis >= 0) & (basis < N)) & distinct & jnp.all(live[wb])
-        warm = warm & jnp.all(jnp.isfinite(Winv)) & jnp.all(_mv(Winv, c) >= -tol_piv)
+        # well conditioned (a nearly singular basis of two almost parallel rows is not a
+        # start) and primal feasible in the standard form to the reduced-cost tolerance
+        cond = jnp.max(jnp.abs(cols[:, wb])) * jnp.max(jnp.abs(Winv))
+        warm = warm & jnp.all(jnp.isfinite(Winv)) & (cond < 0.1 / jnp.sqrt(tol_piv))
+        warm = warm & jnp.all(_mv(Winv, c) >= -tol_d)
         cold = jnp.where(warm, wb, cold)
     init = _S(
         B=cold,
@@ -158,5 +167,9 @@ def solve_lp(
     xB = _mv(Binv, c)
     lam = jnp.zeros(N + k, dtype).at[s.B].set(xB)[:N]
     return LPResult(
-        y=y, lam=jnp.where(live, jnp.maximum(lam, 0.0), 0.0), basis=s.B, status=s.status
+        y=y,
+        lam=jnp.where(live, jnp.maximum(lam, 0.0), 0.0),
+        basis=s.B,
+        status=s.status,
+        iterations=s.it,
     )

@@ -23,12 +23,14 @@ def make_filter(
     method: str | None = None,
     alpha_v: float | None = None,
     compute_radius: bool = True,
+    warm_start: bool = True,
 ) -> CBFQP | FSCBFQP:
     """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`); the FS-CBF-QP with the
     `fs` settings (`method`, `alpha_v` override them) and the scene's `env_rate`. The
-    gains are stored as arrays so that one compiled rollout serves every value."""
+    gains are stored as arrays so that one compiled rollout serves every value;
+    `warm_start` as for the filters."""
     if controller_class(name) is CBFQP:
-        return CBFQP(dynamics, tuple(cbfs))
+        return CBFQP(dynamics, tuple(cbfs), warm_start=warm_start)
     return FSCBFQP(
         dynamics,
         tuple(cbfs),
@@ -39,4 +41,5 @@ def make_filter(
         barrier=fs.barrier,
         env_rate=env_rate,
         compute_radius=compute_radius,
+        warm_start=warm_start,
     )

@@ -109,13 +109,15 @@ def controller(
     method: str | None = None,
     compute_radius: bool = True,
     rows: str = "exact",
+    warm_start: bool = True,
 ) -> CBFQP | FSCBFQP:
     """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`) over the scene; the
     FS-CBF-QP with the scenario's `[fs]` settings (`alpha_v`, `method` override them).
     `alpha_v` is stored as an array so that one compiled rollout serves every value.
     `rows`: `"exact"` (the library's rows), or the authors' prototype's approximations
     (`"prototype"`, a switch's name, `"prototype-<switch>"`; see
-    :class:`~fscbf.studies._prototype.RowChoices`): reproduces the prototype; not safe."""
+    :class:`~fscbf.studies._prototype.RowChoices`): reproduces the prototype; not safe.
+    `warm_start`: as for the filters (`False`: the cold pipeline, the baseline)."""
     return make_filter(
         name,
         setup.sc.fs,
@@ -125,6 +127,7 @@ def controller(
         method=method,
         alpha_v=alpha_v,
         compute_radius=compute_radius,
+        warm_start=warm_start,
     )
 
 
