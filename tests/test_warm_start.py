@@ -58,21 +58,34 @@ def test_qp_warm_shape_is_checked() -> None:
 
 
 @pytest.fixture(scope="module")
-def rollout() -> fscbf.Trajectory:
-    """The FS-CBF-QP rollout of the crowd scene (dt 0.03): the states of these tests."""
-    return crowd.simulate(SCENE, crowd.controller(SCENE, "fs-cbf-qp"), dt=0.03)
+def walk() -> tuple[list[tuple], fscbf.CompiledStep]:
+    """60 states `(t, x, env)` of the crowd scene (dt 0.03), walked with the cold
+    FS-CBF-QP's compiled step (no rollout to compile), and that step."""
+    ctrl = crowd.controller(SCENE, "fs-cbf-qp", warm_start=False)
+    dt, t, x, env = 0.03, jnp.asarray(0.0), SCENE.x0, SCENE.env
+    step = fscbf.compile_step(ctrl, t, x, env, SCENE.nominal(t, x, env))
+    move = eqx.filter_jit(lambda x, u: x + dt * SCENE.dynamics(x, u))
+    env_step = eqx.filter_jit(SCENE.crowd.step)
+    states, state = [], step.init
+    for _ in range(60):
+        states.append((t, x, env))
+        res, state = step(state, t, x, env, SCENE.nominal(t, x, env))
+        assert int(res.status) == 0
+        x, env, t = move(x, res.u), env_step(t, env, x, res.u, dt), t + dt
+    return states, step
 
 
 @pytest.fixture(scope="module")
-def polys(rollout: fscbf.Trajectory) -> list[Polytope]:
-    """Polytopes `U_c` along the rollout: pairs of consecutive steps, every 5th step."""
+def rollout(walk: tuple[list[tuple], fscbf.CompiledStep]) -> list[tuple]:
+    return walk[0]
+
+
+@pytest.fixture(scope="module")
+def polys(rollout: list[tuple]) -> list[Polytope]:
+    """Polytopes `U_c` along the walk: pairs of consecutive steps, every 5th step."""
     ctrl = crowd.controller(SCENE, "fs-cbf-qp")
-    out = []
-    for j in range(0, min(int(rollout.steps_run), 60), 5):
-        for i in (j, j + 1):
-            env = jax.tree_util.tree_map(lambda a, i=i: a[i], rollout.env)
-            out.append(ctrl.constraints(rollout.t[i], rollout.x[i], env))
-    return out
+    rows = eqx.filter_jit(ctrl.constraints)
+    return [rows(*rollout[i]) for j in range(0, len(rollout) - 1, 5) for i in (j, j + 1)]
 
 
 @jax.jit
@@ -129,21 +142,15 @@ def test_ball_start_keeps_the_verdicts(b: list[float], status: GeometryStatus) -
     assert int(e1.status) == int(e2.status) == status
 
 
-def _walk(tr, ctrl_cold, ctrl_warm, steps: int = 60):
-    """Both filters' compiled steps at the states of a rollout, each threading its own
-    state."""
-    at = lambda k: (  # noqa: E731
-        tr.t[k],
-        tr.x[k],
-        jax.tree_util.tree_map(lambda a: a[k], tr.env),
-    )
-    t, x, env = at(0)
+def _walk(states: list[tuple], ctrl_cold, ctrl_warm, cold=None):
+    """Both filters' compiled steps at the given states, each threading its own state
+    (`cold`: the cold filter's compiled step, if at hand)."""
+    t, x, env = states[0]
     u_ref = SCENE.nominal(t, x, env)
-    cold = fscbf.compile_step(ctrl_cold, t, x, env, u_ref)
+    cold = cold or fscbf.compile_step(ctrl_cold, t, x, env, u_ref)
     warm = fscbf.compile_step(ctrl_warm, t, x, env, u_ref)
     sc, sw, out = cold.init, warm.init, []
-    for k in range(min(steps, int(tr.steps_run))):
-        t, x, env = at(k)
+    for t, x, env in states:
         u_ref = SCENE.nominal(t, x, env)
         rc, sc = cold(sc, t, x, env, u_ref)
         rw, sw = warm(sw, t, x, env, u_ref)
@@ -152,7 +159,7 @@ def _walk(tr, ctrl_cold, ctrl_warm, steps: int = 60):
 
 
 def test_warm_filter_steps_equal_the_cold_ones_along_a_rollout(
-    rollout: fscbf.Trajectory,
+    walk: tuple[list[tuple], fscbf.CompiledStep],
 ) -> None:
     """The FS-CBF-QP (ellipsoid, radius LP) warm-started step by step -- the QP on the
     previous working set, the LP on the previous basis, its ball as the ellipsoid's start
@@ -163,7 +170,8 @@ def test_warm_filter_steps_equal_the_cold_ones_along_a_rollout(
         cold = crowd.controller(SCENE, name, warm_start=False)
         assert warm.warm_start and not cold.warm_start
         its = {"cold": 0, "warm": 0}
-        for rc, rw in _walk(rollout, cold, warm):
+        states, cold_fs = walk
+        for rc, rw in _walk(states, cold, warm, cold_fs if name == "fs-cbf-qp" else None):
             assert int(rw.status) == int(rc.status)
             np.testing.assert_allclose(rw.u, rc.u, atol=1e-8)
             its["cold"] += int(rc.qp.iterations)
@@ -197,8 +205,10 @@ def test_lp_warm_basis_is_taken_and_saves_pivots(polys: list[Polytope]) -> None:
 def test_ball_start_verdicts_on_unbounded_and_three_dimensional_sets() -> None:
     """Unbounded (a strip: finite ball, infinite ellipsoid; a half-plane) and m = 3 (the
     bounding-box pre-check) get the phase-I path's status and ellipsoid."""
-    strip = Polytope(jnp.asarray([[0.0, 1.0], [0.0, -1.0]]), jnp.asarray([1.0, 1.0]))
-    half = Polytope(jnp.asarray([[1.0, 0.0]]), jnp.asarray([1.0]))
+    # 4 rows (the shape compiled above), the unused ones masked out
+    A = jnp.asarray([[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])
+    strip = Polytope(A, jnp.ones(4), jnp.asarray([True, True, False, False]))
+    half = Polytope(A, jnp.ones(4), jnp.asarray([False, False, True, False]))
     for P in (strip, half):
         e1, e2 = _ellipsoids(P, jnp.full(3, -1, jnp.int32))
         assert int(e1.status) == int(e2.status) == GeometryStatus.UNBOUNDED
