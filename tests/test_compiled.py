@@ -20,7 +20,11 @@ def _state(k: int = 0):
     return t, x, SCENE.env, SCENE.nominal(t, x, SCENE.env)
 
 
-@pytest.mark.parametrize("name", ["cbf-qp", "fs-cbf-qp"])
+@pytest.mark.parametrize(
+    "name",
+    # the FS-CBF-QP's compiled step is also checked step by step in test_warm_start
+    ["cbf-qp", pytest.param("fs-cbf-qp", marks=pytest.mark.slow)],
+)
 def test_compiled_step_equals_the_filter_step(name: str) -> None:
     """Three chained steps: the same result and state leaf by leaf as `filter.step`
     (jit-compiled), and no compilation after the first."""

@@ -202,9 +202,9 @@ def test_lp_warm_basis_is_taken_and_saves_pivots(polys: list[Polytope]) -> None:
         assert np.all(warm <= cold), its
 
 
-def test_ball_start_verdicts_on_unbounded_and_three_dimensional_sets() -> None:
-    """Unbounded (a strip: finite ball, infinite ellipsoid; a half-plane) and m = 3 (the
-    bounding-box pre-check) get the phase-I path's status and ellipsoid."""
+def test_ball_start_verdict_on_unbounded_sets() -> None:
+    """Unbounded sets (a strip: finite ball, infinite ellipsoid; a half-plane) get the
+    phase-I path's status."""
     # 4 rows (the shape compiled above), the unused ones masked out
     A = jnp.asarray([[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])
     strip = Polytope(A, jnp.ones(4), jnp.asarray([True, True, False, False]))
@@ -212,6 +212,11 @@ def test_ball_start_verdicts_on_unbounded_and_three_dimensional_sets() -> None:
     for P in (strip, half):
         e1, e2 = _ellipsoids(P, jnp.full(3, -1, jnp.int32))
         assert int(e1.status) == int(e2.status) == GeometryStatus.UNBOUNDED
+
+
+@pytest.mark.slow
+def test_ball_start_in_three_dimensions() -> None:
+    """m = 3 (the bounding-box pre-check): the ball-started ellipsoid is phase I's."""
     A, b = random_polytope(np.random.default_rng(3), 3, 12)
     P = Polytope(jnp.asarray(A), jnp.asarray(b))
     e1, e2 = jax.jit(lambda P: (inscribed_ellipsoid(P), inscribed_ellipsoid(P, chebyshev_ball(P))))(
