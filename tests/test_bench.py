@@ -45,3 +45,14 @@ def test_cli_lists_the_suite_entries() -> None:
     from fscbf import cli
 
     assert cli._BENCH_ENTRIES == bench.ENTRIES
+
+
+def test_cli_refuses_an_unknown_entry_before_running() -> None:
+    from typer.testing import CliRunner
+
+    from fscbf.cli import app
+
+    res = CliRunner().invoke(app, ["--no-cache", "bench", "--only", "nope"])
+    assert res.exit_code == 2 and "unknown benchmark" in res.output
+    res = CliRunner().invoke(app, ["bench", "--precision", "float16"])
+    assert res.exit_code == 2 and "float16" in res.output

@@ -743,6 +743,7 @@ def bench_cmd(
         list[str] | None,
         typer.Option(
             "--only",
+            metavar="ENTRY",
             help="Run only this entry (repeatable): " + ", ".join(_BENCH_ENTRIES) + ".",
         ),
     ] = None,
@@ -752,7 +753,7 @@ def bench_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the sampled states and polytopes.")] = 0,
 ) -> None:
     """Benchmarks, each a ratio to a reference measured in the same run (needs the
-    references: pip install 'fscbf[bench]')."""
+    references: pip install 'fscbf\\[bench]')."""
     from . import bench
 
     def tick(name: str) -> None:
@@ -767,7 +768,9 @@ def bench_cmd(
             progress=tick,
         )
     except RuntimeError as err:
-        console.print(f"[red]Error:[/red] {err}", highlight=False)
+        from rich.markup import escape
+
+        console.print(f"[red]Error:[/red] {escape(str(err))}", highlight=False)
         raise typer.Exit(1) from None
     import jax
 
