@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -31,11 +30,9 @@ import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
-from timing import median_time  # noqa: E402
-
 import fscbf  # noqa: E402
 from fscbf.barriers import GroupCircle  # noqa: E402
+from fscbf.bench import median_time  # noqa: E402
 from fscbf.humans import Crowd  # noqa: E402
 
 

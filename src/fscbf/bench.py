@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["AUTHORS_STEP_S", "ENTRIES", "machine", "run", "write_json"]
+__all__ = ["AUTHORS_STEP_S", "ENTRIES", "machine", "median_time", "run", "write_json"]
 
 #: the authors' measured controller time per step of their prototype (cvxpylayers +
 #: cvxpy, paper case study 2): about 49 ms, the reference of the `table1` entry
@@ -58,7 +58,7 @@ def _need(*modules: str) -> list[Any]:
     return out
 
 
-def _median(fn: Callable[[], object], reps: int) -> float:
+def median_time(fn: Callable[[], object], reps: int) -> float:
     """Median wall time (s) of `fn()` over `reps` calls, after one warm-up call."""
     fn()
     ts = []
@@ -179,9 +179,9 @@ def bench_cbf_qp(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
         A_p.value, b_p.value, r_p.value = A[i], b[i], -Un[i]
         prob.solve(solver=cp.OSQP, warm_start=True)
 
-    t_ours = _median(ours, reps)
-    t_daqp = _median(run_daqp, reps)
-    t_osqp = _median(run_osqp, max(20, reps // 10))
+    t_ours = median_time(ours, reps)
+    t_daqp = median_time(run_daqp, reps)
+    t_osqp = median_time(run_osqp, max(20, reps // 10))
     agree = {"instances": count, "solved_both": n_ok, "max_abs_du_daqp": err, "tolerance": tol}
     note = f"N = {N} rows, m = 2; ours: rows + QP; references: the QP only (rows given)"
     return [
@@ -303,12 +303,14 @@ def bench_fs(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[st
     reps = 100 if quick else 500
     ts = []
     for (t, x, env, u), s in zip(sts, warm, strict=True):
-        ts.append(_median(lambda a=(s, t, x, env, u): jax.block_until_ready(step(*a)[0].u), reps))
+        ts.append(
+            median_time(lambda a=(s, t, x, env, u): jax.block_until_ready(step(*a)[0].u), reps)
+        )
     t_ours = float(np.median(ts))
     t_ref = float(
         np.median(
             [
-                _median(
+                median_time(
                     lambda a=a: ref(a[0], a[1], a[2], np.asarray(a[3], float)), 3 if quick else 10
                 )
                 for a in sts[:3]
@@ -324,7 +326,7 @@ def bench_fs(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[st
     S = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[warm[i] for i in idx])
     Ub = jax.vmap(scene.nominal)(T, X, E)
     batched = eqx.filter_jit(jax.vmap(ctrl.step))
-    t_batch = _median(
+    t_batch = median_time(
         lambda: jax.block_until_ready(batched(S, T, X, E, Ub)[0].u), 5 if quick else 20
     )
     solved = float(np.mean(np.asarray(batched(S, T, X, E, Ub)[0].status) == 0))
@@ -428,10 +430,10 @@ def bench_volume(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
                 )
             )
             v, (_, gb) = vg(Aj, bj)
-            t_ours = _median(lambda f=vg, a=(Aj, bj): jax.block_until_ready(f(*a)), reps)
+            t_ours = median_time(lambda f=vg, a=(Aj, bj): jax.block_until_ready(f(*a)), reps)
             if method == "exact":
                 ref_v = _qhull_volume(A, b)
-                t_ref = _median(lambda a=(A, b): _qhull_volume(*a), max(10, reps // 5))
+                t_ref = median_time(lambda a=(A, b): _qhull_volume(*a), max(10, reps // 5))
                 agree = {"rel_dV": abs(float(v) - ref_v) / ref_v}
                 reference, tol = "scipy qhull (value only)", 1e-9
             else:
@@ -440,7 +442,7 @@ def bench_volume(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
                     ref_fn = _cvxpylayers_volume(method, N, m)
                     A64, b64 = jnp.asarray(A), jnp.asarray(b)
                     rv, (_, rb) = ref_fn(A64, b64)
-                    t_ref = _median(
+                    t_ref = median_time(
                         lambda f=ref_fn, a=(A64, b64): jax.block_until_ready(f(*a)),
                         3 if quick else 10,
                     )
