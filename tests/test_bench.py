@@ -41,12 +41,6 @@ def test_unknown_entry_and_precision_are_refused() -> None:
         bench.run(precision="float16")
 
 
-def test_cli_lists_the_suite_entries() -> None:
-    from fscbf import cli
-
-    assert cli._BENCH_ENTRIES == bench.ENTRIES
-
-
 def test_cli_refuses_an_unknown_entry_before_running() -> None:
     from typer.testing import CliRunner
 

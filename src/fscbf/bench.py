@@ -509,7 +509,7 @@ def bench_table1(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
         wall = time.perf_counter() - t0
     sc = crowd.CrowdScenario.load(None)
     controllers = 1 + len(sc.table1.alpha_v)
-    steps = len(res["scenes"]) * samples * controllers * round(sc.horizon / dt)
+    steps = len(res["scenes"]) * samples * controllers * crowd._steps(sc, dt)
     return [
         _entry(
             "table1",

@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from .bench import ENTRIES as BENCH_ENTRIES
 from .studies import CrowdScenario, ThreeCirclesScenario
 
 app = typer.Typer(
@@ -718,9 +719,6 @@ def hospital_compare(
     console.print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}")
 
 
-_BENCH_ENTRIES = ("cbf_qp_step", "fs_cbf_qp_step", "volume", "table1")  # fscbf.bench.ENTRIES
-
-
 class _Precision(enum.StrEnum):
     float64 = "float64"
     float32 = "float32"
@@ -744,7 +742,7 @@ def bench_cmd(
         typer.Option(
             "--only",
             metavar="ENTRY",
-            help="Run only this entry (repeatable): " + ", ".join(_BENCH_ENTRIES) + ".",
+            help="Run only this entry (repeatable): " + ", ".join(BENCH_ENTRIES) + ".",
         ),
     ] = None,
     precision: Annotated[
