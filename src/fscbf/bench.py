@@ -527,11 +527,100 @@ def bench_table1(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
     ]
 
 
+# --- hj_refine -----------------------------------------------------------------------
+
+
+def bench_hj_refine(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
+    """One refinement of case study 1 (the disc at (2, 2), default grid 101 x 101 x 64;
+    41 x 41 x 32 quick) against hj-reachability's plain solve of the same PDE (its own
+    Dubins model, the same clamp, accuracy and time slices) on the same grid. Both after a
+    first, compiling run; the two values must agree."""
+    (hj,) = _need("hj_reachability")
+    import math
+
+    from fscbf.studies import dubins
+
+    sc = dubins.DubinsScenario.load(None)
+    grid = dubins.build_grid(sc, (41, 41, 32) if quick else None)
+    p = np.asarray(grid.states(dtype))[..., :2]
+    l = jnp.asarray(np.sum((p - np.array([2.0, 2.0])) ** 2, axis=-1) - 0.25, dtype)
+    r = sc.refine
+
+    def ours() -> Any:
+        return dubins._refine(sc, grid, l, "bench", None)
+
+    ours()
+    t0 = time.perf_counter()
+    res = ours()
+    t_ours = time.perf_counter() - t0
+
+    class Dubins(hj.ControlAndDisturbanceAffineDynamics):
+        def __init__(self) -> None:
+            w = sc.omega_max
+            zero = hj.sets.Box(jnp.zeros(1, dtype), jnp.zeros(1, dtype))
+            super().__init__(
+                "max", "min", hj.sets.Box(jnp.array([-w], dtype), jnp.array([w], dtype)), zero
+            )
+
+        def open_loop_dynamics(self, state: Any, time: Any) -> Any:
+            th = state[2]
+            return jnp.stack([sc.speed * jnp.cos(th), sc.speed * jnp.sin(th), 0.0 * th])
+
+        def control_jacobian(self, state: Any, time: Any) -> Any:
+            return jnp.array([[0.0], [0.0], [1.0]], dtype)
+
+        def disturbance_jacobian(self, state: Any, time: Any) -> Any:
+            return jnp.zeros((3, 1), dtype)
+
+    hj_grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
+        hj.sets.Box(np.array(grid.lo), np.array(grid.hi)), grid.shape, periodic_dims=2
+    )
+    lmin = jnp.min(l)
+    settings = hj.SolverSettings.with_accuracy(
+        r.accuracy, value_postprocessor=lambda t, v: jnp.clip(v, lmin, l)
+    )
+    model = Dubins()
+    times = jnp.asarray(-np.minimum(np.arange(res.slices + 1) * r.slice_time, res.time), dtype)
+
+    def plain() -> Any:
+        return hj.solve(settings, model, hj_grid, times, l, progress_bar=False)[-1]
+
+    with jax.numpy_rank_promotion("allow"):  # hj-reachability broadcasts by rank
+        plain().block_until_ready()
+        t0 = time.perf_counter()
+        V = plain().block_until_ready()
+    t_plain = time.perf_counter() - t0
+    err = float(jnp.max(jnp.abs(V - res.table.values)))
+    scale = float(jnp.max(jnp.abs(l)))
+    tol = (1e-4 if dtype == jnp.float32 else 1e-9) * scale
+    if not err <= tol:
+        raise RuntimeError(f"hj_refine: the refinement and the plain solve differ by {err:g}")
+    return [
+        _entry(
+            "hj_refine",
+            t_ours,
+            "hj-reachability hj.solve, same PDE, grid and time slices",
+            t_plain,
+            precision,
+            agreement=err,
+            grid=list(grid.shape),
+            slices=res.slices,
+            horizon_s=res.time,
+            change=res.change,
+            status=res.status.name,
+            note=f"refinement {t_ours:.2f} s vs plain solve {t_plain:.2f} s "
+            f"(goal: refinement <= 1.5x the plain solve) on {math.prod(grid.shape)} nodes; "
+            f"the refinement adds a convergence test per slice ({res.slices} slices)",
+        )
+    ]
+
+
 _BENCHES = {
     "cbf_qp_step": bench_cbf_qp,
     "fs_cbf_qp_step": bench_fs,
     "volume": bench_volume,
     "table1": bench_table1,
+    "hj_refine": bench_hj_refine,
 }
 #: the suite's entries, in the order they run (`--only` takes these names)
 ENTRIES = tuple(_BENCHES)

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .bench import ENTRIES as BENCH_ENTRIES
-from .studies import CrowdScenario, ThreeCirclesScenario
+from .studies import CrowdScenario, DubinsScenario, ThreeCirclesScenario
 
 app = typer.Typer(
     help="fscbf: feasible-space control barrier functions. Case studies, demo and benchmarks.",
@@ -531,6 +531,113 @@ def three_circles_cmd(
     console.print(table)
 
 
+reach_app = typer.Typer(
+    help="Paper case study 1: valid CBFs and FS-CBFs by HJ reachability (needs fscbf[hj]).",
+    no_args_is_help=True,
+)
+app.add_typer(reach_app, name="reach")
+
+
+class ReachCase(enum.StrEnum):
+    one = "1"
+    two = "2"
+    three = "3"
+    all = "all"
+
+
+class _Precision(enum.StrEnum):
+    float64 = "float64"
+    float32 = "float32"
+
+
+@reach_app.command("dubins")
+@_guarded
+def reach_dubins(
+    case: Annotated[
+        ReachCase,
+        typer.Option(
+            help="1: refined (valid) CBFs; 2: candidates as HOCBFs, aggressive gains; "
+            "3: conservative gains; all: the three and the six-panel Fig. 4."
+        ),
+    ] = ReachCase.all,
+    grid: Annotated[
+        tuple[int, int, int] | None,
+        typer.Option(
+            metavar="NX NY NTHETA",
+            help="Grid nodes in x, y, theta; default the scenario's 101 101 64.",
+        ),
+    ] = None,
+    out: Out = Path("results/reach"),
+    scenario: Annotated[
+        Path | None, typer.Option(help="Scenario TOML (default: built-in dubins).")
+    ] = None,
+    precision: Annotated[
+        _Precision, typer.Option(help="float32 (hj-reachability's usual) or float64.")
+    ] = _Precision.float32,
+    closed_loop: Annotated[
+        bool, typer.Option(help="Also drive the car from the scenario's starts.")
+    ] = True,
+) -> None:
+    """The Dubins car among three discs (paper V-A, Fig. 4): refine CBFs and the FS-CBF by
+    HJ reachability; write case<k>.png (panels at the scenario's heading, 45 deg),
+    case<k>_tables.npz, case<k>_paths.png, fig4.png (all cases) and summary.json."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .studies import dubins
+
+    sc = _scenario(DubinsScenario, scenario)
+    if grid is not None:
+        for i, (n, least) in enumerate(zip(grid, (2, 2, 3), strict=True)):
+            if n < least:
+                raise _fail("--grid", f"axis {i} needs at least {least} nodes; got {n}")
+    _x64(precision == _Precision.float64)
+    bar = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("t = {task.completed:.2f} s  change {task.fields[change]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    )
+    tasks: dict[str, Any] = {}
+
+    def tick(label: str, t: float, change: float) -> None:
+        if label not in tasks:
+            tasks[label] = bar.add_task(f"refine {label}", total=sc.refine.max_time, change="")
+        bar.update(tasks[label], completed=t, change=f"{change:.2e} / {sc.refine.tolerance:g}")
+
+    with bar:
+        summary = dubins.run(
+            out,
+            case=case.value,
+            scenario=scenario,
+            shape=grid,
+            progress=tick,
+            loop=closed_loop,
+        )
+    table = Table(title=f"Dubins car, grid {' x '.join(map(str, summary['grid']['shape']))}")
+    for col in (
+        "case",
+        "compatible",
+        "in FS-CBF set",
+        "compatible, not invariant",
+        "converged",
+        "solver s",
+    ):
+        table.add_column(col, justify="right")
+    for k, c in summary["cases"].items():
+        table.add_row(
+            f"{k} ({c['cbfs']})",
+            f"{100 * c['compatible_fraction']:.1f} %",
+            f"{100 * c['fs_safe_fraction']:.1f} %",
+            f"{100 * c['compatible_not_invariant_fraction']:.1f} %",
+            "yes" if c["converged"] else "NO",
+            f"{c['solver_s']:.1f}",
+        )
+    console.print(table)
+    console.print(f"wall time {summary['wall_s']:.1f} s; written to {out}")
+
+
 hospital_app = typer.Typer(
     help="Paper case study 3: a turtlebot-size robot across a hospital floor among humans.",
     no_args_is_help=True,
@@ -717,11 +824,6 @@ def hospital_compare(
         )
     console.print((out / "compare.md").read_text())
     console.print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}")
-
-
-class _Precision(enum.StrEnum):
-    float64 = "float64"
-    float32 = "float32"
 
 
 @app.command("bench")

@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .barriers import HOCBF, barrier_mask, barrier_values
+from .barriers import HOCBF, AbstractBarrier, barrier_mask, barrier_values
+from .barriers._hocbf import _as_barrier
 from .constraints import feasible_polytope
 from .dynamics import AbstractDynamics
 from .geometry import (
@@ -381,6 +382,13 @@ class FSCBFQP(AbstractFilter):
       as static (hashable) configuration.
     - `compute_radius`: also compute the signed Chebyshev radius of `U_c` each step (one
       LP; `FSInfo.chebyshev_radius`, NaN when off; default True; not differentiated).
+    - `fs_cbf`: a valid FS-CBF $\mathcal V_c(t, x, \mathrm{env})$ in place of the estimated
+      volume (paper Theorem 1), e.g. the refined table of
+      :func:`fscbf.reachability.refine` as a :class:`~fscbf.reachability.TableBarrier`: a
+      one-member barrier, or a callable `V_c(t, x, env) -> ()`. Its row is
+      $\dot{\mathcal V}_c \ge -\alpha_V (\mathcal V_c - \epsilon) + \delta$ (`barrier` must be
+      `"linear"`), enforced whatever the sign of $\mathcal V_c$; `method` is then unused and
+      `FSInfo.volume` holds $\mathcal V_c$. Default None: the estimator's volume.
     - `warm_start` (default True): start each step's QP on the previous step's active
       rows (+ the FS row) and, with `compute_radius`, the LP on its previous basis, and let
       that LP's ball replace the ellipsoid's phase I (one LP for both). `False` is the cold
@@ -400,6 +408,7 @@ class FSCBFQP(AbstractFilter):
     volume_options: tuple[tuple[str, Any], ...] = eqx.field(static=True)
     compute_radius: bool = eqx.field(static=True)
     warm_start: bool = eqx.field(static=True)
+    fs_cbf: AbstractBarrier | None = None
     name: ClassVar[str] = "fs-cbf-qp"
     label: ClassVar[str] = "FS-CBF-QP"
 
@@ -417,8 +426,16 @@ class FSCBFQP(AbstractFilter):
         volume_options: dict[str, Any] | None = None,
         compute_radius: bool = True,
         warm_start: bool = True,
+        fs_cbf: AbstractBarrier | Callable[[Array, Array, Any], Array] | None = None,
     ):
         self.dynamics, self.cbfs = _checked(dynamics, cbfs)
+        if fs_cbf is not None:
+            fs_cbf = _as_barrier(fs_cbf)
+            if barrier != "linear":
+                raise ValueError(
+                    f"`fs_cbf` takes barrier='linear' (its values may be <= 0); got {barrier!r}."
+                )
+        self.fs_cbf = fs_cbf
         est = estimator(method)  # an unknown name raises, listing the estimators
         if not est.differentiable:
             usable = [n for n in METHODS if estimator(n).differentiable]
@@ -457,6 +474,16 @@ class FSCBFQP(AbstractFilter):
         if basis is not None:  # one LP (warm-started on `basis`): the margin, and the
             # ellipsoid's start in place of its phase I
             ball = chebyshev_ball(jax.lax.stop_gradient(P), basis=basis)
+        if self.fs_cbf is not None:
+            vals = self.fs_cbf.values(self.dynamics, t, x, env)
+            if vals.shape != (1,):
+                raise ValueError(
+                    f"`fs_cbf` must be one barrier (one member); "
+                    f"{type(self.fs_cbf).__name__} has {vals.shape[0]}."
+                )
+            Vc = vals[0]
+            status = jnp.where(jnp.isfinite(Vc), GeometryStatus.OK, GeometryStatus.BAD_INPUT)
+            return Vc, (status.astype(jnp.int32), P, ball)
         if ball is not None and self.method == "ellipsoid":
             r = VolumeResult(*ellipsoid_volume(P.padded(1), ball=ball))
         else:
@@ -500,7 +527,9 @@ class FSCBFQP(AbstractFilter):
         dtype = P.A.dtype
         N, m = P.A.shape
         eps = jnp.asarray(self.epsilon, dtype=dtype)
-        ok = (vstatus == GeometryStatus.OK) & (V > 0) & jnp.isfinite(drift)
+        # a given FS-CBF's row acts at any sign of V_c; an estimated volume's needs V > 0
+        positive = True if self.fs_cbf is not None else V > 0
+        ok = (vstatus == GeometryStatus.OK) & positive & jnp.isfinite(drift)
         ok = ok & jnp.all(jnp.isfinite(lgv))
         V_safe = jnp.where(ok, V, 1.0)
         if self.barrier == "linear":

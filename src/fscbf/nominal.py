@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-__all__ = ["GoToGoal", "UnicycleToGoal", "WaypointFollower", "wrap_angle"]
+__all__ = ["GoToGoal", "HeadingToGoal", "UnicycleToGoal", "WaypointFollower", "wrap_angle"]
 
 
 class GoToGoal(eqx.Module):
@@ -31,6 +31,24 @@ class GoToGoal(eqx.Module):
 def wrap_angle(a: Array) -> Array:
     """`a` wrapped to `[-pi, pi)`."""
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+class HeadingToGoal(eqx.Module):
+    r"""Turn towards the goal at a fixed speed (the Dubins car, state `(p_x, p_y, theta)`,
+    input `(omega,)`): $\omega = k\,\mathrm{wrap}(\operatorname{atan2}(g_y - p_y, g_x - p_x)
+    - \theta)$, capped at `max_rate`.
+
+    **Arguments:** `goal: (2,)` (m), `gain` $k > 0$ (1/s), `max_rate > 0` (rad/s).
+    """
+
+    goal: Array
+    gain: float | Array = 1.0
+    max_rate: float | Array = 0.5
+
+    def __call__(self, t: Array, x: Array, env: Any = None) -> Array:
+        g = jnp.asarray(self.goal, dtype=x.dtype)
+        err = wrap_angle(jnp.arctan2(g[1] - x[1], g[0] - x[0]) - x[2])
+        return jnp.clip(self.gain * err, -self.max_rate, self.max_rate)[None]
 
 
 class UnicycleToGoal(eqx.Module):

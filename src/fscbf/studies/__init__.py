@@ -2,6 +2,7 @@
 typed, validated loader) plus thin runners over the library."""
 
 from ._scenario import CrowdScenario as CrowdScenario
+from ._scenario import DubinsScenario as DubinsScenario
 from ._scenario import HospitalScenario as HospitalScenario
 from ._scenario import Scenario as Scenario
 from ._scenario import ScenarioError as ScenarioError

@@ -21,7 +21,7 @@ cases.
 
 The schemas of the studies: :class:`CrowdScenario` (``scenarios/crowd.toml``) and
 :class:`ThreeCirclesScenario` (``scenarios/three_circles.toml``) and :class:`HospitalScenario`
-(``scenarios/hospital.toml``); each has
+(``scenarios/hospital.toml``) and :class:`DubinsScenario` (``scenarios/dubins.toml``); each has
 ``Schema.load(path=None)`` reading its built-in file by default (``Schema.DEFAULT``).
 """
 
@@ -41,6 +41,7 @@ from typing import Any, ClassVar, Self, TypeVar
 __all__ = [
     "CircleObstacle",
     "CrowdScenario",
+    "DubinsScenario",
     "FSParams",
     "FollowerGains",
     "HospitalScenario",
@@ -804,3 +805,104 @@ class HospitalScenario(Scenario):
         for i, t in enumerate(self.snapshot_times):
             if not 0 <= t <= 1:
                 yield problem(f"snapshot_times[{i}]", "a fraction of the run in [0, 1]", t)
+
+
+# ---------------------------------------------------------------- Dubins car (paper V-A)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ReachGrid(Section):
+    """The state grid: `x` and `y` ranges (m) and nodes `shape = [NX, NY, NTHETA]`; the
+    heading axis is periodic over [-pi, pi)."""
+
+    x: tuple[float, float]
+    y: tuple[float, float]
+    shape: tuple[int, int, int]
+
+    def validate(self) -> Iterator[Problem]:
+        for key, (lo, hi) in (("x", self.x), ("y", self.y)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+                yield problem(key, "a range [lo, hi] with lo < hi", [lo, hi])
+        for i, n in enumerate(self.shape):
+            least = 3 if i == 2 else 2
+            if n < least:
+                yield problem(f"shape[{i}]", f"an integer >= {least}", n)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RefineParams(Section):
+    """The HJ refinement (:func:`fscbf.reachability.refine`): stop when one slice of
+    `slice_time` (s) changes the value by less than `tolerance` (the value's units), or at
+    `max_time` (s); hj-reachability's `accuracy` preset."""
+
+    ACCURACIES: ClassVar[tuple[str, ...]] = ("low", "medium", "high", "very_high")
+
+    tolerance: float
+    slice_time: float
+    max_time: float
+    accuracy: str
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "tolerance", "slice_time", "max_time")
+        yield from increasing(self, "slice_time", "max_time", strict=False)
+        yield from one_of(self, "accuracy", self.ACCURACIES)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ReachCases(Section):
+    """The three cases of Fig. 4: `valid_alpha` (1/s), the linear class-K gain of the
+    rows of the refined (valid, relative degree 1) CBFs of case 1; `aggressive` and
+    `conservative` (1/s each), the gains `[alpha_1, alpha_2]` of the candidates as
+    second-order HOCBFs in cases 2 and 3; `alpha_v` (1/s), the gain of the refined FS-CBF's
+    row in the closed loop."""
+
+    valid_alpha: float
+    aggressive: tuple[float, float]
+    conservative: tuple[float, float]
+    alpha_v: float
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "valid_alpha", "aggressive", "conservative", "alpha_v")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ReachLoop(Section):
+    """The closed loop: Euler steps of `dt` (s) up to `horizon` (s), the turn-to-goal
+    nominal controller (`gain`, 1/s) towards `goal` (m), reached within `goal_radius` (m),
+    from each of `starts` (`[p_x, p_y, theta]`, m and rad)."""
+
+    dt: float
+    horizon: float
+    goal: tuple[float, float]
+    goal_radius: float
+    gain: float
+    starts: tuple[tuple[float, float, float], ...]
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "dt", "horizon", "goal_radius", "gain")
+        yield from _nonempty(self, "starts")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DubinsScenario(Scenario):
+    """Paper case study 1 (section V-A, Fig. 4): a Dubins car at fixed `speed` (m/s),
+    turn rate `|u| <= omega_max` (rad/s), among the `obstacles` (candidate CBFs
+    `c_i = d_i^2 - r_i^2`); the panels are drawn at `heading_deg` (degrees)."""
+
+    DEFAULT: ClassVar[Path] = _SCENARIOS / "dubins.toml"
+
+    name: str
+    speed: float
+    omega_max: float
+    heading_deg: float
+    grid: ReachGrid
+    refine: RefineParams
+    cases: ReachCases
+    closed_loop: ReachLoop
+    obstacles: tuple[CircleObstacle, ...]
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "speed", "omega_max")
+        yield from _nonempty(self, "obstacles")
+        if not -180.0 <= self.heading_deg <= 180.0:
+            yield problem("heading_deg", "an angle in [-180, 180] degrees", self.heading_deg)
