@@ -247,11 +247,11 @@ def test_feasible_space_table_against_linprog():
     cbfs = [HOCBF(discs, (3.0, 3.0))]
     space = feasible_space_table(dyn, cbfs, grid, batch=64)
     lo, hi = space.interval()
-    states = np.asarray(grid.states()).reshape(-1, 3)
+    states = grid.states().reshape(-1, 3)
+    rows = jax.jit(jax.vmap(lambda x: fscbf.feasible_polytope(dyn, cbfs, 0.0, x)))(states)
     n_empty = 0
-    for q, x in enumerate(states):
-        P = fscbf.feasible_polytope(dyn, cbfs, 0.0, jnp.asarray(x))
-        A, b = np.asarray(P.A), np.asarray(P.b)
+    for q in range(states.shape[0]):
+        A, b = np.asarray(rows.A[q]), np.asarray(rows.b[q])
         idx = np.unravel_index(q, grid.shape)
         lo_ref = linprog([1.0], A_ub=A, b_ub=b, bounds=[(None, None)], method="highs")
         if lo_ref.status == 2:  # infeasible
@@ -264,7 +264,7 @@ def test_feasible_space_table_against_linprog():
         assert float(lo[idx][0]) == pytest.approx(lo_ref.x[0], abs=1e-9)
         assert float(hi[idx][0]) == pytest.approx(hi_ref.x[0], abs=1e-9)
         assert float(space.volume[idx]) == pytest.approx(hi_ref.x[0] - lo_ref.x[0], abs=1e-9)
-    assert 0 < n_empty < len(states)
+    assert 0 < n_empty < states.shape[0]
     # the candidate changes sign exactly at the compatible set's boundary, bounded below
     c = np.asarray(fs_candidate(space))
     assert np.array_equal(c >= 0, np.asarray(space.volume) > 0) or np.all(
@@ -388,3 +388,105 @@ def test_fs_cbf_qp_with_given_vc_against_cvxpy():
     bad = fscbf.FSCBFQP(dyn, cbfs, fs_cbf=two)
     with pytest.raises(ValueError, match="one member"):
         bad.step(bad.init(0.0, jnp.zeros(3)), 0.0, jnp.zeros(3), None, jnp.zeros(1))
+
+
+def _small_scenario(tmp_path) -> str:
+    """The built-in scenario with a 5 s closed loop from (0, 0, pi/3) only."""
+    from fscbf.studies import DubinsScenario
+
+    text = DubinsScenario.DEFAULT.read_text()
+    text = text.replace("horizon = 12.0", "horizon = 5.0")
+    start = text.index("starts = ")
+    end = text.index("\n", start)
+    text = text[:start] + "starts = [[0.0, 0.0, 1.0472]]" + text[end:]
+    path = tmp_path / "small.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def _keep_figures(monkeypatch) -> list:
+    from fscbf import viz
+
+    figures = []
+    save = viz._save
+
+    def keep(fig, path, dpi):
+        figures.append(fig)
+        save(fig, path, dpi)
+
+    monkeypatch.setattr(viz, "_save", keep)
+    return figures
+
+
+def _labelled(fig) -> int:
+    """The number of image panels of `fig`, each checked for axis labels and a title."""
+    panels = [ax for ax in fig.axes if ax.images]
+    for ax in panels:
+        assert ax.get_xlabel() and ax.get_ylabel() and ax.get_title()
+    return len(panels)
+
+
+def test_cli_reach_dubins_case1_closed_loop(tmp_path, monkeypatch):
+    """`fscbf reach dubins --case 1` on 41 x 41 x 32: the files, the fractions and solver
+    numbers; and the closed loop from (0, 0, pi/3): the FS-CBF-QP with the refined FS-CBF
+    reaches (3, 4) with U_c never empty, V_c > 0 and no disc touched."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from fscbf.cli import app
+
+    figures = _keep_figures(monkeypatch)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(
+        app,
+        [
+            "reach", "dubins", "--case", "1", "--grid", "41", "41", "32",
+            "--out", str(out), "--scenario", _small_scenario(tmp_path),
+            "--precision", "float64",
+        ],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    names = {p.name for p in out.iterdir()}
+    assert names == {"case1.png", "case1_tables.npz", "case1_paths.png", "summary.json"}
+    s = json.loads((out / "summary.json").read_text())
+    assert s["grid"]["shape"] == [41, 41, 32] and s["precision"] == "float64"
+    assert s["wall_s"] > 0 and s["solver_s"] > 0
+    c = s["cases"]["1"]
+    fractions = {key: v for key, v in c.items() if "fraction" in key}
+    assert len(fractions) == 4 and all(0 <= v <= 1 for v in fractions.values())
+    assert c["fs_safe_outside_compatible_nodes"] == 0
+    assert c["fs_safe_fraction"] < c["compatible_fraction"]
+    assert set(c["refinements"]) == {"h_1", "h_2", "h_3", "fs-cbf"}
+    for r in c["refinements"].values():
+        assert r["status"] == "CONVERGED" and r["change"] < r["tolerance"]
+    fs, plain = sorted(c["closed_loop"], key=lambda r: not r["fs_row"])
+    assert fs["fs_row"] and fs["outcome"] == "goal"
+    assert fs["min_volume"] > 0 and fs["min_fs_cbf"] > 0
+    assert not fs["collision"] and fs["min_clearance_m"] > 0
+    assert not plain["fs_row"] and not plain["collision"]
+    tables = load_tables(out / "case1_tables.npz")
+    assert {"h_1", "h_2", "h_3", "volume", "fs_candidate", "fs_cbf"} == set(tables)
+    fs_v, cand = (np.asarray(tables[k].values) for k in ("fs_cbf", "fs_candidate"))
+    assert np.all(fs_v <= cand + 1e-12)
+    assert len(figures) == 2 and sum(_labelled(f) for f in figures) == 3
+
+
+def test_reach_all_cases_figure(tmp_path, monkeypatch):
+    """All three cases on a tiny grid (no closed loop): the six-panel Fig. 4 and one
+    figure per case, every panel labelled; the aggressive gains leave part of the
+    compatible space outside the invariant set."""
+    from fscbf.studies import dubins
+
+    figures = _keep_figures(monkeypatch)
+    s = dubins.run(tmp_path, case="all", shape=(21, 21, 12), loop=False)
+    assert {p.name for p in tmp_path.iterdir()} == {
+        *(f"case{k}{e}" for k in (1, 2, 3) for e in (".png", "_tables.npz")),
+        "fig4.png",
+        "summary.json",
+    }
+    assert [_labelled(f) for f in figures] == [2, 2, 2, 6]
+    assert set(s["cases"]) == {"1", "2", "3"}
+    assert s["cases"]["2"]["compatible_not_invariant_fraction"] > 0
+    with pytest.raises(ValueError, match="case"):
+        dubins.run(tmp_path / "x", case=4)

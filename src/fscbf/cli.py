@@ -616,18 +616,11 @@ def reach_dubins(
             loop=closed_loop,
         )
     table = Table(title=f"Dubins car, grid {' x '.join(map(str, summary['grid']['shape']))}")
-    for col in (
-        "case",
-        "compatible",
-        "in FS-CBF set",
-        "compatible, not invariant",
-        "converged",
-        "solver s",
-    ):
-        table.add_column(col, justify="right")
+    for col in ("case", "compatible", "FS-CBF set", "not invariant", "converged", "solver s"):
+        table.add_column(col, justify="right", no_wrap=True)
     for k, c in summary["cases"].items():
         table.add_row(
-            f"{k} ({c['cbfs']})",
+            f"{k} {c['cbfs']}",
             f"{100 * c['compatible_fraction']:.1f} %",
             f"{100 * c['fs_safe_fraction']:.1f} %",
             f"{100 * c['compatible_not_invariant_fraction']:.1f} %",
@@ -635,6 +628,10 @@ def reach_dubins(
             f"{c['solver_s']:.1f}",
         )
     console.print(table)
+    console.print(
+        "fractions of the obstacle-free grid states; 'not invariant': the share of the "
+        "compatible states outside the refined FS-CBF's set"
+    )
     console.print(f"wall time {summary['wall_s']:.1f} s; written to {out}")
 
 

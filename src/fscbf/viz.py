@@ -578,7 +578,9 @@ def plot_reach_panels(
     outlined in white) and `title`; `extent = (x0, x1, y0, y1)` (m); the discs (red)."""
     plt = _plt()
     nr, nc = len(rows), max(len(r) for r in rows)
-    fig, axes = plt.subplots(nr, nc, figsize=(3.4 * nc + 0.8, 3.1 * nr), squeeze=False)
+    fig, axes = plt.subplots(
+        nr, nc, figsize=(3.6 * nc + 1.0, 3.5 * nr + 0.4), squeeze=False, layout="constrained"
+    )
     im = None
     for i, row in enumerate(rows):
         for j in range(nc):
@@ -601,33 +603,32 @@ def plot_reach_paths(
     panel: dict[str, Any],
     extent: Sequence[float],
     obstacles: Sequence[tuple[Sequence[float], float]],
-    paths: dict[str, Sequence[np.ndarray]],
+    paths: dict[str, Sequence[tuple[np.ndarray, str]]],
     goal: Sequence[float],
     title: str = "",
 ) -> None:
-    """Closed-loop paths (`{label: [x: (T, 3), ...]}`, a circle at each start) over one
-    panel (as in :func:`plot_reach_panels`) with the goal."""
+    """Closed-loop paths (`{label: [(x: (T, 3), outcome), ...]}`: a dot at each start, a
+    cross where the outcome is `"failed"`) over one panel (as in
+    :func:`plot_reach_panels`) with the goal."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(5.2, 4.6))
+    fig, ax = plt.subplots(figsize=(5.6, 4.8), layout="constrained")
     im = _reach_panel(ax, panel, extent, obstacles)
     styles = ["-", "--", ":", "-."]
-    for k, (label, xs) in enumerate(paths.items()):
-        for i, x in enumerate(xs):
+    for k, (label, runs) in enumerate(paths.items()):
+        col = f"C{k + 1}"
+        for i, (x, outcome) in enumerate(runs):
             x = np.asarray(x)
             ax.plot(
-                x[:, 0],
-                x[:, 1],
-                styles[k % 4],
-                color=f"C{k + 1}",
-                lw=1.6,
-                label=label if i == 0 else None,
+                x[:, 0], x[:, 1], styles[k % 4], color=col, lw=1.6, label=label if i == 0 else None
             )
-            ax.plot(*x[0, :2], "o", color=f"C{k + 1}", ms=4)
+            ax.plot(*x[0, :2], "o", color=col, ms=4)
+            if outcome == "failed":
+                ax.plot(*x[-1, :2], "x", color=col, ms=9, mew=2)
+    ax.plot([], [], "kx", ms=9, mew=2, label="infeasible")
     ax.plot(*goal, "*", color="gold", mec="k", ms=14, label="goal")
     ax.legend(fontsize=7, loc="lower right")
     fig.colorbar(im, ax=ax, shrink=0.85).set_label("value, clipped to [0, 1]")
     if title:
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
     _save(fig, path, dpi=120)
     plt.close(fig)

@@ -201,15 +201,23 @@ _WARNED: set[tuple[str, str]] = set()
 def _warn_dropped(controller: Any, tr: Trajectory) -> None:
     """Warn once per (method, dtype) when steps solved without their FS row."""
     n = int(np.max(np.asarray(tr.fs_dropped)))
-    key = (str(getattr(controller, "method", "")), str(tr.x.dtype))
+    given = getattr(controller, "fs_cbf", None) is not None
+    key = ("fs_cbf" if given else str(getattr(controller, "method", "")), str(tr.x.dtype))
     if n and key not in _WARNED:
         _WARNED.add(key)
+        if given:
+            why = (
+                "the given `fs_cbf` was not finite there, or the QP with its row failed where "
+                "the CBF rows conflict"
+            )
+            advice = "."
+        else:
+            why = f"the `{key[0]}` volume in {key[1]} was not OK, see Trajectory.fs.volume_status"
+            advice = "; in float32 prefer 'chebyshev' or 'exact', or enable float64."
         warnings.warn(
             f"{type(controller).__name__}: {n} step(s) solved without the feasible-space "
-            f"row (the `{key[0]}` volume in {key[1]} was not OK, see "
-            "Trajectory.fs.volume_status); those steps were plain CBF-QP steps. Count them "
-            "with Trajectory.fs_dropped; in float32 prefer 'chebyshev' or 'exact', or "
-            "enable float64.",
+            f"row ({why}); those steps were plain CBF-QP steps. Count them with "
+            f"Trajectory.fs_dropped{advice}",
             RuntimeWarning,
             stacklevel=3,
         )

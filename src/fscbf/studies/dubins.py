@@ -120,7 +120,7 @@ def solve_case(
     if case == 1:
         hs = []
         for i, ci in enumerate(c):
-            ref = _refine(sc, grid, ci, f"h_{i + 1}", progress)
+            ref = _refine(sc, grid, ci, f"case {case}: h_{i + 1}", progress)
             refinements[f"h_{i + 1}"] = ref
             tables[f"h_{i + 1}"] = ref.table
             hs.append(ref.table)
@@ -130,7 +130,7 @@ def solve_case(
         cbfs = [HOCBF(_discs(sc), gains)]
     space = feasible_space_table(dyn, cbfs, grid)
     cand = fs_candidate(space)
-    fs = _refine(sc, grid, cand, "fs-cbf", progress, control_bounds=space.interval())
+    fs = _refine(sc, grid, cand, f"case {case}: FS-CBF", progress, control_bounds=space.interval())
     refinements["fs-cbf"] = fs
     tables.update(volume=Table(grid, space.volume), fs_candidate=Table(grid, cand), fs_cbf=fs.table)
 
@@ -163,10 +163,12 @@ def closed_loop(
 ) -> dict[str, Any]:
     """The CBF-QP with `cbfs`, or, when `fs_table` is given, the FS-CBF-QP with the
     refined FS-CBF as its `V_c` (paper eq. (12): the FS row with slack, gain `alpha_v`),
-    from `start` towards the goal. The run is judged up to the first step within
-    `goal_radius` of the goal (or its end, or the step the filter stopped at): the
-    feasible interval's length `V` of the `cbfs` alone, the FS-CBF's value and the
-    clearance to every disc along it."""
+    from `start` towards the goal. The run is judged up to its `outcome`: the first state
+    within `goal_radius` of the goal (`"goal"`), the step the filter failed at
+    (`"failed"`, with `failure_status`), the last state on the tables' grid
+    (`"left_grid"`) or the horizon: the feasible interval's length `V` of the `cbfs`
+    alone (`min_volume`), the FS-CBF's value and slack, and the clearance to every
+    disc (`min_clearance_m`, `collision`) along it."""
     loop = sc.closed_loop
     dyn = model(sc)
     if fs_table is None:
@@ -185,14 +187,23 @@ def closed_loop(
     x0 = jnp.asarray(start, dtype=float)
     traj = rollout(filt, nominal, x0, dt=loop.dt, steps=steps)
     x, status = np.asarray(traj.x), np.asarray(traj.status)
-    dist = np.linalg.norm(x[:, :2] - np.asarray(loop.goal), axis=1)
-    near = np.flatnonzero(dist <= loop.goal_radius)
-    solved = status == StepStatus.SOLVED
-    end = int(near[0]) if near.size else steps
-    failed = np.flatnonzero(~solved[:end])
-    stop = int(failed[0]) if failed.size else end
-    xs = x[: stop + 1]
-    t = np.asarray(traj.t)[: stop + 1]
+    # judged from state 0 to `last`: the goal reached, the step the filter failed at, the
+    # last state on the tables' grid (their values are NaN off it), or the horizon
+    inside = np.asarray(jax.vmap(build_grid(sc).contains)(jnp.asarray(x)))
+    near = np.flatnonzero(
+        np.linalg.norm(x[:, :2] - np.asarray(loop.goal), axis=1) <= loop.goal_radius
+    )
+    failed = np.flatnonzero(status != StepStatus.SOLVED)
+    left = np.flatnonzero(~inside)
+    ends = {
+        "goal": int(near[0]) if near.size else steps + 1,
+        "failed": int(failed[0]) if failed.size else steps + 1,
+        "left_grid": int(left[0]) - 1 if left.size else steps + 1,
+    }
+    last = min(steps, *ends.values())
+    outcome = next((k for k, v in ends.items() if v == last), "horizon")
+    xs = x[: last + 1]
+    t = np.asarray(traj.t)[: last + 1]
 
     def length(ti: Any, xi: Any) -> Any:
         return interval(feasible_polytope(dyn, cbfs, ti, xi))[0]
@@ -204,9 +215,10 @@ def closed_loop(
     out = {
         "start": [float(v) for v in start],
         "fs_row": fs_table is not None,
-        "reached_goal": bool(near.size) and stop == end,
-        "time_s": float(stop * loop.dt),
-        "first_failure_status": StepStatus(int(status[failed[0]])).name if failed.size else None,
+        "reached_goal": outcome == "goal",
+        "outcome": outcome,
+        "time_s": float(last * loop.dt),
+        "failure_status": StepStatus(int(status[last])).name if outcome == "failed" else None,
         "min_volume": float(V.min()),
         "min_clearance_m": float(clearance.min()),
         "collision": bool(clearance.min() < 0),
@@ -214,7 +226,7 @@ def closed_loop(
     }
     if fs_table is not None:
         out["min_fs_cbf"] = float(np.min(np.asarray(jax.vmap(fs_table)(jnp.asarray(xs)))))
-        slack = np.asarray(traj.fs.slack)[:stop]
+        slack = np.asarray(traj.fs.slack)[:last]
         out["max_fs_slack"] = float(np.max(np.abs(slack))) if slack.size else 0.0
     return out
 
@@ -268,6 +280,13 @@ def run(
     cases = sorted(CASES) if case == "all" else [int(case)]
     if any(k not in CASES for k in cases):
         raise ValueError(f"`case` must be 1, 2, 3 or 'all'; got {case!r}.")
+    box = build_grid(sc)
+    for i, s0 in enumerate(sc.closed_loop.starts):
+        if not bool(box.contains(jnp.asarray(s0, dtype=float))):
+            raise ValueError(
+                f"closed_loop.starts[{i}] = {list(s0)} lies outside the grid "
+                f"x {list(sc.grid.x)}, y {list(sc.grid.y)}."
+            )
     out = check_out(out)
     grid = build_grid(sc, shape)
     t0 = time.perf_counter()
@@ -319,8 +338,10 @@ def run(
             if loop:
                 runs = loops[k]
                 paths = {
-                    "FS-CBF-QP (refined V_c)": [r["path"] for r in runs if r["fs_row"]],
-                    "CBF-QP": [r["path"] for r in runs if not r["fs_row"]],
+                    "FS-CBF-QP (refined V_c)": [
+                        (r["path"], r["outcome"]) for r in runs if r["fs_row"]
+                    ],
+                    "CBF-QP": [(r["path"], r["outcome"]) for r in runs if not r["fs_row"]],
                 }
                 plot_reach_paths(
                     str(stage / f"case{k}_paths.png"),
