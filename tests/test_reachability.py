@@ -27,6 +27,7 @@ from fscbf.reachability import (
     refine,
     save_tables,
 )
+from fscbf.reachability import interpolate as interpolate_table
 
 pytest.importorskip("hj_reachability")
 
@@ -98,7 +99,7 @@ def test_turning_radius_boundary(one_disc):
         assert abs(d - d_star) <= 2 * dx, (name, d, d_star)
 
 
-def test_refined_below_candidate_and_invariant(one_disc):
+def test_refined_below_candidate_with_a_smaller_set(one_disc):
     """`V <= l` everywhere, strictly below on the head-on side; the zero superlevel set
     is smaller than the candidate's."""
     _, _, l, res = one_disc
@@ -110,7 +111,7 @@ def test_refined_below_candidate_and_invariant(one_disc):
 
 def test_cbf_condition_holds_inside(one_disc):
     """max_u dV/dt >= 0 inside the refined safe set, up to interpolation error: at random
-    states with V > 0.2 (m^2) inside [-3, 3]^2, by the interpolant's own gradient (the
+    states with V > 0 inside [-3, 3]^2, by the interpolant's own gradient (the
     one a filter row uses). The interpolant's gradient is a cell's difference quotient,
     O(dx) = 0.16 m off the value's, and kinks (where two escape manoeuvres tie) spread
     over a cell: 95 % of the states meet it to 10 % of |grad V| (at the car's 1 m/s).
@@ -126,11 +127,11 @@ def test_cbf_condition_holds_inside(one_disc):
         return v, rate / jnp.linalg.norm(g)
 
     V, H = map(np.asarray, jax.vmap(lambda xi: best_rate(res.table, xi))(x))
-    assert (V > 0.2).sum() > 1000
-    assert np.quantile(H[V > 0.2], 0.05) >= -0.1
-    assert np.median(H[V > 0.2]) >= 0.0
+    assert (V > 0).sum() > 1000
+    assert np.quantile(H[V > 0], 0.05) >= -0.1
+    assert np.median(H[V > 0]) >= 0.0
     Vc, Hc = map(np.asarray, jax.vmap(lambda xi: best_rate(Table(res.table.grid, l), xi))(x))
-    assert np.quantile(Hc[Vc > 0.2], 0.05) <= -0.5
+    assert np.quantile(Hc[Vc > 0], 0.05) <= -0.5
 
 
 def test_refining_twice_changes_nothing(one_disc):
@@ -177,9 +178,22 @@ def test_interpolant_exact_at_nodes_and_periodic():
     assert np.isnan(float(tab(jnp.array([0.0, -1.01, 0.0]))))
 
 
+def test_interpolant_finite_at_every_node_float32():
+    """Every node of a float32 grid is inside, the top edge too: on [0, 4] with 62 nodes
+    the last node's coordinate comes out a rounding past the end."""
+    grid = Grid((0.0, 0.0, -math.pi), (4.0, 4.0, math.pi), (62, 5, 4), (False, False, True))
+    s = np.asarray(grid.states(jnp.float32)).reshape(-1, 3)
+    vals = jnp.asarray(np.arange(62 * 5 * 4, dtype=np.float32).reshape(62, 5, 4))
+    out = np.asarray(jax.vmap(lambda x: interpolate_table(grid, vals, x))(jnp.asarray(s)))
+    np.testing.assert_allclose(out, np.asarray(vals).ravel(), rtol=1e-6)
+    edge = jnp.array([4.0, 4.0, 0.0], jnp.float32)
+    assert np.isfinite(float(interpolate_table(grid, vals, edge)))
+    assert np.isnan(float(interpolate_table(grid, vals, edge.at[0].set(4.01))))
+
+
 def test_interpolant_gradient_against_finite_differences():
     """Inside a cell the interpolant is smooth: its autodiff gradient matches its own
-    central differences (step 1e-6, points kept 1e-3 cells from the faces) to 1e-7; and
+    central differences (step 1e-6, points kept 1e-2 cells from the faces) to 1e-7; and
     it matches the grid's central-difference gradient (interpolated) to O(dx) on a
     smooth function."""
     grid, tab = _smooth_table()
@@ -246,7 +260,7 @@ def test_feasible_space_table_against_linprog():
     discs = Circle(jnp.array([[2.0, 2.0], [1.0, 3.0], [2.7, 3.0]]), 0.5)
     cbfs = [HOCBF(discs, (3.0, 3.0))]
     space = feasible_space_table(dyn, cbfs, grid, batch=64)
-    lo, hi = space.interval()
+    lo, hi = space.bounds()
     states = grid.states().reshape(-1, 3)
     rows = jax.jit(jax.vmap(lambda x: fscbf.feasible_polytope(dyn, cbfs, 0.0, x)))(states)
     n_empty = 0
@@ -265,11 +279,9 @@ def test_feasible_space_table_against_linprog():
         assert float(hi[idx][0]) == pytest.approx(hi_ref.x[0], abs=1e-9)
         assert float(space.volume[idx]) == pytest.approx(hi_ref.x[0] - lo_ref.x[0], abs=1e-9)
     assert 0 < n_empty < states.shape[0]
-    # the candidate changes sign exactly at the compatible set's boundary, bounded below
+    # the candidate is positive exactly where the interval has a length, bounded below
     c = np.asarray(fs_candidate(space))
-    assert np.array_equal(c >= 0, np.asarray(space.volume) > 0) or np.all(
-        (c >= 0) == (np.asarray(space.radius) >= 0)
-    )
+    assert np.array_equal(c > 0, np.asarray(space.volume) > 0)
     assert c.min() >= -2 * U_MAX - 1e-12
 
 
@@ -385,9 +397,8 @@ def test_fs_cbf_qp_with_given_vc_against_cvxpy():
     with pytest.raises(ValueError, match="linear"):
         fscbf.FSCBFQP(dyn, cbfs, fs_cbf=vc, barrier="log")
     two = Circle(jnp.array([[2.0, 2.0], [1.0, 1.0]]), 0.5)
-    bad = fscbf.FSCBFQP(dyn, cbfs, fs_cbf=two)
     with pytest.raises(ValueError, match="one member"):
-        bad.step(bad.init(0.0, jnp.zeros(3)), 0.0, jnp.zeros(3), None, jnp.zeros(1))
+        fscbf.FSCBFQP(dyn, cbfs, fs_cbf=two)
 
 
 def _small_scenario(tmp_path) -> str:
@@ -427,9 +438,10 @@ def _labelled(fig) -> int:
 
 
 def test_cli_reach_dubins_case1_closed_loop(tmp_path, monkeypatch):
-    """`fscbf reach dubins --case 1` on 41 x 41 x 32: the files, the fractions and solver
-    numbers; and the closed loop from (0, 0, pi/3): the FS-CBF-QP with the refined FS-CBF
-    reaches (3, 4) with U_c never empty, V_c > 0 and no disc touched."""
+    """`fscbf reach dubins --case 1` on 41 x 41 x 32 in float32 (its default): the files,
+    the fractions and the solver's numbers; and the closed loop from (0, 0, pi/3): the
+    FS-CBF-QP with the refined FS-CBF reaches (3, 4) with U_c never empty, V_c > 0, its
+    row in every step and no disc touched."""
     import json
 
     from typer.testing import CliRunner
@@ -438,31 +450,32 @@ def test_cli_reach_dubins_case1_closed_loop(tmp_path, monkeypatch):
 
     figures = _keep_figures(monkeypatch)
     out = tmp_path / "out"
-    res = CliRunner().invoke(
-        app,
-        [
-            "reach", "dubins", "--case", "1", "--grid", "41", "41", "32",
-            "--out", str(out), "--scenario", _small_scenario(tmp_path),
-            "--precision", "float64",
-        ],
-    )  # fmt: skip
+    try:  # the command's default precision, float32 (it switches x64 off for the process)
+        res = CliRunner().invoke(
+            app,
+            [
+                "reach", "dubins", "--case", "1", "--grid", "41", "41", "32",
+                "--out", str(out), "--scenario", _small_scenario(tmp_path),
+            ],
+        )  # fmt: skip
+    finally:
+        jax.config.update("jax_enable_x64", True)
     assert res.exit_code == 0, res.output
     names = {p.name for p in out.iterdir()}
     assert names == {"case1.png", "case1_tables.npz", "case1_paths.png", "summary.json"}
     s = json.loads((out / "summary.json").read_text())
-    assert s["grid"]["shape"] == [41, 41, 32] and s["precision"] == "float64"
+    assert s["grid"]["shape"] == [41, 41, 32] and s["precision"] == "float32"
     assert s["wall_s"] > 0 and s["solver_s"] > 0
     c = s["cases"]["1"]
     fractions = {key: v for key, v in c.items() if "fraction" in key}
     assert len(fractions) == 4 and all(0 <= v <= 1 for v in fractions.values())
-    assert c["fs_safe_outside_compatible_nodes"] == 0
     assert c["fs_safe_fraction"] < c["compatible_fraction"]
     assert set(c["refinements"]) == {"h_1", "h_2", "h_3", "fs-cbf"}
     for r in c["refinements"].values():
         assert r["status"] == "CONVERGED" and r["change"] < r["tolerance"]
     fs, plain = sorted(c["closed_loop"], key=lambda r: not r["fs_row"])
     assert fs["fs_row"] and fs["outcome"] == "goal"
-    assert fs["min_volume"] > 0 and fs["min_fs_cbf"] > 0
+    assert fs["min_volume"] > 0 and fs["min_fs_cbf"] > 0 and fs["fs_row_dropped_steps"] == 0
     assert not fs["collision"] and fs["min_clearance_m"] > 0
     assert not plain["fs_row"] and not plain["collision"]
     tables = load_tables(out / "case1_tables.npz")

@@ -14,6 +14,7 @@ from . import dynamics as dynamics
 from . import geometry as geometry
 from . import humans as humans
 from . import nominal as nominal
+from . import reachability as reachability
 from . import scene as scene
 from .barriers import HOCBF as HOCBF
 from .compiled import CompiledStep as CompiledStep

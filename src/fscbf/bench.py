@@ -531,23 +531,29 @@ def bench_table1(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
 
 
 def bench_hj_refine(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
-    """One refinement of case study 1 (the disc at (2, 2), default grid 101 x 101 x 64;
+    """One refinement of case study 1 (its first disc, default grid 101 x 101 x 64;
     41 x 41 x 32 quick) against hj-reachability's plain solve of the same PDE (its own
     Dubins model, the same clamp, accuracy and time slices) on the same grid. Both after a
     first, compiling run; the two values must agree."""
     (hj,) = _need("hj_reachability")
     import math
 
+    from fscbf.reachability import refine
     from fscbf.studies import dubins
 
     sc = dubins.DubinsScenario.load(None)
     grid = dubins.build_grid(sc, (41, 41, 32) if quick else None)
+    disc = sc.obstacles[0]
     p = np.asarray(grid.states(dtype))[..., :2]
-    l = jnp.asarray(np.sum((p - np.array([2.0, 2.0])) ** 2, axis=-1) - 0.25, dtype)
+    l = jnp.asarray(np.sum((p - np.asarray(disc.center)) ** 2, axis=-1) - disc.radius**2, dtype)
     r = sc.refine
+    car = dubins.model(sc)
 
     def ours() -> Any:
-        return dubins._refine(sc, grid, l, "bench", None)
+        return refine(
+            car, grid, l, tolerance=r.tolerance, slice_time=r.slice_time,
+            max_time=r.max_time, accuracy=r.accuracy,
+        )  # fmt: skip
 
     ours()
     t0 = time.perf_counter()

@@ -581,10 +581,15 @@ def reach_dubins(
     """The Dubins car among three discs (paper V-A, Fig. 4): refine CBFs and the FS-CBF by
     HJ reachability; write case<k>.png (panels at the scenario's heading, 45 deg),
     case<k>_tables.npz, case<k>_paths.png, fig4.png (all cases) and summary.json."""
+    import importlib.util
+
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .studies import dubins
 
+    if importlib.util.find_spec("hj_reachability") is None:
+        console.print("[red]Error:[/red] needs hj-reachability: pip install 'fscbf\\[hj]'")
+        raise typer.Exit(2)
     sc = _scenario(DubinsScenario, scenario)
     if grid is not None:
         for i, (n, least) in enumerate(zip(grid, (2, 2, 3), strict=True)):

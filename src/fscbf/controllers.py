@@ -435,6 +435,15 @@ class FSCBFQP(AbstractFilter):
                 raise ValueError(
                     f"`fs_cbf` takes barrier='linear' (its values may be <= 0); got {barrier!r}."
                 )
+            try:  # a family whose members come from the scene is checked at its first step
+                size = fs_cbf.size(None)
+            except Exception:
+                size = 1
+            if size != 1:
+                raise ValueError(
+                    f"`fs_cbf` must be one barrier (one member); {type(fs_cbf).__name__} has "
+                    f"{size}."
+                )
         self.fs_cbf = fs_cbf
         est = estimator(method)  # an unknown name raises, listing the estimators
         if not est.differentiable:

@@ -5,7 +5,9 @@ from __future__ import annotations
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 __all__ = ["GoToGoal", "HeadingToGoal", "UnicycleToGoal", "WaypointFollower", "wrap_angle"]
@@ -44,6 +46,12 @@ class HeadingToGoal(eqx.Module):
     goal: Array
     gain: float | Array = 1.0
     max_rate: float | Array = 0.5
+
+    def __check_init__(self) -> None:
+        for name in ("gain", "max_rate"):
+            v = getattr(self, name)
+            if not isinstance(v, jax.core.Tracer) and not np.all(np.asarray(v) > 0):
+                raise ValueError(f"HeadingToGoal: `{name}` must be > 0; got {v}.")
 
     def __call__(self, t: Array, x: Array, env: Any = None) -> Array:
         g = jnp.asarray(self.goal, dtype=x.dtype)

@@ -35,6 +35,7 @@ table work without it.
 from __future__ import annotations
 
 import enum
+import functools
 import itertools
 import os
 import time
@@ -64,6 +65,7 @@ __all__ = [
     "TableBarrier",
     "feasible_space_table",
     "fs_candidate",
+    "interpolate",
     "interval",
     "load_tables",
     "refine",
@@ -204,7 +206,9 @@ def interpolate(grid: Grid, values: Array, x: Array) -> Array:
         idx = tuple(i1[d] if c else i0[d] for d, c in enumerate(corner))
         weight = jnp.prod(jnp.stack([w[d] if c else 1.0 - w[d] for d, c in enumerate(corner)]))
         out = out + weight * values[idx]
-    outside = ~periodic & ((p < 0) | (p > size - 1))
+    # the last node's own coordinate may come out a rounding past `size - 1`: the same
+    # slack as the snap keeps it inside
+    outside = ~periodic & ((p < -snap) | (p > size - 1 + snap))
     return jnp.where(jnp.any(outside), jnp.nan, out)
 
 
@@ -291,6 +295,8 @@ class TableBarrier(AbstractBarrier):
 def save_tables(path: str | os.PathLike, tables: Mapping[str, Table]) -> None:
     """Write tables of one grid to the `.npz` file `path`: one array per name, plus the
     grid (`grid_lo`, `grid_hi`, `grid_shape`, `grid_periodic`). Read with :func:`load_tables`."""
+    if not tables:
+        raise ValueError("save_tables: no tables to write.")
     grids = {t.grid for t in tables.values()}
     if len(grids) != 1:
         raise ValueError("save_tables: the tables must share one grid.")
@@ -371,7 +377,7 @@ class Refined(eqx.Module):
         """The numbers as plain JSON types."""
         return {
             "status": self.status.name,
-            "change": self.change,
+            "change": None if not np.isfinite(self.change) else self.change,
             "tolerance": self.tolerance,
             "time_s": self.time,
             "slices": self.slices,
@@ -398,30 +404,54 @@ def _hj_grid(hj: Any, grid: Grid) -> Any:
     return hj.Grid.from_lattice_parameters_and_boundary_conditions(box, grid.shape, bcs)
 
 
-def _hj_dynamics(
-    hj: Any, dynamics: AbstractDynamics, grid: Grid, lo: Array, hi: Array, bound: Array
-) -> Any:
-    """hj-reachability's view of `dynamics` with the (state-dependent) box `[lo, hi]` of
-    inputs, `lo, hi: (*shape, m)` looked up at the node (the Hamiltonian is evaluated at
-    nodes only), `|u| <= bound: (m,)` everywhere; the control maximises the value."""
+@functools.cache
+def _advance(accuracy: str) -> Callable[..., Any]:
+    """The compiled slice of :func:`refine` for one accuracy preset: `advance(dynamics,
+    grid, v, l, lo, hi, held, bound, inner, hj_grid, t0, t1) -> (w, change, finite)`, one
+    hj-reachability step from `t0` to `t1` (one jit per shape and model, across calls)."""
+    hj = _import_hj()
 
     class _Model(hj.Dynamics):
-        def __init__(self) -> None:
+        """hj-reachability's view of `dynamics` with the (state-dependent) box `[lo, hi]`
+        of inputs, `lo, hi: (*shape, m)` looked up at the node (the Hamiltonian is
+        evaluated at nodes only), `|u| <= bound: (m,)` everywhere; the control maximises
+        the value."""
+
+        def __init__(
+            self, dynamics: AbstractDynamics, grid: Grid, lo: Array, hi: Array, bound: Array
+        ) -> None:
             super().__init__("max", "min", None, None)
+            self.dyn, self.grid, self.lo, self.hi, self.bound = dynamics, grid, lo, hi, bound
 
-        def __call__(self, state, control, disturbance, time):
-            return dynamics(state, control)
+        def __call__(self, state, control, disturbance, time):  # type: ignore[no-untyped-def]
+            return self.dyn(state, control)
 
-        def optimal_control_and_disturbance(self, state, time, grad_value):
-            i = tuple(grid.index(state))
-            direction = grad_value @ dynamics.g(state)
-            u = jnp.where(direction >= 0, hi[i], lo[i])
+        def optimal_control_and_disturbance(self, state, time, grad_value):  # type: ignore[no-untyped-def]
+            i = tuple(self.grid.index(state))
+            direction = grad_value @ self.dyn.g(state)
+            u = jnp.where(direction >= 0, self.hi[i], self.lo[i])
             return u, jnp.zeros((0,), state.dtype)
 
-        def partial_max_magnitudes(self, state, time, value, grad_value_box):
-            return jnp.abs(dynamics.f(state)) + jnp.abs(dynamics.g(state)) @ bound
+        def partial_max_magnitudes(self, state, time, value, grad_value_box):  # type: ignore[no-untyped-def]
+            return jnp.abs(self.dyn.f(state)) + jnp.abs(self.dyn.g(state)) @ self.bound
 
-    return _Model()
+    # every array is an argument: closed over, XLA would fold the grid-sized constants at
+    # compile time (seconds at 101 x 101 x 64)
+    @eqx.filter_jit
+    def advance(dynamics, grid, v, l, lo, hi, held, bound, inner, hj_grid, t0, t1):  # type: ignore[no-untyped-def]
+        lmin = jnp.min(l)
+
+        def post(t: Array, x: Array) -> Array:
+            # V <= l (the clamp), V >= min l (no minimum of l along a path is below it),
+            # and a node without inputs held at l, after every Runge-Kutta step
+            return jnp.where(held, l, jnp.clip(x, lmin, l))
+
+        settings = hj.SolverSettings.with_accuracy(accuracy, value_postprocessor=post)
+        model = _Model(dynamics, grid, lo, hi, bound)
+        w = hj.step(settings, model, hj_grid, t0, v, t1, progress_bar=False)
+        return w, jnp.max(jnp.where(inner, jnp.abs(w - v), 0.0)), jnp.all(jnp.isfinite(w))
+
+    return advance
 
 
 #: ghost nodes each side that hj-reachability's upwind stencil reads, per accuracy
@@ -444,8 +474,7 @@ def _inner(grid: Grid, width: int) -> np.ndarray:
 
 
 def _slices(
-    advance: Callable[..., Any],
-    args: tuple[Any, ...],
+    step: Callable[[Array, float, float], tuple[Array, Array, Array]],
     v: Array,
     max_time: float,
     slice_time: float,
@@ -453,16 +482,14 @@ def _slices(
     on_slice: Callable[[float, float], None] | None,
 ) -> tuple[Array, float, int, float, RefineStatus]:
     """Advance slice by slice until the change is below `tolerance` or `max_time`."""
-    l, lo, hi, held, hj_grid = args
     t, slices, change = 0.0, 0, float("inf")
     while t < max_time - 1e-9:
         t1 = min(t + slice_time, max_time)
-        w, delta, finite = advance(
-            v, l, lo, hi, held, hj_grid, jnp.asarray(-t, l.dtype), jnp.asarray(-t1, l.dtype)
-        )
+        w, delta, finite = step(v, t, t1)
         slices += 1
         if not bool(finite):
-            return v, t1, slices, float("nan"), RefineStatus.NON_FINITE
+            # the last finite value, at the time it was reached
+            return v, t, slices, float("nan"), RefineStatus.NON_FINITE
         v, t, change = w, t1, float(delta)
         if on_slice is not None:
             on_slice(t, change)
@@ -566,26 +593,17 @@ def refine(
         jnp.abs(jnp.asarray(dynamics.input_set.hi, l.dtype)),
     )
 
-    inner = _inner(grid, _STENCIL[accuracy])
+    inner = jnp.asarray(_inner(grid, _STENCIL[accuracy]))
+    advance = _advance(accuracy)
 
-    # every array is an argument: closed over, XLA would fold the grid-sized constants
-    # at compile time (seconds at 101 x 101 x 64)
-    @jax.jit
-    def advance(v, l, lo, hi, held, hj_grid, t0, t1):  # type: ignore[no-untyped-def]
-        # V <= l by the clamp; V >= min l, since a minimum of l along a path never is below it
-        post = lambda t, x: jnp.clip(x, jnp.min(l), l)  # noqa: E731
-        settings = hj.SolverSettings.with_accuracy(accuracy, value_postprocessor=post)
-        model = _hj_dynamics(hj, dynamics, grid, lo, hi, bound)
-        w = hj.step(settings, model, hj_grid, t0, v, t1, progress_bar=False)
-        w = jnp.where(held, l, w)
-        return w, jnp.max(jnp.where(inner, jnp.abs(w - v), 0.0)), jnp.all(jnp.isfinite(w))
+    def step(v: Array, t0: float, t1: float) -> tuple[Array, Array, Array]:
+        t0_, t1_ = jnp.asarray(-t0, l.dtype), jnp.asarray(-t1, l.dtype)
+        return advance(dynamics, grid, v, l, lo, hi, held, bound, inner, hj_grid, t0_, t1_)
 
     start = time.perf_counter()
     # hj-reachability broadcasts by rank (a caller's "raise" setting would break it)
     with jax.numpy_rank_promotion("allow"):
-        v, t, slices, change, status = _slices(
-            advance, (l, lo, hi, held, hj_grid), l, max_time, slice_time, tolerance, on_slice
-        )
+        v, t, slices, change, status = _slices(step, l, max_time, slice_time, tolerance, on_slice)
     v.block_until_ready()
     return Refined(
         table=Table(grid, v),
@@ -620,12 +638,12 @@ class FeasibleSpaceTable(eqx.Module):
     status: Array
     input_radius: Array
 
-    def interval(self) -> tuple[Array, Array]:
+    def bounds(self) -> tuple[Array, Array]:
         """For `m = 1`: the feasible interval `[lo, hi]` at each node, `(*shape, 1)` each
         (`lo > hi` where empty): the Chebyshev ball of a 1-D polytope is the interval."""
         if self.center.shape[-1] != 1:
             raise ValueError(
-                f"interval() is for one input (m = 1); this table has m = {self.center.shape[-1]}."
+                f"bounds() is for one input (m = 1); this table has m = {self.center.shape[-1]}."
             )
         r = self.radius[..., None]
         return self.center - r, self.center + r
@@ -653,6 +671,8 @@ def feasible_space_table(
         raise ValueError(
             f"`grid` has {grid.ndim} axes but {type(dynamics).__name__} has n={dynamics.n} states."
         )
+    if isinstance(batch, bool) or int(batch) != batch or batch < 1:
+        raise ValueError(f"`batch` must be an integer >= 1; got {batch!r}.")
     states = grid.states().reshape(-1, grid.ndim)
     tt = jnp.asarray(t, states.dtype)
 

@@ -541,10 +541,13 @@ def _reach_panel(ax: Any, panel: dict[str, Any], extent: Sequence[float], obstac
     set of `panel["level"]` outlined, the discs drawn."""
     plt = _plt()
     values = np.asarray(panel["values"], dtype=float)
+    # `extent` spans the nodes; imshow's spans pixel edges, half a cell beyond them
+    hx = 0.5 * (extent[1] - extent[0]) / max(values.shape[0] - 1, 1)
+    hy = 0.5 * (extent[3] - extent[2]) / max(values.shape[1] - 1, 1)
     im = ax.imshow(
         np.clip(values, 0.0, 1.0).T,
         origin="lower",
-        extent=extent,
+        extent=(extent[0] - hx, extent[1] + hx, extent[2] - hy, extent[3] + hy),
         vmin=0.0,
         vmax=1.0,
         cmap="viridis",

@@ -38,6 +38,8 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Self, TypeVar
 
+from ..reachability import ACCURACIES
+
 __all__ = [
     "CircleObstacle",
     "CrowdScenario",
@@ -835,7 +837,7 @@ class RefineParams(Section):
     `slice_time` (s) changes the value by less than `tolerance` (the value's units), or at
     `max_time` (s); hj-reachability's `accuracy` preset."""
 
-    ACCURACIES: ClassVar[tuple[str, ...]] = ("low", "medium", "high", "very_high")
+    ACCURACIES: ClassVar[tuple[str, ...]] = ACCURACIES
 
     tolerance: float
     slice_time: float
@@ -880,6 +882,7 @@ class ReachLoop(Section):
 
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "dt", "horizon", "goal_radius", "gain")
+        yield from increasing(self, "dt", "horizon", strict=False)
         yield from _nonempty(self, "starts")
 
 
@@ -906,3 +909,10 @@ class DubinsScenario(Scenario):
         yield from _nonempty(self, "obstacles")
         if not -180.0 <= self.heading_deg <= 180.0:
             yield problem("heading_deg", "an angle in [-180, 180] degrees", self.heading_deg)
+        (x0, x1), (y0, y1) = self.grid.x, self.grid.y
+        box = f"a point of the grid [{x0:g}, {x1:g}] x [{y0:g}, {y1:g}]"
+        points = [("closed_loop.goal", self.closed_loop.goal)]
+        points += [(f"closed_loop.starts[{i}]", s) for i, s in enumerate(self.closed_loop.starts)]
+        for key, pt in points:
+            if not (x0 <= pt[0] <= x1 and y0 <= pt[1] <= y1):
+                yield problem(key, box, list(pt))

@@ -18,6 +18,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -50,7 +51,7 @@ __all__ = ["CASES", "build_grid", "closed_loop", "model", "run", "solve_case"]
 CASES = {1: "valid", 2: "aggressive", 3: "conservative"}
 
 #: a refinement's progress: `(label, time solved, last change)`
-Progress = Callable[[str, float, float], None]
+OnSlice = Callable[[str, float, float], None]
 
 
 def model(sc: DubinsScenario) -> DubinsCar:
@@ -86,7 +87,7 @@ def _candidates(sc: DubinsScenario, grid: Grid) -> np.ndarray:
 
 
 def _refine(
-    sc: DubinsScenario, grid: Grid, l: Any, label: str, progress: Progress | None, **kw: Any
+    sc: DubinsScenario, grid: Grid, l: Any, label: str, progress: OnSlice | None, **kw: Any
 ) -> Refined:
     r = sc.refine
     on = None if progress is None else (lambda t, c: progress(label, t, c))
@@ -104,7 +105,7 @@ def _refine(
 
 
 def solve_case(
-    sc: DubinsScenario, case: int, grid: Grid, progress: Progress | None = None
+    sc: DubinsScenario, case: int, grid: Grid, progress: OnSlice | None = None
 ) -> dict[str, Any]:
     """One case: its CBFs, the compatible space, the refined FS-CBF and the fractions.
 
@@ -130,7 +131,7 @@ def solve_case(
         cbfs = [HOCBF(_discs(sc), gains)]
     space = feasible_space_table(dyn, cbfs, grid)
     cand = fs_candidate(space)
-    fs = _refine(sc, grid, cand, f"case {case}: FS-CBF", progress, control_bounds=space.interval())
+    fs = _refine(sc, grid, cand, f"case {case}: FS-CBF", progress, control_bounds=space.bounds())
     refinements["fs-cbf"] = fs
     tables.update(volume=Table(grid, space.volume), fs_candidate=Table(grid, cand), fs_cbf=fs.table)
 
@@ -150,7 +151,6 @@ def solve_case(
         "compatible_fraction": n_comp / max(n_free, 1),
         "fs_safe_fraction": int(safe.sum()) / max(n_free, 1),
         "compatible_not_invariant_fraction": int((compatible & ~safe).sum()) / max(n_comp, 1),
-        "fs_safe_outside_compatible_nodes": int((safe & ~compatible).sum()),
         "refinements": {k: r.summary() for k, r in refinements.items()},
         "solver_s": sum(r.solve_s for r in refinements.values()),
         "converged": all(r.converged for r in refinements.values()),
@@ -170,6 +170,8 @@ def closed_loop(
     alone (`min_volume`), the FS-CBF's value and slack, and the clearance to every
     disc (`min_clearance_m`, `collision`) along it."""
     loop = sc.closed_loop
+    if not bool(build_grid(sc).contains(jnp.asarray(start, dtype=float))):
+        raise ValueError(f"`start` {list(start)} lies outside the scenario's grid.")
     dyn = model(sc)
     if fs_table is None:
         filt: CBFQP | FSCBFQP = CBFQP(dyn, cbfs)
@@ -228,6 +230,9 @@ def closed_loop(
         out["min_fs_cbf"] = float(np.min(np.asarray(jax.vmap(fs_table)(jnp.asarray(xs)))))
         slack = np.asarray(traj.fs.slack)[:last]
         out["max_fs_slack"] = float(np.max(np.abs(slack))) if slack.size else 0.0
+        # steps that solved as the plain CBF-QP (the QP with the FS row failed)
+        dropped = np.asarray(traj.solved & ~traj.fs.fs_row)[:last]
+        out["fs_row_dropped_steps"] = int(dropped.sum())
     return out
 
 
@@ -268,7 +273,7 @@ def run(
     case: int | str = "all",
     scenario: str | os.PathLike | None = None,
     shape: tuple[int, int, int] | None = None,
-    progress: Progress | None = None,
+    progress: OnSlice | None = None,
     loop: bool = True,
 ) -> dict[str, Any]:
     """Run `case` (1, 2, 3 or `"all"`) of the scenario on its grid (or `shape`); write
@@ -277,20 +282,23 @@ def run(
     from ..viz import plot_reach_panels, plot_reach_paths
 
     sc = DubinsScenario.load(scenario)
-    cases = sorted(CASES) if case == "all" else [int(case)]
-    if any(k not in CASES for k in cases):
+    if case != "all" and str(case) not in {str(k) for k in CASES}:
         raise ValueError(f"`case` must be 1, 2, 3 or 'all'; got {case!r}.")
-    box = build_grid(sc)
-    for i, s0 in enumerate(sc.closed_loop.starts):
-        if not bool(box.contains(jnp.asarray(s0, dtype=float))):
-            raise ValueError(
-                f"closed_loop.starts[{i}] = {list(s0)} lies outside the grid "
-                f"x {list(sc.grid.x)}, y {list(sc.grid.y)}."
-            )
+    cases = sorted(CASES) if case == "all" else [int(case)]
     out = check_out(out)
     grid = build_grid(sc, shape)
     t0 = time.perf_counter()
     results = {k: solve_case(sc, k, grid, progress) for k in cases}
+    for k, res in results.items():
+        for name, r in res["refinements"].items():
+            if not r.converged:
+                warnings.warn(
+                    f"case {k}: the refinement of {name} ended {r.status.name} after "
+                    f"{r.time:g} s (last change {r.change:.3g}, tolerance {r.tolerance:g}); "
+                    f"raise refine.max_time or loosen refine.tolerance",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
     loops: dict[int, list[dict[str, Any]]] = {}
     if loop:
         for k, res in results.items():
