@@ -621,7 +621,7 @@ def reach_dubins(
             loop=closed_loop,
         )
     table = Table(title=f"Dubins car, grid {' x '.join(map(str, summary['grid']['shape']))}")
-    for col in ("case", "compatible", "FS-CBF set", "not invariant", "converged", "solver s"):
+    for col in ("case", "compatible", "in FS set", "lost", "converged", "solve s"):
         table.add_column(col, justify="right", no_wrap=True)
     for k, c in summary["cases"].items():
         table.add_row(
@@ -634,8 +634,8 @@ def reach_dubins(
         )
     console.print(table)
     console.print(
-        "fractions of the obstacle-free grid states; 'not invariant': the share of the "
-        "compatible states outside the refined FS-CBF's set"
+        "fractions of the obstacle-free grid states; lost: the share of the compatible "
+        "states outside the refined FS-CBF's set (not control invariant)"
     )
     console.print(f"wall time {summary['wall_s']:.1f} s; written to {out}")
 

@@ -187,7 +187,11 @@ def closed_loop(
     nominal = HeadingToGoal(jnp.asarray(loop.goal, dtype=float), loop.gain, sc.omega_max)
     steps = round(loop.horizon / loop.dt)
     x0 = jnp.asarray(start, dtype=float)
-    traj = rollout(filt, nominal, x0, dt=loop.dt, steps=steps)
+    with warnings.catch_warnings():
+        # off the grid the FS-CBF is NaN and its row is dropped: past the judged window,
+        # and within it counted below (`fs_row_dropped_steps`)
+        warnings.filterwarnings("ignore", "FSCBFQP: .* without the feasible-space row")
+        traj = rollout(filt, nominal, x0, dt=loop.dt, steps=steps)
     x, status = np.asarray(traj.x), np.asarray(traj.status)
     # judged from state 0 to `last`: the goal reached, the step the filter failed at, the
     # last state on the tables' grid (their values are NaN off it), or the horizon
