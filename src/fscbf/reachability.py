@@ -412,10 +412,9 @@ def _advance(accuracy: str) -> Callable[..., Any]:
     hj = _import_hj()
 
     class _Model(hj.Dynamics):
-        """hj-reachability's view of `dynamics` with the (state-dependent) box `[lo, hi]`
-        of inputs, `lo, hi: (*shape, m)` looked up at the node (the Hamiltonian is
-        evaluated at nodes only), `|u| <= bound: (m,)` everywhere; the control maximises
-        the value."""
+        """hj-reachability's view of `dynamics` with the box `[lo, hi]` of inputs: `(m,)`
+        everywhere, or `(*shape, m)` looked up at the node (the Hamiltonian is evaluated
+        at nodes only); `|u| <= bound: (m,)` everywhere; the control maximises the value."""
 
         def __init__(
             self, dynamics: AbstractDynamics, grid: Grid, lo: Array, hi: Array, bound: Array
@@ -427,10 +426,13 @@ def _advance(accuracy: str) -> Callable[..., Any]:
             return self.dyn(state, control)
 
         def optimal_control_and_disturbance(self, state, time, grad_value):  # type: ignore[no-untyped-def]
-            i = tuple(self.grid.index(state))
             direction = grad_value @ self.dyn.g(state)
-            u = jnp.where(direction >= 0, self.hi[i], self.lo[i])
-            return u, jnp.zeros((0,), state.dtype)
+            if self.lo.ndim == 1:  # the input box
+                lo, hi = self.lo, self.hi
+            else:  # a box per node
+                i = tuple(self.grid.index(state))
+                lo, hi = self.lo[i], self.hi[i]
+            return jnp.where(direction >= 0, hi, lo), jnp.zeros((0,), state.dtype)
 
         def partial_max_magnitudes(self, state, time, value, grad_value_box):  # type: ignore[no-untyped-def]
             return jnp.abs(self.dyn.f(state)) + jnp.abs(self.dyn.g(state)) @ self.bound
@@ -561,8 +563,8 @@ def refine(
     m = dynamics.m
     if control_bounds is None:
         box = dynamics.input_set
-        lo = jnp.broadcast_to(jnp.asarray(box.lo, l.dtype), (*grid.shape, m))
-        hi = jnp.broadcast_to(jnp.asarray(box.hi, l.dtype), (*grid.shape, m))
+        # one box for every node: `(m,)`, no per-node lookup in the Hamiltonian
+        lo, hi = jnp.asarray(box.lo, l.dtype), jnp.asarray(box.hi, l.dtype)
     else:
         lo_np, hi_np = (np.asarray(c) for c in control_bounds)
         box_lo, box_hi = np.asarray(dynamics.input_set.lo), np.asarray(dynamics.input_set.hi)
