@@ -44,8 +44,14 @@ def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: 
 
 
 @pytest.mark.parametrize(
-    "method", [pytest.param("exact", marks=pytest.mark.slow), "ellipsoid", "chebyshev"]
-)  # exact (28 s) runs with `make test-slow`: the same rate code as the other two
+    "method",
+    [
+        pytest.param("exact", marks=pytest.mark.slow),
+        "ellipsoid",
+        pytest.param("chebyshev", marks=pytest.mark.slow),
+    ],
+)  # exact (28 s) and chebyshev (~20 s) run with `make test-slow`: the same rate code as
+# the ellipsoid's, the default method
 def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> None:
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method=method, compute_radius=False)
     rng = np.random.default_rng(0)

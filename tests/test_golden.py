@@ -93,7 +93,9 @@ def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: flo
         assert status[k] != StepStatus.SOLVED and np.all(status[k + 1 :] == StepStatus.NOT_RUN)
 
 
-@pytest.mark.parametrize("scene", [1, 2, 3])
+@pytest.mark.parametrize(
+    "scene", [1, pytest.param(2, marks=pytest.mark.slow), pytest.param(3, marks=pytest.mark.slow)]
+)  # scenes 2 and 3 (~28 s each) run with `make test-slow`: the same sweep, other ranges
 def test_table1_sweeps_match_the_recorded_run_times(scene: int) -> None:
     draws = GOLDEN[f"table1_s{scene}_draws"]
     spec = {s.scene: s for s in SETUP.sc.table1.scenes}[scene]
