@@ -503,3 +503,18 @@ def test_reach_all_cases_figure(tmp_path, monkeypatch):
     assert s["cases"]["2"]["compatible_not_invariant_fraction"] > 0
     with pytest.raises(ValueError, match="case"):
         dubins.run(tmp_path / "x", case=4)
+
+
+def test_refine_takes_a_candidate_of_another_float_dtype():
+    """A float32 candidate with x64 on (or an integer one) is solved in JAX's default
+    float, like hj-reachability's grid; it used to end in a dtype error inside the solver."""
+    grid = _one_disc_grid(21, 12)
+    p = np.asarray(grid.states())[..., :2]
+    l = np.sum(p**2, axis=-1) - R_OBS**2
+    ref = refine(DubinsCar(), grid, l)
+    res = refine(DubinsCar(), grid, jnp.asarray(l, jnp.float32))
+    assert res.status == RefineStatus.CONVERGED
+    assert res.table.values.dtype == jnp.result_type(float)
+    np.testing.assert_allclose(
+        np.asarray(res.table.values), np.asarray(ref.table.values), atol=1e-5
+    )

@@ -437,7 +437,7 @@ class FSCBFQP(AbstractFilter):
                 )
             try:  # a family whose members come from the scene is checked at its first step
                 size = fs_cbf.size(None)
-            except Exception:
+            except (TypeError, KeyError, AttributeError, IndexError):
                 size = 1
             if size != 1:
                 raise ValueError(

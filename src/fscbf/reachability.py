@@ -534,8 +534,8 @@ def refine(
     - `on_slice(time, change)`: called after each slice (a progress bar).
 
     **Returns:** :class:`Refined`; its table is <= `candidate` everywhere. Runs eagerly in
-    the precision of `candidate` (float32 unless x64 is on); each slice is one compiled
-    hj-reachability step.
+    JAX's default float (float32 unless x64 is on; the candidate is cast to it); each
+    slice is one compiled hj-reachability step.
     """
     if not isinstance(dynamics, AbstractDynamics):
         raise TypeError(f"`dynamics` must be an fscbf model; got {type(dynamics).__name__}.")
@@ -558,8 +558,9 @@ def refine(
         raise ValueError(f"`max_time` ({max_time}) must be >= `slice_time` ({slice_time}).")
     if accuracy not in ACCURACIES:
         raise ValueError(f"`accuracy` must be one of {ACCURACIES}; got {accuracy!r}.")
-    dtype = jnp.asarray(l_np).dtype if np.issubdtype(l_np.dtype, np.floating) else None
-    l = jnp.asarray(l_np, dtype=dtype or jnp.result_type(float))
+    # JAX's default float: hj-reachability builds its grid in it, and its time loop
+    # needs the value in the grid's dtype
+    l = jnp.asarray(l_np, dtype=jnp.result_type(float))
     m = dynamics.m
     if control_bounds is None:
         box = dynamics.input_set
