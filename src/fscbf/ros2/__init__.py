@@ -1,0 +1,47 @@
+"""ROS 2: the FS-CBF safety filter as a node beside nav2, and a simulator node to try it.
+
+- `fscbf ros2 filter` (:class:`FilterNode`, a lifecycle node): nominal `Twist` in,
+  filtered `Twist` out, like nav2's `collision_monitor`, with the feasible-space state
+  (`DiagnosticArray`) and RViz markers; settings in :class:`FilterParams`. Its logic is
+  :class:`CommandFilter`, which needs no ROS.
+- `fscbf ros2 sim` (:class:`SimNode`): the hospital scene's robot, humans and map as
+  odometry, scan, humans, map and a nominal command (:class:`World`, no ROS needed).
+
+The nodes need the `[ros2]` extra (ROS 2's PyPI wheels: `pip install 'fscbf[ros2]'`);
+:class:`FilterParams`, :class:`CommandFilter` and :class:`World` do not.
+"""
+
+from typing import Any
+
+from ._core import OCCUPIED_THRESHOLD as OCCUPIED_THRESHOLD
+from ._core import Command as Command
+from ._core import CommandFilter as CommandFilter
+from ._core import Level as Level
+from ._core import polygon_vertices as polygon_vertices
+from ._core import scan_sectors as scan_sectors
+from ._params import FilterParams as FilterParams
+from ._params import ParameterError as ParameterError
+from ._params import SimParams as SimParams
+from ._world import World as World
+
+_NODES = {"FilterNode": "._filter_node", "SimNode": "._sim_node", "STATE_KEYS": "._filter_node"}
+
+
+def require() -> None:
+    """Raise `ImportError` saying how to install ROS 2's wheels when rclpy is missing."""
+    try:
+        import rclpy  # noqa: F401
+    except ImportError as e:
+        raise ImportError(
+            "fscbf.ros2's nodes need ROS 2's Python wheels: pip install 'fscbf[ros2]' "
+            f"(no Debian ROS install needed); importing rclpy failed: {e}"
+        ) from None
+
+
+def __getattr__(name: str) -> Any:
+    if name in _NODES:
+        import importlib
+
+        require()
+        return getattr(importlib.import_module(_NODES[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

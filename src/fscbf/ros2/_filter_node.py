@@ -1,0 +1,390 @@
+"""`fscbf ros2 filter`: the FS-CBF safety filter as a managed (lifecycle) ROS 2 node.
+
+The node sits where nav2's `collision_monitor` sits, last in the velocity pipeline: the
+nominal command in on `cmd_vel_in_topic`, the filtered one out on `cmd_vel_out_topic`.
+Its logic is :class:`fscbf.ros2.CommandFilter` (see there for the model, the sources and
+the faults); this module turns messages into its inputs and its commands into messages.
+
+- **configure**: the parameters are read and validated (a bad one fails the transition
+  with its name), the filter is built and its step compiled, topics are created;
+- **activate**: commands flow; a watchdog timer at `rate` Hz publishes zero velocity
+  while an input is stale or missing;
+- **deactivate**: one zero command, then silence; **cleanup** frees everything.
+
+Every nominal command is filtered at once (as collision_monitor does), so the latency
+from it to the command out is one filter step. After the command, the node publishes
+`state_topic` (`diagnostic_msgs/DiagnosticArray`, one status `fscbf_filter`; its values
+are listed in :data:`STATE_KEYS`) and `markers_topic` (`visualization_msgs/MarkerArray`:
+the feasible polygon of `(a, omega)` drawn around the robot, `marker_scale` metres per
+unit, the chosen and the nominal input, and the live obstacle and human centres).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PoseArray, Twist, TwistStamped
+from nav_msgs.msg import OccupancyGrid, Odometry
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import ColorRGBA, Float64MultiArray
+from visualization_msgs.msg import Marker, MarkerArray
+
+from ._core import Command, CommandFilter, polygon_vertices
+from ._params import FilterParams, ParameterError
+
+__all__ = ["STATE_KEYS", "FilterNode", "yaw_of"]
+
+#: the `KeyValue` keys of the state message, in order
+STATE_KEYS = (
+    "applied", "step_status", "reason", "v", "omega", "a", "a_ref", "omega_ref",
+    "volume", "volume_status", "chebyshev_margin", "margin_status", "fs_slack",
+    "fs_volume", "fs_row", "conflicts", "warnings", "step_time_us", "rejected",
+    "last_rejection",
+)  # fmt: skip
+
+_LEVEL = {0: DiagnosticStatus.OK, 1: DiagnosticStatus.WARN, 2: DiagnosticStatus.ERROR}
+
+
+def yaw_of(q: Any) -> float:
+    """The yaw (rad) of a `geometry_msgs/Quaternion`."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.9g}"
+    if isinstance(v, list):
+        return ", ".join(map(str, v))
+    return str(v)
+
+
+class FilterNode(LifecycleNode):
+    """The lifecycle node `fscbf_filter` (see the module docstring). Every
+    :class:`FilterParams` field is a read-only parameter of the same name."""
+
+    def __init__(self, name: str = FilterParams.NODE, **kwargs: Any):
+        super().__init__(name, **kwargs)
+        for f in FilterParams.fields():
+            default = f.default
+            self.declare_parameter(
+                f.name,
+                list(default) if isinstance(default, tuple) else default,
+                ParameterDescriptor(
+                    description=FilterParams.describe(f.name),
+                    read_only=True,
+                    dynamic_typing=True,  # [2, 6] in a file is an integer array
+                ),
+            )
+        self.core: CommandFilter | None = None
+        self.params: FilterParams | None = None
+        self.rejected = 0
+        self.last_rejection = ""
+        self.last_command: Command | None = None
+        self._entities: list[Any] = []
+        self._timer: Any = None
+        self._pub_cmd: Any = None
+        self._pub_state: Any = None
+        self._pub_markers: Any = None
+        self._active = False
+        self._stopped_reason = ""
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def read_params(self) -> FilterParams:
+        """The node's parameters, validated (raises :class:`ParameterError`)."""
+        values = {f.name: self.get_parameter(f.name).value for f in FilterParams.fields()}
+        return FilterParams.from_mapping(values, source=f"node {self.get_name()!r}")
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            p = self.params = self.read_params()
+            t0 = time.perf_counter()
+            self.core = CommandFilter(p)
+        except ParameterError as e:
+            self.get_logger().error(str(e))
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(
+            f"{p.controller} on the dynamic unicycle, compiled in "
+            f"{time.perf_counter() - t0:.1f} s; {p.cmd_vel_in_topic} -> {p.cmd_vel_out_topic}"
+        )
+        twist = TwistStamped if p.enable_stamped_cmd_vel else Twist
+        self._pub_cmd = self.create_lifecycle_publisher(twist, p.cmd_vel_out_topic, 10)
+        self._pub_state = self.create_lifecycle_publisher(DiagnosticArray, p.state_topic, 10)
+        self._pub_markers = self.create_lifecycle_publisher(MarkerArray, p.markers_topic, 10)
+        subs = [
+            (Odometry, p.odom_topic, self._on_odom, 10),
+            (twist, p.cmd_vel_in_topic, self._on_cmd, 10),
+            (PoseArray, p.humans_topic, self._on_humans, qos_profile_sensor_data),
+            (Float64MultiArray, p.humans_velocity_topic, self._on_human_vel, 10),
+        ]
+        if p.obstacle_source == "scan":
+            subs.append((LaserScan, p.scan_topic, self._on_scan, qos_profile_sensor_data))
+        elif p.obstacle_source == "map":
+            latched = QoSProfile(
+                depth=1,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                reliability=ReliabilityPolicy.RELIABLE,
+            )
+            subs.append((OccupancyGrid, p.map_topic, self._on_map, latched))
+        self._entities = [self.create_subscription(*s) for s in subs]
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        assert self.params is not None
+        self._active = True
+        self._timer = self.create_timer(1.0 / self.params.rate, self._on_watchdog)
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._pub_cmd is not None:
+            self._publish_command(0.0, 0.0)  # the last word: stand still
+        self._active = False
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        for s in self._entities:
+            self.destroy_subscription(s)
+        self._entities = []
+        for pub in (self._pub_cmd, self._pub_state, self._pub_markers):
+            if pub is not None:
+                self.destroy_lifecycle_publisher(pub)
+        self._pub_cmd = self._pub_state = self._pub_markers = None
+        self.core = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._active:
+            self.on_deactivate(state)
+        return TransitionCallbackReturn.SUCCESS
+
+    # ------------------------------------------------------------------ inputs
+
+    def _reject(self, why: str | None) -> None:
+        if why:
+            self.rejected += 1
+            self.last_rejection = why
+            self.get_logger().warning(f"rejected: {why}", throttle_duration_sec=1.0)
+
+    def _on_odom(self, msg: Odometry) -> None:
+        if self.core is None:
+            return
+        q, pos = msg.pose.pose.orientation, msg.pose.pose.position
+        why = self.core.odometry(
+            time.monotonic(),
+            msg.header.frame_id,
+            msg.child_frame_id,
+            pos.x,
+            pos.y,
+            yaw_of(q),
+            msg.twist.twist.linear.x,
+        )
+        self._reject(why)
+
+    def _on_scan(self, msg: LaserScan) -> None:
+        if self.core is None:
+            return
+        why = self.core.scan(
+            time.monotonic(),
+            msg.header.frame_id,
+            np.asarray(msg.ranges, dtype=float),
+            msg.angle_min,
+            msg.angle_increment,
+            msg.range_min,
+            msg.range_max,
+        )
+        self._reject(why)
+
+    def _on_map(self, msg: OccupancyGrid) -> None:
+        if self.core is None:
+            return
+        info, o = msg.info, msg.info.origin
+        why = self.core.occupancy(
+            time.monotonic(),
+            msg.header.frame_id,
+            np.asarray(msg.data, dtype=np.int16),
+            info.width,
+            info.height,
+            info.resolution,
+            (o.position.x, o.position.y, yaw_of(o.orientation)),
+        )
+        self._reject(why)
+
+    def _on_humans(self, msg: PoseArray) -> None:
+        if self.core is None:
+            return
+        pos = np.array([[q.position.x, q.position.y] for q in msg.poses], float).reshape(-1, 2)
+        self._reject(self.core.humans(time.monotonic(), msg.header.frame_id, pos))
+
+    def _on_human_vel(self, msg: Float64MultiArray) -> None:
+        if self.core is None:
+            return
+        self._reject(self.core.human_velocities(time.monotonic(), np.asarray(msg.data, float)))
+
+    def _on_cmd(self, msg: Twist | TwistStamped) -> None:
+        if self.core is None or not self._active:
+            return
+        tw = msg.twist if isinstance(msg, TwistStamped) else msg
+        why = self.core.nominal(time.monotonic(), tw.linear.x, tw.angular.z)
+        if why:
+            self._reject(why)
+            return
+        cmd = self.core.command(time.monotonic())
+        self._publish_command(cmd.v, cmd.omega)
+        self._report(cmd)
+
+    def _on_watchdog(self) -> None:
+        if self.core is None or not self._active:
+            return
+        cmd = self.core.watchdog(time.monotonic())
+        if cmd is None:
+            self._stopped_reason = ""
+            return
+        self._publish_command(0.0, 0.0)
+        if cmd.reason != self._stopped_reason:
+            self.get_logger().warning(f"stopping: {cmd.reason}")
+            self._stopped_reason = cmd.reason
+        self._report(cmd)
+
+    # ------------------------------------------------------------------ outputs
+
+    def _publish_command(self, v: float, omega: float) -> None:
+        assert self.params is not None
+        tw = Twist()
+        tw.linear.x, tw.angular.z = float(v), float(omega)
+        if self.params.enable_stamped_cmd_vel:
+            msg = TwistStamped()
+            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.header.frame_id = self.params.base_frame
+            msg.twist = tw
+            self._pub_cmd.publish(msg)
+        else:
+            self._pub_cmd.publish(tw)
+
+    def _report(self, cmd: Command) -> None:
+        assert self.core is not None and self.params is not None
+        cmd = self.core.measure(cmd)
+        self.last_command = cmd
+        stamp = self.get_clock().now().to_msg()
+        u_ref = cmd.u_ref if cmd.u_ref is not None else (math.nan, math.nan)
+        values = {
+            "applied": cmd.applied,
+            "step_status": cmd.status,
+            "reason": cmd.reason,
+            "v": cmd.v,
+            "omega": cmd.omega,
+            "a": cmd.a,
+            "a_ref": float(u_ref[0]),
+            "omega_ref": float(u_ref[1]),
+            "volume": cmd.volume,
+            "volume_status": cmd.volume_status,
+            "chebyshev_margin": cmd.margin,
+            "margin_status": cmd.margin_status,
+            "fs_slack": cmd.fs_slack,
+            "fs_volume": cmd.fs_volume,
+            "fs_row": cmd.fs_row,
+            "conflicts": cmd.conflicts,
+            "warnings": cmd.warnings,
+            "step_time_us": cmd.step_s * 1e6,
+            "rejected": self.rejected,
+            "last_rejection": self.last_rejection,
+        }
+        status = DiagnosticStatus(
+            level=_LEVEL[int(cmd.level)],
+            name=self.get_name(),
+            message=cmd.reason or f"{cmd.status}: {cmd.applied}",
+            hardware_id=self.params.controller,
+            values=[KeyValue(key=k, value=_fmt(values[k])) for k in STATE_KEYS],
+        )
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = stamp
+        self._pub_state.publish(arr)
+        self._pub_markers.publish(self._markers(cmd, stamp))
+
+    def _markers(self, cmd: Command, stamp: Any) -> MarkerArray:
+        p = self.params
+        assert p is not None
+        s = p.marker_scale
+        ok = cmd.applied == "filter"
+        out = MarkerArray()
+
+        def marker(mid: int, ns: str, kind: int, frame: str) -> Marker:
+            m = Marker()
+            m.header.stamp, m.header.frame_id = stamp, frame
+            m.ns, m.id, m.type, m.action = ns, mid, kind, Marker.ADD
+            m.pose.orientation.w = 1.0
+            return m
+
+        poly = marker(0, "feasible_polygon", Marker.LINE_STRIP, p.base_frame)
+        poly.scale.x = 0.01
+        poly.color = ColorRGBA(r=0.1, g=0.8, b=0.2, a=1.0) if ok else ColorRGBA(r=0.9, a=1.0)
+        if cmd.A is not None:
+            V = polygon_vertices(cmd.A, cmd.b, cmd.mask)
+            pts = [Point(x=float(a * s), y=float(w * s)) for a, w in V]
+            poly.points = [*pts, pts[0]] if pts else []
+        if not poly.points:
+            poly.action = Marker.DELETE
+        out.markers.append(poly)
+        uu = marker(1, "inputs", Marker.SPHERE_LIST, p.base_frame)
+        uu.scale.x = uu.scale.y = uu.scale.z = 0.03
+        if cmd.u_ref is not None:
+            uu.points = [
+                Point(x=float(cmd.a * s), y=float(cmd.omega * s)),
+                Point(x=float(cmd.u_ref[0] * s), y=float(cmd.u_ref[1] * s)),
+            ]
+            uu.colors = [ColorRGBA(b=1.0, a=1.0), ColorRGBA(r=0.6, g=0.6, b=0.6, a=1.0)]
+        else:
+            uu.action = Marker.DELETE
+        out.markers.append(uu)
+        obs = marker(2, "constraint_points", Marker.SPHERE_LIST, p.world_frame)
+        obs.scale.x = obs.scale.y = obs.scale.z = 0.08
+        obs.color = ColorRGBA(r=1.0, g=0.5, a=1.0)
+        if cmd.points is not None and len(cmd.points):
+            obs.points = [Point(x=float(x), y=float(y)) for x, y in cmd.points]
+        else:
+            obs.action = Marker.DELETE
+        out.markers.append(obs)
+        return out
+
+
+def _stop_on_sigterm() -> None:
+    import signal
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def main(args: list[str] | None = None, autostart: bool = True) -> None:
+    """Run the node until Ctrl-C or SIGTERM (ROS arguments in `args`, e.g. `--ros-args
+    --params-file F`); `autostart` configures and activates it (nav2's lifecycle manager
+    would otherwise). On the way out it publishes one zero command (rclpy's own signal
+    handler is off, so the context is still up for it)."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    _stop_on_sigterm()
+    node = FilterNode()
+    try:
+        if autostart:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise SystemExit("fscbf_filter: configure failed (see the error above)")
+            node.trigger_activate()
+        rclpy.spin(node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if node._active:
+            node.trigger_deactivate()  # publishes the zero command
+        node.destroy_node()
+        rclpy.try_shutdown()
