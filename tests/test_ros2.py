@@ -1,0 +1,586 @@
+"""fscbf.ros2: the safety filter node and the simulator node (issue 14).
+
+The logic (:class:`CommandFilter`) is checked against the library's own controllers,
+built here from the documented model, and brute-force references; the nodes run on a
+real ROS 2 graph (rclpy from PyPI) on this host only
+(`ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`, a per-process `ROS_DOMAIN_ID`).
+"""
+
+import math
+import os
+import time
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import rclpy
+from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+import fscbf
+from fscbf.barriers import GroupCircle, StateBounds
+from fscbf.dynamics import DynamicUnicycle
+from fscbf.navigation import RangeSensor, floor_plan
+from fscbf.ros2 import (
+    CommandFilter,
+    FilterParams,
+    ParameterError,
+    SimParams,
+    polygon_vertices,
+    scan_sectors,
+)
+
+# a ROS graph of this process only: nodes of other test workers or machines never meet
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+
+BASE = dict(obstacle_source="scan", precision="float64")
+
+
+# ---------------------------------------------------------------- references
+
+
+def library_filter(p: FilterParams):
+    """The controller the node documents, built from the library's public API."""
+    dyn = DynamicUnicycle(input_set=fscbf.Box(jnp.asarray(p.input_lo), jnp.asarray(p.input_hi)))
+    r = p.robot_radius
+    cbfs = (
+        fscbf.HOCBF(GroupCircle("hits", r + p.obstacle_margin), p.obstacle_alphas),
+        fscbf.HOCBF(GroupCircle("humans", r + p.human_radius + p.human_margin), p.human_alphas),
+        fscbf.HOCBF(StateBounds(3, -p.max_speed, p.max_speed), (p.speed_alpha,)),
+    )
+    if p.controller == "cbf-qp":
+        return fscbf.CBFQP(dyn, cbfs)
+    return fscbf.FSCBFQP(
+        dyn, cbfs, method=p.method, alpha_v=p.alpha_v, epsilon=p.epsilon, penalty=p.penalty
+    )
+
+
+def sectors_reference(ranges, angle_min, inc, rmin, rmax, S):
+    """Nearest valid return per sector by brute force (angular distance to the centre)."""
+    best = [(math.inf, None)] * S
+    for i, r in enumerate(ranges):
+        if not (math.isfinite(r) and rmin <= r <= rmax):
+            continue
+        th = angle_min + i * inc
+        for k in range(S):
+            c = 2 * math.pi * k / S
+            dist = abs((th - c + math.pi) % (2 * math.pi) - math.pi)
+            if dist < math.pi / S and r < best[k][0]:
+                best[k] = (r, th)
+    pts = np.array([[r * math.cos(t), r * math.sin(t)] if t is not None else [0, 0]
+                    for r, t in best])  # fmt: skip
+    return pts, np.array([t is not None for _, t in best])
+
+
+def scene_inputs(rng, n_humans=4):
+    """A random scan (NaN, inf, out-of-range beams included), pose and humans."""
+    ranges = rng.uniform(0.3, 4.0, 360)
+    ranges[rng.random(360) < 0.2] = np.inf
+    ranges[rng.random(360) < 0.05] = np.nan
+    x = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-np.pi, np.pi), 0.1])
+    humans = x[None, :2] + rng.uniform(-3, 3, (n_humans, 2))
+    vel = rng.uniform(-0.5, 0.5, (n_humans, 2))
+    return ranges, x, humans, vel
+
+
+def feed(cf: CommandFilter, now, ranges, x, humans, vel, v_ref, omega_ref):
+    assert cf.odometry(now, "odom", "base_link", *x) is None
+    assert cf.scan(now, "base_link", ranges, 0.0, np.deg2rad(1.0), 0.12, 3.5) is None
+    assert cf.humans(now, "odom", humans) is None
+    assert cf.human_velocities(now, vel.reshape(-1)) is None
+    assert cf.nominal(now, v_ref, omega_ref) is None
+
+
+def expected_env(p, ranges, x, humans, vel, f32=False):
+    """The scene the node should build; `f32`: from a LaserScan's float32 fields."""
+    inc, rmin = np.deg2rad(1.0), 0.12
+    if f32:
+        ranges = np.asarray(ranges, np.float32).astype(float)
+        inc, rmin = float(np.float32(inc)), float(np.float32(rmin))
+    body, seen = sectors_reference(ranges, 0.0, inc, rmin, min(3.5, p.max_range), p.sectors)
+    c, s = math.cos(x[2]), math.sin(x[2])
+    R = np.array([[c, -s], [s, c]])
+    hits = x[:2] + body @ R.T
+    K = p.max_humans
+    d = np.linalg.norm(humans - x[:2], axis=1)
+    order = [i for i in np.argsort(d) if d[i] <= p.sensing_range][:K]
+    pos, hv, act = np.zeros((K, 2)), np.zeros((K, 2)), np.zeros(K, bool)
+    pos[: len(order)], hv[: len(order)], act[: len(order)] = humans[order], vel[order], True
+    return fscbf.Env(0.0, hits=fscbf.Group(hits, None, seen), humans=fscbf.Group(pos, hv, act))
+
+
+# ---------------------------------------------------------------- parameters
+
+
+def test_parameters_round_trip_through_a_ros_parameter_file(tmp_path):
+    assert list(FilterParams().problems()) == [] and list(SimParams().problems()) == []
+    f = tmp_path / "p.yaml"
+    f.write_text(FilterParams(controller="cbf-qp", sectors=8).to_yaml())
+    assert FilterParams.from_yaml(f) == FilterParams(controller="cbf-qp", sectors=8)
+    # `/**` applies to every node; the node's own section wins
+    f.write_text(
+        "/**:\n  ros__parameters:\n    rate: 50\n    sectors: 6\n"
+        "fscbf_filter:\n  ros__parameters:\n    sectors: 24\n    obstacle_alphas: [1, 3]\n"
+    )
+    p = FilterParams.from_yaml(f)
+    assert (p.rate, p.sectors, p.obstacle_alphas) == (50.0, 24, (1.0, 3.0))
+
+
+@pytest.mark.parametrize(
+    "text, name",
+    [
+        ("robot_radiuss: 0.2", "robot_radiuss"),  # a typo ROS itself would ignore
+        ("controller: 3", "controller"),
+        ("controller: mpc", "controller"),
+        ("source_timeout: -1.0", "source_timeout"),
+        ("obstacle_alphas: [2.0]", "obstacle_alphas"),
+        ("method: monte_carlo", "method"),
+        ("input_lo: [1.0, -3.0]", "input_lo"),
+        ("cmd_vel_out_topic: cmd_vel_smoothed", "cmd_vel_out_topic"),
+        ("enable_stamped_cmd_vel: 1", "enable_stamped_cmd_vel"),
+    ],
+)
+def test_a_bad_parameter_is_refused_by_name(tmp_path, text, name):
+    f = tmp_path / "p.yaml"
+    f.write_text(f"fscbf_filter:\n  ros__parameters:\n    {text}\n")
+    with pytest.raises(ParameterError, match=f"'{name}'"):
+        FilterParams.from_yaml(f)
+
+
+def test_cli_prints_loadable_defaults_and_refuses_a_bad_file(tmp_path):
+    from typer.testing import CliRunner
+
+    from fscbf.cli import app
+
+    runner = CliRunner()
+    for node, schema in (("filter", FilterParams), ("sim", SimParams)):
+        res = runner.invoke(app, ["ros2", "params", node])
+        assert res.exit_code == 0, res.output
+        f = tmp_path / f"{node}.yaml"
+        f.write_text(res.output)
+        assert schema.from_yaml(f) == schema()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("fscbf_filter:\n  ros__parameters:\n    rate: 0\n")
+    res = runner.invoke(app, ["ros2", "filter", "--params", str(bad)])
+    assert res.exit_code == 2 and "'rate'" in res.output
+
+
+# ---------------------------------------------------------------- geometry of the inputs
+
+
+def test_scan_sectors_match_a_brute_force_reference():
+    rng = np.random.default_rng(0)
+    for S in (12, 7):
+        ranges = rng.uniform(0.05, 5.0, 500)
+        ranges[rng.random(500) < 0.3] = np.inf
+        ranges[rng.random(500) < 0.1] = np.nan
+        amin, inc = -2.9, 5.7 / 499
+        pts, seen = scan_sectors(ranges, amin, inc, 0.1, 3.5, S)
+        ref_pts, ref_seen = sectors_reference(ranges, amin, inc, 0.1, 3.5, S)
+        np.testing.assert_array_equal(seen, ref_seen)
+        np.testing.assert_allclose(pts, ref_pts, atol=1e-12)
+    # nothing valid: no sector seen
+    _, seen = scan_sectors(np.full(10, np.nan), 0.0, 0.1, 0.1, 3.5, 12)
+    assert not seen.any()
+
+
+def test_polygon_vertices_match_scipy():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        k = int(rng.integers(1, 6))
+        A = np.concatenate([np.eye(2), -np.eye(2), rng.normal(size=(k, 2))])
+        b = np.concatenate([np.full(4, 2.0), rng.uniform(0.2, 1.5, k)])
+        mask = np.ones(len(b), bool)
+        mask[4 + int(rng.integers(0, k))] = rng.random() < 0.5
+        V = polygon_vertices(A, b, mask)
+        hs = HalfspaceIntersection(np.c_[A[mask], -b[mask]], np.zeros(2))
+        hull = ConvexHull(hs.intersections)
+        assert len(V) == len(hull.vertices)
+        x, y = V[:, 0], V[:, 1]
+        area = 0.5 * (x @ np.roll(y, -1) - y @ np.roll(x, -1))
+        assert area > 0  # counter-clockwise
+        np.testing.assert_allclose(area, hull.volume, rtol=1e-10)
+    # an empty polygon has no vertices
+    A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    assert polygon_vertices(A, np.array([-1.0, -1.0, 1.0, 1.0]), np.ones(4, bool)).shape == (0, 2)
+
+
+# ---------------------------------------------------------------- the node's logic
+
+
+@pytest.mark.parametrize("controller", ["fs-cbf-qp", "cbf-qp"])
+def test_command_equals_the_library_controller(controller):
+    p = FilterParams(controller=controller, **BASE)
+    cf = CommandFilter(p)
+    ctrl = library_filter(p)
+    step = eqx.filter_jit(ctrl.step)
+    state = ctrl.init(0.0, jnp.zeros(4), expected_env(p, *scene_inputs(np.random.default_rng(9))))
+    rng = np.random.default_rng(2)
+    v_pub = None
+    for k in range(4):
+        ranges, x, humans, vel = scene_inputs(rng)
+        v_ref, omega_ref = rng.uniform(-0.3, 0.3), rng.uniform(-1, 1)
+        feed(cf, float(k), ranges, x, humans, vel, v_ref, omega_ref)
+        cmd = cf.command(float(k))
+        # open loop: the speed is the last published one, odometry's before the first
+        xs = x.copy()
+        if v_pub is not None:
+            xs[3] = v_pub
+        np.testing.assert_array_equal(cmd.x, xs)
+        env = expected_env(p, ranges, xs, humans, vel)
+        u_ref = np.array([p.nominal_gain * (v_ref - xs[3]), omega_ref])
+        res, state = step(state, 0.0, jnp.asarray(xs), env, jnp.asarray(u_ref))
+        assert cmd.status == fscbf.StepStatus(int(res.status)).name
+        if cmd.status == "SOLVED":
+            u = np.asarray(res.u)
+            assert cmd.applied == "filter"
+            np.testing.assert_allclose([cmd.a, cmd.omega], u, rtol=1e-12, atol=1e-12)
+            v = np.clip(xs[3] + u[0] / p.rate, -p.max_speed, p.max_speed)
+            np.testing.assert_allclose(cmd.v, v, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(cmd.A, np.asarray(res.polytope.A), atol=1e-12)
+        v_pub = cmd.v
+        cmd = cf.measure(cmd)
+        P = res.polytope
+        np.testing.assert_allclose(cmd.volume, float(fscbf.volume(P, "exact")), rtol=1e-9)
+        np.testing.assert_allclose(cmd.margin, float(fscbf.chebyshev_ball(P).radius), rtol=1e-9)
+
+
+def _infeasible(cf, now=0.0):
+    # at 1 m/s, 0.30 m from a wall with a 0.25 m safe distance: braking at 3 m/s^2
+    # cannot keep the second-order wall condition (see the row names below)
+    ranges = np.full(360, np.inf)
+    ranges[0] = 0.30
+    cf.odometry(now, "odom", "base_link", 0.0, 0.0, 0.0, 1.0)
+    cf.scan(now, "base_link", ranges, 0.0, np.deg2rad(1.0), 0.12, 3.5)
+    cf.humans(now, "odom", np.zeros((0, 2)))
+    cf.human_velocities(now, [])
+    cf.nominal(now, 1.0, 0.3)
+    return cf.command(now)
+
+
+def test_an_infeasible_step_brakes_and_names_the_conflicting_rows():
+    # the CBF-QP: the same rows, conflict and fallback as the FS-CBF-QP's, compiled faster
+    kw = dict(controller="cbf-qp", max_speed=1.5, velocity_feedback="closed_loop", **BASE)
+    p = FilterParams(**kw)
+    cf = CommandFilter(p)
+    cmd = _infeasible(cf)
+    assert cmd.status == "INFEASIBLE" and cmd.applied == "brake"
+    assert "wall 0deg" in cmd.conflicts and "a >= min" in cmd.conflicts
+    np.testing.assert_allclose([cmd.a, cmd.v, cmd.omega], [-3.0, 1.0 - 3.0 / p.rate, 0.0])
+    assert "INFEASIBLE" in cmd.reason and cmd.level == 2
+    # measured after: the polygon is empty, its Chebyshev margin negative
+    cmd = cf.measure(cmd)
+    assert cmd.margin < 0 and cmd.margin_status == "EMPTY" and cmd.volume == 0
+    # "hold": the last solved command again
+    cf = CommandFilter(FilterParams(**{**kw, "on_infeasible": "hold"}))
+    ranges = np.full(360, np.inf)
+    cf.odometry(0.0, "odom", "base_link", 0.0, 0.0, 0.0, 0.2)
+    cf.scan(0.0, "base_link", ranges, 0.0, np.deg2rad(1.0), 0.12, 3.5)
+    cf.humans(0.0, "odom", np.zeros((0, 2)))
+    cf.nominal(0.0, 0.25, 0.1)
+    ok = cf.command(0.0)
+    assert ok.applied == "filter"
+    held = _infeasible(cf)
+    assert held.applied == "hold" and (held.v, held.omega) == (ok.v, ok.omega)
+
+
+def test_malformed_input_is_rejected_and_stale_input_stops():
+    p = FilterParams(controller="cbf-qp", **BASE)
+    cf = CommandFilter(p)
+    assert cf.watchdog(0.0).reason.startswith("no odometry received yet")
+    assert "not finite" in cf.odometry(0.0, "odom", "base_link", np.nan, 0, 0, 0)
+    assert "expected 'odom'" in cf.odometry(0.0, "map", "base_link", 0, 0, 0, 0)
+    ok = np.full(360, 2.0)
+    assert cf.scan(0.0, "base_link", [], 0.0, 0.1, 0.1, 3.5) == "empty scan (no ranges)"
+    assert "negative" in cf.scan(0.0, "base_link", [-1.0, 2.0], 0.0, 0.1, 0.1, 3.5)
+    assert "base_frame" in cf.scan(0.0, "laser", ok, 0.0, 0.1, 0.1, 3.5)
+    assert "not finite" in cf.humans(0.0, "odom", [[np.nan, 0.0]])
+    assert "not finite" in cf.nominal(0.0, np.inf, 0.0)
+    # a rejected message leaves the previous one in use
+    feed(cf, 0.0, ok, np.zeros(4), np.ones((1, 2)) * 5, np.zeros((1, 2)), 0.2, 0.0)
+    cf.odometry(0.1, "odom", "base_link", np.nan, 0, 0, 0)
+    assert cf.command(0.1).applied == "filter"
+    # stale inputs: a stop with the reason, for each source
+    assert cf.watchdog(0.5) is None
+    stop = cf.watchdog(0.51)
+    assert (stop.v, stop.omega, stop.applied) == (0.0, 0.0, "stop")
+    assert "odometry is 0.51 s old (> source_timeout 0.5 s)" in stop.reason
+    cf.odometry(0.6, "odom", "base_link", 0, 0, 0, 0)
+    cf.humans(0.6, "odom", [[5.0, 5.0]])
+    cf.nominal(0.6, 0.2, 0.0)
+    assert cf.command(0.6).reason.startswith("scan is 0.60 s old")
+    # velocities that do not match the poses: humans taken as standing still, said so
+    cf.scan(0.6, "base_link", ok, 0.0, np.deg2rad(1.0), 0.1, 3.5)
+    cf.humans(0.6, "odom", [[1.0, 0.0], [0.0, 1.0]])
+    cmd = cf.command(0.6)
+    assert cmd.applied == "filter" and "velocities missing" in cmd.warnings[0]
+
+
+def test_map_source_sees_the_walls_the_hospital_sensor_sees():
+    grid = floor_plan()
+    p = FilterParams(
+        controller="cbf-qp", obstacle_source="map", precision="float64", use_humans=False
+    )
+    cf = CommandFilter(p)
+    H, W = grid.shape
+    data = np.asarray(grid.values).reshape(-1)
+    assert cf.occupancy(0.0, "odom", data, W, H, grid.resolution, grid.origin) is None
+    x = np.array([5.0, 3.2, 0.3, 0.0])
+    env, points, _, _ = cf.scene(x)
+    np.testing.assert_allclose(points, np.asarray(env["hits"].positions)[env["hits"].active])
+    sensor = RangeSensor.on(grid, DynamicUnicycle(), num_rays=p.sectors, max_range=p.max_range)
+    ref = sensor.hits(jnp.asarray(x))
+    np.testing.assert_array_equal(env["hits"].active, ref.active)
+    np.testing.assert_allclose(env["hits"].positions, ref.positions, atol=1e-12)
+    assert ref.active.sum() >= 2  # walls seen: not a vacuous comparison
+    assert "origin yaw" in cf.occupancy(0.0, "odom", data, W, H, grid.resolution, (0, 0, 0.1))
+    assert "cells" in cf.occupancy(0.0, "odom", data[:-1], W, H, grid.resolution, grid.origin)
+
+
+def test_float64_without_x64_is_a_parameter_error(monkeypatch):
+    import jax
+
+    monkeypatch.setattr(jax.config, "read", lambda name: False)
+    with pytest.raises(ParameterError, match="'precision'"):
+        CommandFilter(FilterParams())
+
+
+# ---------------------------------------------------------------- real ROS 2 nodes
+
+
+@pytest.fixture
+def ros():
+    """A private rclpy context and executor; every node made with it is destroyed after."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    nodes = []
+
+    def add(node):
+        nodes.append(node)
+        ex.add_node(node)
+        return node
+
+    def spin(until, timeout):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.005)
+            if until():
+                return True
+        return until()
+
+    yield ctx, add, spin
+    for n in nodes:
+        ex.remove_node(n)
+        n.destroy_node()
+    ex.shutdown()
+    rclpy.shutdown(context=ctx)
+
+
+def _overrides(params: dict):
+    from rclpy.parameter import Parameter
+
+    return [Parameter(k, value=list(v) if isinstance(v, tuple) else v) for k, v in params.items()]
+
+
+def _filter_node(ctx, add, **params):
+    from fscbf.ros2 import FilterNode
+
+    node = add(FilterNode(context=ctx, parameter_overrides=_overrides(params)))
+    return node
+
+
+def test_sim_and_filter_nodes_drive_the_hospital_without_a_collision(ros):
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    from fscbf.ros2 import SimNode
+
+    ctx, add, spin = ros
+    sim = add(
+        SimNode(
+            context=ctx,
+            start=(5.0, 3.2),
+            goal=(5.0, 8.0),
+            parameter_overrides=_overrides({"humans": 3, "seed": 1}),
+        )
+    )
+    node = _filter_node(ctx, add, precision="float64")
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    node.trigger_activate()
+    x0 = sim.world.x.copy()
+    spin(lambda: sim.world.t > 5.0, timeout=30.0)
+    w = sim.world
+    assert sim.commands > 60  # the filter answered nearly every tick (100 ticks)
+    assert np.linalg.norm(w.x[:2] - x0[:2]) > 0.5  # it drove
+    assert not w.collided, (w.min_clearance, w.min_human_distance)
+    assert node.rejected == 0 and node.last_command.applied == "filter"
+    node.trigger_deactivate()
+
+
+class _Driver:
+    """A node that publishes the filter's inputs and records what comes back."""
+
+    def __init__(self, ctx, add):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray, Twist
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import LaserScan
+        from std_msgs.msg import Float64MultiArray
+
+        self.node = n = add(rclpy.create_node("driver", context=ctx))
+        self.odom = n.create_publisher(Odometry, "odom", 10)
+        self.scan = n.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
+        self.humans = n.create_publisher(PoseArray, "humans", qos_profile_sensor_data)
+        self.hvel = n.create_publisher(Float64MultiArray, "humans/velocities", 10)
+        self.cmd = n.create_publisher(Twist, "cmd_vel_smoothed", 10)
+        self.out, self.state = [], []
+        n.create_subscription(Twist, "cmd_vel", lambda m: self.out.append((time.monotonic(), m)),
+                              10)  # fmt: skip
+        n.create_subscription(DiagnosticArray, "fscbf/state", self.state.append, 10)
+
+    def inputs(self, x, ranges, humans, vel, odom_x=None):
+        from geometry_msgs.msg import Pose, PoseArray
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import LaserScan
+        from std_msgs.msg import Float64MultiArray
+
+        o = Odometry()
+        o.header.frame_id, o.child_frame_id = "odom", "base_link"
+        ox = x if odom_x is None else odom_x
+        o.pose.pose.position.x, o.pose.pose.position.y = float(ox[0]), float(ox[1])
+        o.pose.pose.orientation.z = math.sin(ox[2] / 2)
+        o.pose.pose.orientation.w = math.cos(ox[2] / 2)
+        o.twist.twist.linear.x = float(ox[3])
+        self.odom.publish(o)
+        s = LaserScan()
+        s.header.frame_id = "base_link"
+        s.angle_min, s.angle_increment = 0.0, float(np.deg2rad(1.0))  # float32 fields
+        s.range_min, s.range_max = 0.12, 3.5
+        s.ranges = [float(r) for r in ranges]
+        self.scan.publish(s)
+        a = PoseArray()
+        a.header.frame_id = "odom"
+        for hx, hy in humans:
+            q = Pose()
+            q.position.x, q.position.y = float(hx), float(hy)
+            a.poses.append(q)
+        self.humans.publish(a)
+        self.hvel.publish(Float64MultiArray(data=vel.reshape(-1).tolist()))
+
+    def nominal(self, v, omega):
+        from geometry_msgs.msg import Twist
+
+        t = Twist()
+        t.linear.x, t.angular.z = float(v), float(omega)
+        self.cmd.publish(t)
+        return time.monotonic()
+
+    def values(self, k=-1):
+        return {kv.key: kv.value for kv in self.state[k].status[0].values}
+
+
+def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    ctx, add, spin = ros
+    node = _filter_node(ctx, add, precision="float64", velocity_feedback="closed_loop")
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    node.trigger_activate()
+    drv = _Driver(ctx, add)
+    p = node.params
+    ctrl = library_filter(p)
+    rng = np.random.default_rng(5)
+    ranges, x, humans, vel = scene_inputs(rng)
+    x[3] = 0.15
+    # the yaw as it arrives: through the odometry's quaternion
+    x[2] = math.atan2(2 * math.sin(x[2] / 2) * math.cos(x[2] / 2), 1 - 2 * math.sin(x[2] / 2) ** 2)
+    step = eqx.filter_jit(ctrl.step)
+
+    def connected():
+        drv.inputs(x, ranges, humans, vel)
+        spin(lambda: False, 0.02)
+        return (
+            node.core._odom is not None
+            and node.core._scan is not None
+            and (node.core._humans is not None and node.core._human_vel is not None)
+        )
+
+    assert spin(connected, timeout=10.0)
+    # the same numbers as the library's controller on the same state (closed loop: v from
+    # odometry), warm-started along the steps exactly as the node's
+    state = ctrl.init(0.0, jnp.asarray(x), expected_env(p, ranges, x, humans, vel, f32=True))
+    for k in range(3):
+        v_ref, omega_ref = 0.2 + 0.02 * k, -0.4 + 0.3 * k
+        drv.inputs(x, ranges, humans, vel)
+        spin(lambda: False, 0.05)
+        n_out = len(drv.out)
+        drv.nominal(v_ref, omega_ref)
+        assert spin(lambda n=n_out: len(drv.out) > n and drv.state, timeout=5.0)
+        got = drv.out[-1][1]
+        env = expected_env(p, ranges, x, humans, vel, f32=True)
+        u_ref = jnp.asarray([p.nominal_gain * (v_ref - x[3]), omega_ref])
+        res, state = step(state, 0.0, jnp.asarray(x), env, u_ref)
+        assert int(res.status) == 0
+        u = np.asarray(res.u)
+        v = np.clip(x[3] + u[0] / p.rate, -p.max_speed, p.max_speed)
+        np.testing.assert_allclose([got.linear.x, got.angular.z], [v, u[1]], rtol=1e-12, atol=1e-12)
+    spin(lambda: drv.values()["step_status"] == "SOLVED", timeout=2.0)
+    vals = drv.values()
+    assert vals["applied"] == "filter" and float(vals["volume"]) > 0
+    assert float(vals["chebyshev_margin"]) > 0 and float(vals["step_time_us"]) > 0
+    # NaN odometry and an empty scan: rejected, counted, the node keeps filtering
+    bad = x.copy()
+    bad[0] = np.nan
+    drv.inputs(x, ranges, humans, vel, odom_x=bad)
+    assert spin(lambda: node.rejected >= 1, timeout=5.0)
+    drv.scan.publish(_empty_scan())
+    assert spin(lambda: node.rejected >= 2, timeout=5.0)
+    assert "empty scan" in node.last_rejection
+    drv.inputs(x, ranges, humans, vel)
+    t_last = time.monotonic()  # the last odometry, scan and humans
+    spin(lambda: False, 0.05)
+    n_out = len(drv.out)
+    drv.nominal(0.2, 0.0)
+    assert spin(lambda: len(drv.out) > n_out, timeout=5.0)
+    assert drv.out[-1][1].linear.x > 0 and node.last_command.applied == "filter"
+    # the watchdog: no more odometry -> zero velocity within one period after the timeout
+    drv.scan.publish(_empty_scan())  # (still rejected; the last good scan ages as well)
+
+    def stopped():
+        drv.nominal(0.2, 0.0)  # the planner keeps commanding
+        return bool(drv.state) and "odometry is" in drv.values()["reason"]
+
+    assert spin(stopped, timeout=5.0)
+    first_zero = next(t for t, m in drv.out if t > t_last
+                      and m.linear.x == 0.0 and m.angular.z == 0.0)  # fmt: skip
+    # (the filter received the odometry after t_last, so "late" is measured generously)
+    assert p.source_timeout <= first_zero - t_last <= p.source_timeout + 1.0 / p.rate + 0.05
+    assert node.last_command.applied == "stop"
+    assert drv.state[-1].status[0].level == b"\x02"
+    # deactivating publishes a last zero command
+    n_out = len(drv.out)
+    node.trigger_deactivate()
+    spin(lambda: len(drv.out) > n_out, timeout=2.0)
+    assert drv.out[-1][1].linear.x == 0.0
+
+
+def _empty_scan():
+    from sensor_msgs.msg import LaserScan
+
+    s = LaserScan()
+    s.header.frame_id = "base_link"
+    s.angle_increment, s.range_max = 0.1, 3.5
+    return s
+
+
+def test_configure_fails_on_a_bad_parameter_and_the_node_lives_on(ros):
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    ctx, add, _ = ros
+    node = _filter_node(ctx, add, controller="mpc")
+    assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    assert node.core is None
