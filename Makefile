@@ -33,10 +33,12 @@ bench: $(STAMP)
 	$(BIN)/fscbf --no-cache bench --json results/bench/bench.json
 	$(BIN)/python benchmarks/bench_compile.py --json results/bench/compile.json
 	$(BIN)/python benchmarks/bench_hospital.py --json results/bench/hospital.json
+	$(BIN)/python benchmarks/bench_ros2.py --duration 60 --json results/bench/ros2.json
 
 # the suite at small sizes, under a minute (CI runs it after the tests)
 bench-quick: $(STAMP)
 	$(BIN)/fscbf --no-cache bench --quick --json results/bench/bench-quick.json
+	$(BIN)/python benchmarks/bench_ros2.py --duration 5 --json results/bench/ros2-quick.json
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

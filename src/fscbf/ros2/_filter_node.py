@@ -241,7 +241,8 @@ class FilterNode(LifecycleNode):
             self._reject(why)
             return
         cmd = self.core.command(time.monotonic())
-        self._publish_command(cmd.v, cmd.omega)
+        stamp = msg.header.stamp if isinstance(msg, TwistStamped) else None
+        self._publish_command(cmd.v, cmd.omega, stamp)
         self._report(cmd)
 
     def _on_watchdog(self) -> None:
@@ -259,13 +260,15 @@ class FilterNode(LifecycleNode):
 
     # ------------------------------------------------------------------ outputs
 
-    def _publish_command(self, v: float, omega: float) -> None:
+    def _publish_command(self, v: float, omega: float, stamp: Any = None) -> None:
+        """The command out; a stamped one carries the stamp of the nominal command it
+        answers (so latency can be traced end to end), a watchdog stop the time now."""
         assert self.params is not None
         tw = Twist()
         tw.linear.x, tw.angular.z = float(v), float(omega)
         if self.params.enable_stamped_cmd_vel:
             msg = TwistStamped()
-            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.header.stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
             msg.header.frame_id = self.params.base_frame
             msg.twist = tw
             self._pub_cmd.publish(msg)
