@@ -423,9 +423,9 @@ def test_sim_and_filter_nodes_drive_the_hospital_without_a_collision(ros):
 class _Driver:
     """A node that publishes the filter's inputs and records what comes back."""
 
-    def __init__(self, ctx, add):
+    def __init__(self, ctx, add, stamped=False):
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseArray, Twist
+        from geometry_msgs.msg import PoseArray, Twist, TwistStamped
         from nav_msgs.msg import Odometry
         from rclpy.qos import qos_profile_sensor_data
         from sensor_msgs.msg import LaserScan
@@ -436,9 +436,10 @@ class _Driver:
         self.scan = n.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
         self.humans = n.create_publisher(PoseArray, "humans", qos_profile_sensor_data)
         self.hvel = n.create_publisher(Float64MultiArray, "humans/velocities", 10)
-        self.cmd = n.create_publisher(Twist, "cmd_vel_smoothed", 10)
+        twist = TwistStamped if stamped else Twist
+        self.cmd = n.create_publisher(twist, "cmd_vel_smoothed", 10)
         self.out, self.state = [], []
-        n.create_subscription(Twist, "cmd_vel", lambda m: self.out.append((time.monotonic(), m)),
+        n.create_subscription(twist, "cmd_vel", lambda m: self.out.append((time.monotonic(), m)),
                               10)  # fmt: skip
         n.create_subscription(DiagnosticArray, "fscbf/state", self.state.append, 10)
 
@@ -584,3 +585,28 @@ def test_configure_fails_on_a_bad_parameter_and_the_node_lives_on(ros):
     node = _filter_node(ctx, add, controller="mpc")
     assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
     assert node.core is None
+
+
+def test_stamped_commands_answer_with_the_nominal_stamp(ros):
+    from geometry_msgs.msg import TwistStamped
+
+    ctx, add, spin = ros
+    node = _filter_node(ctx, add, controller="cbf-qp", enable_stamped_cmd_vel=True,
+                        use_humans=False)  # fmt: skip
+    node.trigger_configure()
+    node.trigger_activate()
+    drv = _Driver(ctx, add, stamped=True)
+    x = np.array([0.0, 0.0, 0.0, 0.1])
+
+    def answered():
+        drv.inputs(x, np.full(360, np.inf), np.zeros((0, 2)), np.zeros((0, 2)))
+        msg = TwistStamped()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 7, 42
+        msg.twist.linear.x = 0.2
+        drv.cmd.publish(msg)
+        spin(lambda: False, 0.02)
+        return any(m.header.stamp.sec == 7 and m.twist.linear.x > 0 for _, m in drv.out)
+
+    assert spin(answered, timeout=10.0)
+    m = next(m for _, m in drv.out if m.header.stamp.sec == 7 and m.twist.linear.x > 0)
+    assert m.header.stamp.nanosec == 42 and m.header.frame_id == "base_link"
