@@ -442,6 +442,10 @@ class _Driver:
         n.create_subscription(twist, "cmd_vel", lambda m: self.out.append((time.monotonic(), m)),
                               10)  # fmt: skip
         n.create_subscription(DiagnosticArray, "fscbf/state", self.state.append, 10)
+        from visualization_msgs.msg import MarkerArray
+
+        self.markers = []
+        n.create_subscription(MarkerArray, "fscbf/markers", self.markers.append, 10)
 
     def inputs(self, x, ranges, humans, vel, odom_x=None):
         from geometry_msgs.msg import Pose, PoseArray
@@ -533,6 +537,21 @@ def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
     vals = drv.values()
     assert vals["applied"] == "filter" and float(vals["volume"]) > 0
     assert float(vals["chebyshev_margin"]) > 0 and float(vals["step_time_us"]) > 0
+    # the markers: the feasible polygon (closed, its area the state's volume, at
+    # marker_scale m per unit), the two inputs, the live obstacle and human centres
+    assert spin(lambda: len(drv.markers) >= len(drv.state), timeout=2.0)
+    poly, inputs, points = drv.markers[-1].markers
+    V = np.array([[q.x, q.y] for q in poly.points]) / p.marker_scale
+    assert poly.header.frame_id == "base_link" and np.allclose(V[0], V[-1])
+    area = 0.5 * np.sum(V[:-1, 0] * V[1:, 1] - V[1:, 0] * V[:-1, 1])
+    np.testing.assert_allclose(area, float(vals["volume"]), rtol=1e-6)
+    assert np.allclose([inputs.points[0].x / p.marker_scale, inputs.points[0].y / p.marker_scale],
+                       [float(vals["a"]), float(vals["omega"])], atol=1e-9)  # fmt: skip
+    env = expected_env(p, ranges, x, humans, vel, f32=True)
+    live = np.concatenate([np.asarray(env[g].positions)[np.asarray(env[g].active)]
+                           for g in ("hits", "humans")])  # fmt: skip
+    np.testing.assert_allclose([[q.x, q.y] for q in points.points], live, atol=1e-9)
+    assert points.header.frame_id == "odom"
     # NaN odometry and an empty scan: rejected, counted, the node keeps filtering
     bad = x.copy()
     bad[0] = np.nan

@@ -966,6 +966,11 @@ def ros2_filter(
     p = _ros_params(FilterParams, params)
     args = _ros_args(ctx, params)
     _x64(p.precision == "float64")
+    import jax
+
+    # one small step at a time: handing it to another thread costs more than it saves
+    # (fscbf.compiled's docstring); the node is an application and may say so
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
     from .ros2._filter_node import main as filter_main
 
     filter_main(args, autostart=autostart)

@@ -39,7 +39,7 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ._core import Command, CommandFilter, polygon_vertices
-from ._params import FilterParams, ParameterError
+from ._params import FilterParams
 
 __all__ = ["STATE_KEYS", "FilterNode", "yaw_of"]
 
@@ -109,7 +109,7 @@ class FilterNode(LifecycleNode):
             p = self.params = self.read_params()
             t0 = time.perf_counter()
             self.core = CommandFilter(p)
-        except ParameterError as e:
+        except ValueError as e:  # a ParameterError, or a filter's own check
             self.get_logger().error(str(e))
             return TransitionCallbackReturn.FAILURE
         self.get_logger().info(
