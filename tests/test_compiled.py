@@ -13,6 +13,19 @@ from fscbf.studies import crowd
 
 SCENE = crowd.build()
 
+_COMPILES: list[str] = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, _d, **_kw: (
+        _COMPILES.append(name) if name == "/jax/core/compile/backend_compile_duration" else None
+    )
+)
+
+
+def compiles() -> int:
+    """XLA compilations so far in this process (jit's dispatch cache may hold a second
+    entry for numpy leaves, which reuses the compiled program)."""
+    return len(_COMPILES)
+
 
 def _state(k: int = 0):
     t = jnp.asarray(0.1 * k)
@@ -53,10 +66,11 @@ def test_compiled_step_accepts_python_and_numpy_values() -> None:
     ctrl = crowd.controller(SCENE, "cbf-qp")
     t, x, env, u = _state()
     step = fscbf.compile_step(ctrl, t, x, env, u)
+    before = compiles()
     a = step(step.init, 0.0, np.asarray(x), env, np.asarray(u))[0]
     b = step(step.init, t, x, env, u)[0]
     np.testing.assert_array_equal(a.u, b.u)
-    assert step._fn._cache_size() == 1
+    assert compiles() == before  # numpy leaves run the program compiled at compile_step
 
 
 def test_compiled_step_names_a_mismatched_argument() -> None:

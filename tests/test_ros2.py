@@ -524,8 +524,12 @@ def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
         spin(lambda: False, 0.05)
         n_out = len(drv.out)
         drv.nominal(v_ref, omega_ref)
-        assert spin(lambda n=n_out: len(drv.out) > n and drv.state, timeout=5.0)
-        got = drv.out[-1][1]
+
+        def answer(n=n_out):  # the filter's answer (the watchdog's zeros come and go before)
+            return next((m for _, m in drv.out[n:] if (m.linear.x, m.angular.z) != (0, 0)), None)
+
+        assert spin(lambda: answer() is not None, timeout=5.0)
+        got = answer()
         env = expected_env(p, ranges, x, humans, vel, f32=True)
         u_ref = jnp.asarray([p.nominal_gain * (v_ref - x[3]), omega_ref])
         res, state = step(state, 0.0, jnp.asarray(x), env, u_ref)

@@ -69,7 +69,9 @@ class CompiledStep:
 
     def call_flat(self, leaves: list[Any]) -> tuple[FilterResult, FilterState]:
         """One step from the already flattened leaves of `(state, t, x, env, u_ref)` (as
-        `jax.tree_util.tree_leaves` orders them)."""
+        `jax.tree_util.tree_leaves` orders them). Leaves that are numpy arrays of the
+        compiled dtype go to the compiled program unconverted (the cheapest call; the
+        first such call adds an entry to jit's dispatch cache, so warm it up once)."""
         if len(leaves) != len(self._avals):
             raise ValueError(f"expected {len(self._avals)} array leaves, got {len(leaves)}.")
         for name, v, (shape, dtype) in zip(self._names, leaves, self._avals, strict=True):
@@ -82,11 +84,13 @@ class CompiledStep:
                         f"got shape {v.shape} and dtype {v.dtype}. Compile another step "
                         "for new shapes."
                     )
-        # python scalars, numpy arrays and weak-typed arrays would each make jit trace
-        # again: pass every leaf as a strongly typed JAX array of the compiled dtype
+        # python scalars and weak-typed arrays would each make jit trace again: pass
+        # strongly typed JAX arrays and numpy arrays of the compiled dtype as they are
+        # (numpy straight to jit's C++ dispatch: ~2 us a leaf, against ~27 us to convert)
         leaves = [
             v
-            if getattr(v, "dtype", None) == dt and not getattr(v, "weak_type", True)
+            if getattr(v, "dtype", None) == dt
+            and (isinstance(v, np.ndarray) or not getattr(v, "weak_type", True))
             else jnp.asarray(v, dt)
             for v, (_, dt) in zip(leaves, self._avals, strict=True)
         ]
@@ -158,7 +162,5 @@ def compile_step(
 
     fn = jax.jit(flat_step)
     out_tree = jax.tree_util.tree_structure(jax.eval_shape(lambda: filt.step(*example)))
-    state = example[0]
-    state = example[0]
     jax.block_until_ready(fn(*leaves))  # compile now, never during a later call
     return CompiledStep(filt, example, fn, out_tree)

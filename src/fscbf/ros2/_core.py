@@ -157,14 +157,17 @@ def scan_sectors(
     valid = np.isfinite(r) & (r >= range_min) & (r <= range_max)
     width = 2 * math.pi / sectors
     k = np.round(theta / width).astype(np.int64) % sectors
-    best = np.full(sectors, np.inf)
-    np.minimum.at(best, k[valid], r[valid])
-    seen = np.isfinite(best)
-    # the angle of the nearest beam of each sector (the first, on ties)
+    idx = np.flatnonzero(valid)
+    # by sector, then range, then beam: the first of each sector is its nearest return
+    sel = idx[np.lexsort((idx, r[idx], k[idx]))]
+    ks = k[sel]
+    first = np.ones(len(sel), bool)
+    first[1:] = ks[1:] != ks[:-1]
+    sel, ks = sel[first], ks[first]
     pts = np.zeros((sectors, 2))
-    for j in np.flatnonzero(seen):
-        i = np.flatnonzero(valid & (k == j) & (r == best[j]))[0]
-        pts[j] = best[j] * np.array([math.cos(theta[i]), math.sin(theta[i])])
+    pts[ks] = r[sel, None] * np.stack([np.cos(theta[sel]), np.sin(theta[sel])], axis=1)
+    seen = np.zeros(sectors, bool)
+    seen[ks] = True
     return pts, seen
 
 
@@ -252,15 +255,24 @@ class CommandFilter:
                "omega >= min"]
         )  # fmt: skip
         x0 = np.zeros(4)
-        env0 = self._env(
+        groups0 = (
             np.zeros((p.sectors, 2)),
             np.zeros(p.sectors, bool),
             np.zeros((p.max_humans, 2)),
             np.zeros((p.max_humans, 2)),
             np.zeros(p.max_humans, bool),
         )
+        env0 = self._env(*groups0)
         self.step = compile_step(self.filter, 0.0, jnp.asarray(x0, dt_), env0, jnp.zeros(2, dt_))
         self.state = self.step.init
+        # each step passes numpy leaves straight to the compiled program (building an Env
+        # of JAX arrays cost 1.6 ms a step, the step itself 0.7 ms): where each goes
+        paths = jax.tree_util.tree_flatten_with_path(env0)[0]
+        self._env_keys = [jax.tree_util.keystr(k) for k, _ in paths]
+        self._np_dtype = np.dtype(dt_)
+        blank = self._arrays(*(np.asarray(v) for v in groups0))
+        assert sorted(blank) == sorted(self._env_keys), (blank.keys(), self._env_keys)
+        self.step.call_flat(self._leaves(x0, np.zeros(2), blank))  # warm up the numpy path
         N = len(self.row_names)
         P0 = Polytope(jnp.zeros((N, 2), dt_), jnp.ones(N, dt_))
         self._measure = jax.jit(_measure).lower(P0).compile()
@@ -444,6 +456,12 @@ class CommandFilter:
         """The scene seen from pose `x: (4,)` with the latest inputs: the `Env`, the live
         obstacle and human centres `(P, 2)`, notes, and the message index of each human
         slot (-1: empty)."""
+        groups, points, notes, slots = self._scene(x)
+        return self._env(*groups), points, notes, slots
+
+    def _scene(
+        self, x: np.ndarray
+    ) -> tuple[tuple[np.ndarray, ...], np.ndarray, list[str], list[int]]:
         p = self.params
         notes: list[str] = []
         S, K = p.sectors, p.max_humans
@@ -478,7 +496,37 @@ class CommandFilter:
             for j, i in enumerate(order[:K]):
                 pos[j], vel[j], active[j], slots[j] = all_pos[i], all_vel[i], True, int(i)
         points = np.concatenate([hits[seen], pos[active]])
-        return self._env(hits, seen, pos, vel, active), points, notes, slots
+        return (hits, seen, pos, vel, active), points, notes, slots
+
+    def _arrays(
+        self,
+        hits: np.ndarray,
+        seen: np.ndarray,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        active: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """The scene's leaves by key path (as `_env` would hold them), numpy."""
+        d = self._np_dtype
+        return {
+            ".time": np.zeros((), d),
+            f".groups['{HITS}'].positions": np.asarray(hits, d),
+            f".groups['{HITS}'].velocities": np.zeros(hits.shape, d),
+            f".groups['{HITS}'].active": np.asarray(seen, bool),
+            f".groups['{HUMANS}'].positions": np.asarray(pos, d),
+            f".groups['{HUMANS}'].velocities": np.asarray(vel, d),
+            f".groups['{HUMANS}'].active": np.asarray(active, bool),
+        }
+
+    def _leaves(self, x: np.ndarray, u_ref: np.ndarray, env: dict[str, np.ndarray]) -> list[Any]:
+        d = self._np_dtype
+        return [
+            *jax.tree_util.tree_leaves(self.state),
+            np.zeros((), d),
+            np.asarray(x, d),
+            *(env[k] for k in self._env_keys),
+            np.asarray(u_ref, d),
+        ]
 
     def state_now(self) -> np.ndarray:
         """The filter's state `(p_x, p_y, psi, v)`: odometry's pose, the speed by
@@ -497,14 +545,11 @@ class CommandFilter:
         p = self.params
         assert self._nominal is not None
         x = self.state_now()
-        env, points, notes, slots = self.scene(x)
+        groups, points, notes, slots = self._scene(x)
         v_ref, omega_ref = self._nominal[1], self._nominal[2]
         u_ref = np.array([p.nominal_gain * (v_ref - x[3]), omega_ref])
-        dt = self.dtype
         t0 = time.perf_counter()
-        res, state = self.step(
-            self.state, jnp.asarray(0.0, dt), jnp.asarray(x, dt), env, jnp.asarray(u_ref, dt)
-        )
+        res, state = self.step.call_flat(self._leaves(x, u_ref, self._arrays(*groups)))
         u = np.asarray(res.u, dtype=float)  # blocks until the step is done
         step_s = time.perf_counter() - t0
         self.state = state
