@@ -255,22 +255,23 @@ class CommandFilter:
                "omega >= min"]
         )  # fmt: skip
         x0 = np.zeros(4)
-        groups0 = (
-            np.zeros((p.sectors, 2)),
-            np.zeros(p.sectors, bool),
-            np.zeros((p.max_humans, 2)),
-            np.zeros((p.max_humans, 2)),
-            np.zeros(p.max_humans, bool),
+        S, K = p.sectors, p.max_humans
+        env0 = Env(
+            jnp.asarray(0.0, dt_),
+            **{
+                HITS: Group(jnp.zeros((S, 2), dt_), None, jnp.zeros(S, bool)),
+                HUMANS: Group(jnp.zeros((K, 2), dt_), None, jnp.zeros(K, bool)),
+            },
         )
-        env0 = self._env(*groups0)
         self.step = compile_step(self.filter, 0.0, jnp.asarray(x0, dt_), env0, jnp.zeros(2, dt_))
         self.state = self.step.init
         # each step passes numpy leaves straight to the compiled program (building an Env
         # of JAX arrays cost 1.6 ms a step, the step itself 0.7 ms): where each goes
-        paths = jax.tree_util.tree_flatten_with_path(env0)[0]
+        paths, self._env_def = jax.tree_util.tree_flatten_with_path(env0)
         self._env_keys = [jax.tree_util.keystr(k) for k, _ in paths]
         self._np_dtype = np.dtype(dt_)
-        blank = self._arrays(*(np.asarray(v) for v in groups0))
+        blank = self._arrays(np.zeros((S, 2)), np.zeros(S, bool), np.zeros((K, 2)),
+                             np.zeros((K, 2)), np.zeros(K, bool))  # fmt: skip
         assert sorted(blank) == sorted(self._env_keys), (blank.keys(), self._env_keys)
         self.step.call_flat(self._leaves(x0, np.zeros(2), blank))  # warm up the numpy path
         N = len(self.row_names)
@@ -435,29 +436,14 @@ class CommandFilter:
         why = self.stale(now)
         return self._stop(why) if why else None
 
-    def _env(
-        self,
-        hits: np.ndarray,
-        seen: np.ndarray,
-        pos: np.ndarray,
-        vel: np.ndarray,
-        active: np.ndarray,
-    ) -> Env:
-        d = self.dtype
-        return Env(
-            jnp.asarray(0.0, d),
-            **{
-                HITS: Group(jnp.asarray(hits, d), jnp.zeros(hits.shape, d), jnp.asarray(seen)),
-                HUMANS: Group(jnp.asarray(pos, d), jnp.asarray(vel, d), jnp.asarray(active)),
-            },
-        )
-
     def scene(self, x: np.ndarray) -> tuple[Env, np.ndarray, list[str], list[int]]:
         """The scene seen from pose `x: (4,)` with the latest inputs: the `Env`, the live
         obstacle and human centres `(P, 2)`, notes, and the message index of each human
         slot (-1: empty)."""
         groups, points, notes, slots = self._scene(x)
-        return self._env(*groups), points, notes, slots
+        arrays = self._arrays(*groups)
+        leaves = [jnp.asarray(arrays[k]) for k in self._env_keys]
+        return jax.tree_util.tree_unflatten(self._env_def, leaves), points, notes, slots
 
     def _scene(
         self, x: np.ndarray
@@ -506,7 +492,7 @@ class CommandFilter:
         vel: np.ndarray,
         active: np.ndarray,
     ) -> dict[str, np.ndarray]:
-        """The scene's leaves by key path (as `_env` would hold them), numpy."""
+        """The scene's leaves by key path (as the step's `Env` holds them), numpy."""
         d = self._np_dtype
         return {
             ".time": np.zeros((), d),
