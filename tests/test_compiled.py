@@ -65,7 +65,9 @@ def test_compiled_step_equals_the_filter_step(name: str) -> None:
 def test_compiled_step_accepts_python_and_numpy_values() -> None:
     ctrl = crowd.controller(SCENE, "cbf-qp")
     t, x, env, u = _state()
+    before = compiles()
     step = fscbf.compile_step(ctrl, t, x, env, u)
+    assert compiles() > before  # the counter counts: compile_step compiled here
     before = compiles()
     a = step(step.init, 0.0, np.asarray(x), env, np.asarray(u))[0]
     b = step(step.init, t, x, env, u)[0]

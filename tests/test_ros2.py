@@ -35,6 +35,9 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
 
 BASE = dict(obstacle_source="scan", precision="float64")
+# the test scans' first beam: off the sectors' 15-deg boundaries, where a beam's sector
+# would be decided by round-off (a node and a reference may each choose either side)
+AMIN = 0.004
 
 
 # ---------------------------------------------------------------- references
@@ -56,21 +59,25 @@ def library_filter(p: FilterParams):
     )
 
 
-def sectors_reference(ranges, angle_min, inc, rmin, rmax, S):
-    """Nearest valid return per sector by brute force (angular distance to the centre)."""
+def sectors_reference(ranges, angle_min, inc, rmin, rmax, S, offset=(0.0, 0.0, 0.0)):
+    """Nearest return per sector by brute force: each beam's point in the robot's frame,
+    its bearing's angular distance to each sector's centre (REP 117: -inf is range_min)."""
+    ox, oy, oyaw = offset
     best = [(math.inf, None)] * S
     for i, r in enumerate(ranges):
+        r = rmin if r == -math.inf else r
         if not (math.isfinite(r) and rmin <= r <= rmax):
             continue
-        th = angle_min + i * inc
+        th = angle_min + i * inc + oyaw
+        q = (ox + r * math.cos(th), oy + r * math.sin(th))
+        bearing, d = math.atan2(q[1], q[0]), math.hypot(*q)
         for k in range(S):
             c = 2 * math.pi * k / S
-            dist = abs((th - c + math.pi) % (2 * math.pi) - math.pi)
-            if dist < math.pi / S and r < best[k][0]:
-                best[k] = (r, th)
-    pts = np.array([[r * math.cos(t), r * math.sin(t)] if t is not None else [0, 0]
-                    for r, t in best])  # fmt: skip
-    return pts, np.array([t is not None for _, t in best])
+            gap = (bearing - c + math.pi) % (2 * math.pi) - math.pi
+            if -math.pi / S <= gap < math.pi / S and d < best[k][0]:
+                best[k] = (d, q)
+    pts = np.array([q if q is not None else (0.0, 0.0) for _, q in best])
+    return pts, np.array([q is not None for _, q in best])
 
 
 def scene_inputs(rng, n_humans=4):
@@ -86,7 +93,7 @@ def scene_inputs(rng, n_humans=4):
 
 def feed(cf: CommandFilter, now, ranges, x, humans, vel, v_ref, omega_ref):
     assert cf.odometry(now, "odom", "base_link", *x) is None
-    assert cf.scan(now, "base_link", ranges, 0.0, np.deg2rad(1.0), 0.12, 3.5) is None
+    assert cf.scan(now, "base_link", ranges, AMIN, np.deg2rad(1.0), 0.12, 3.5) is None
     assert cf.humans(now, "odom", humans) is None
     assert cf.human_velocities(now, vel.reshape(-1)) is None
     assert cf.nominal(now, v_ref, omega_ref) is None
@@ -98,7 +105,8 @@ def expected_env(p, ranges, x, humans, vel, f32=False):
     if f32:
         ranges = np.asarray(ranges, np.float32).astype(float)
         inc, rmin = float(np.float32(inc)), float(np.float32(rmin))
-    body, seen = sectors_reference(ranges, 0.0, inc, rmin, min(3.5, p.max_range), p.sectors)
+    amin = float(np.float32(AMIN)) if f32 else AMIN
+    body, seen = sectors_reference(ranges, amin, inc, rmin, min(3.5, p.max_range), p.sectors)
     c, s = math.cos(x[2]), math.sin(x[2])
     R = np.array([[c, -s], [s, c]])
     hits = x[:2] + body @ R.T
@@ -125,6 +133,9 @@ def test_parameters_round_trip_through_a_ros_parameter_file(tmp_path):
     )
     p = FilterParams.from_yaml(f)
     assert (p.rate, p.sectors, p.obstacle_alphas) == (50.0, 24, (1.0, 3.0))
+    # ROS's own parameters (nav2's files set use_sim_time in every section) are left to ROS
+    f.write_text("fscbf_filter:\n  ros__parameters:\n    use_sim_time: false\n    rate: 10\n")
+    assert FilterParams.from_yaml(f).rate == 10.0
 
 
 @pytest.mark.parametrize(
@@ -139,6 +150,9 @@ def test_parameters_round_trip_through_a_ros_parameter_file(tmp_path):
         ("input_lo: [1.0, -3.0]", "input_lo"),
         ("cmd_vel_out_topic: cmd_vel_smoothed", "cmd_vel_out_topic"),
         ("enable_stamped_cmd_vel: 1", "enable_stamped_cmd_vel"),
+        ("min_speed: 0.1", "min_speed"),
+        ("barrier: exp", "barrier"),
+        ("scan_offset: [0.1, 0.0]", "scan_offset"),
     ],
 )
 def test_a_bad_parameter_is_refused_by_name(tmp_path, text, name):
@@ -180,9 +194,35 @@ def test_scan_sectors_match_a_brute_force_reference():
         ref_pts, ref_seen = sectors_reference(ranges, amin, inc, 0.1, 3.5, S)
         np.testing.assert_array_equal(seen, ref_seen)
         np.testing.assert_allclose(pts, ref_pts, atol=1e-12)
+    # a laser mounted backwards and off-centre, with -inf (too close) beams
+    ranges[::37] = -np.inf
+    off = (-0.064, 0.02, math.pi)
+    pts, seen = scan_sectors(ranges, amin, inc, 0.1, 3.5, 12, off)
+    ref_pts, ref_seen = sectors_reference(ranges, amin, inc, 0.1, 3.5, 12, off)
+    np.testing.assert_array_equal(seen, ref_seen)
+    np.testing.assert_allclose(pts, ref_pts, atol=1e-12)
+    # -inf is an obstacle at range_min, never free space
+    pts, seen = scan_sectors(np.array([-np.inf]), 0.0, 0.1, 0.12, 3.5, 12)
+    assert seen[0] and np.allclose(pts[0], [0.12, 0.0])
     # nothing valid: no sector seen
     _, seen = scan_sectors(np.full(10, np.nan), 0.0, 0.1, 0.1, 3.5, 12)
     assert not seen.any()
+
+
+def test_yaw_of_a_quaternion_and_refusal_of_non_unit_ones():
+    from fscbf.ros2._core import yaw_of_quaternion
+
+    for yaw in (-3.1, -1.0, 0.0, 0.5, 3.0):
+        q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+        assert math.isclose(yaw_of_quaternion(*q), yaw, abs_tol=1e-12)
+    # a roll of 0.1 about x, then the yaw: the yaw is still read off
+    c, s = math.cos(0.05), math.sin(0.05)
+    cz, sz = math.cos(0.4), math.sin(0.4)
+    q = (s * cz, s * sz, c * sz, c * cz)  # q_z(0.8) * q_x(0.1)
+    assert math.isclose(yaw_of_quaternion(*q), 0.8, abs_tol=1e-12)
+    assert yaw_of_quaternion(0.0, 0.0, 2 * math.sin(0.5), 2 * math.cos(0.5)) is None  # scaled
+    assert yaw_of_quaternion(0.0, 0.0, 0.0, 0.0) is None
+    assert yaw_of_quaternion(0.0, 0.0, math.nan, 1.0) is None
 
 
 def test_polygon_vertices_match_scipy():
@@ -217,7 +257,7 @@ def test_command_equals_the_library_controller(controller):
     step = eqx.filter_jit(ctrl.step)
     state = ctrl.init(0.0, jnp.zeros(4), expected_env(p, *scene_inputs(np.random.default_rng(9))))
     rng = np.random.default_rng(2)
-    v_pub = None
+    v_pub, solved = None, 0
     for k in range(4):
         ranges, x, humans, vel = scene_inputs(rng)
         v_ref, omega_ref = rng.uniform(-0.3, 0.3), rng.uniform(-1, 1)
@@ -233,6 +273,7 @@ def test_command_equals_the_library_controller(controller):
         res, state = step(state, 0.0, jnp.asarray(xs), env, jnp.asarray(u_ref))
         assert cmd.status == fscbf.StepStatus(int(res.status)).name
         if cmd.status == "SOLVED":
+            solved += 1
             u = np.asarray(res.u)
             assert cmd.applied == "filter"
             np.testing.assert_allclose([cmd.a, cmd.omega], u, rtol=1e-12, atol=1e-12)
@@ -244,6 +285,7 @@ def test_command_equals_the_library_controller(controller):
         P = res.polytope
         np.testing.assert_allclose(cmd.volume, float(fscbf.volume(P, "exact")), rtol=1e-9)
         np.testing.assert_allclose(cmd.margin, float(fscbf.chebyshev_ball(P).radius), rtol=1e-9)
+    assert solved >= 3  # the comparisons above ran
 
 
 def _infeasible(cf, now=0.0):
@@ -261,7 +303,8 @@ def _infeasible(cf, now=0.0):
 
 def test_an_infeasible_step_brakes_and_names_the_conflicting_rows():
     # the CBF-QP: the same rows, conflict and fallback as the FS-CBF-QP's, compiled faster
-    kw = dict(controller="cbf-qp", max_speed=1.5, velocity_feedback="closed_loop", **BASE)
+    kw = dict(controller="cbf-qp", max_speed=1.5, min_speed=-1.5, velocity_feedback="closed_loop",
+              **BASE)  # fmt: skip
     p = FilterParams(**kw)
     cf = CommandFilter(p)
     cmd = _infeasible(cf)
@@ -281,8 +324,20 @@ def test_an_infeasible_step_brakes_and_names_the_conflicting_rows():
     cf.nominal(0.0, 0.25, 0.1)
     ok = cf.command(0.0)
     assert ok.applied == "filter"
-    held = _infeasible(cf)
-    assert held.applied == "hold" and (held.v, held.omega) == (ok.v, ok.omega)
+    # a command 10 ms after the last integrates the speed over 10 ms, not 1 / rate
+    ok = cf.command(0.01)
+    assert ok.applied == "filter" and math.isclose(ok.v, 0.2 + ok.a * 0.01, abs_tol=1e-12)
+    held = _infeasible(cf, now=0.1)
+    # the held speed is approached within the input bounds, the turn rate kept
+    assert held.applied == "hold" and held.omega == ok.omega
+    np.testing.assert_allclose(held.v, 1.0 - 3.0 / p.rate, atol=1e-12)
+    # for cmd_timeout after the last solved command at most, then brake
+    late = _infeasible(cf, now=0.01 + p.cmd_timeout + 0.05)
+    assert late.applied == "brake" and late.omega == 0.0
+    # a stop forgets: nothing to hold after it
+    cf.command(0.6)
+    assert cf.watchdog(5.0).applied == "stop"
+    assert _infeasible(cf, now=5.1).applied == "brake"
 
 
 def test_malformed_input_is_rejected_and_stale_input_stops():
@@ -294,7 +349,9 @@ def test_malformed_input_is_rejected_and_stale_input_stops():
     ok = np.full(360, 2.0)
     assert cf.scan(0.0, "base_link", [], 0.0, 0.1, 0.1, 3.5) == "empty scan (no ranges)"
     assert "negative" in cf.scan(0.0, "base_link", [-1.0, 2.0], 0.0, 0.1, 0.1, 3.5)
-    assert "base_frame" in cf.scan(0.0, "laser", ok, 0.0, 0.1, 0.1, 3.5)
+    assert "scan_frame" in cf.scan(0.0, "laser", ok, 0.0, 0.1, 0.1, 3.5)
+    assert "all NaN" in cf.scan(0.0, "base_link", [np.nan] * 4, 0.0, 0.1, 0.1, 3.5)
+    assert cf.scan(0.0, "base_link", [-np.inf, 2.0], 0.0, 0.1, 0.1, 3.5) is None  # too close
     assert "not finite" in cf.humans(0.0, "odom", [[np.nan, 0.0]])
     assert "not finite" in cf.nominal(0.0, np.inf, 0.0)
     # a rejected message leaves the previous one in use
@@ -315,6 +372,14 @@ def test_malformed_input_is_rejected_and_stale_input_stops():
     cf.humans(0.6, "odom", [[1.0, 0.0], [0.0, 1.0]])
     cmd = cf.command(0.6)
     assert cmd.applied == "filter" and "velocities missing" in cmd.warnings[0]
+    # velocities older than source_timeout count as missing too
+    cf.human_velocities(0.6, np.zeros(4))
+    assert cf.command(0.61).warnings == []
+    cf.odometry(1.2, "odom", "base_link", 0, 0, 0, 0)
+    cf.humans(1.2, "odom", [[1.0, 0.0], [0.0, 1.0]])
+    cf.nominal(1.2, 0.2, 0.0)
+    cf.scan(1.2, "base_link", ok, 0.0, np.deg2rad(1.0), 0.1, 3.5)
+    assert "2 stale for 2 humans" in cf.command(1.2).warnings[0]
 
 
 def test_map_source_sees_the_walls_the_hospital_sensor_sees():
@@ -410,6 +475,9 @@ def test_sim_and_filter_nodes_drive_the_hospital_without_a_collision(ros):
     node = _filter_node(ctx, add, precision="float64")
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     node.trigger_activate()
+    cmds = []  # every command the node computes
+    command = node.core.command
+    node.core.command = lambda now: cmds.append(command(now)) or cmds[-1]
     x0 = sim.world.x.copy()
     spin(lambda: sim.world.t > 5.0, timeout=30.0)
     w = sim.world
@@ -417,6 +485,11 @@ def test_sim_and_filter_nodes_drive_the_hospital_without_a_collision(ros):
     assert np.linalg.norm(w.x[:2] - x0[:2]) > 0.5  # it drove
     assert not w.collided, (w.min_clearance, w.min_human_distance)
     assert node.rejected == 0 and node.last_command.applied == "filter"
+    # the filter did filter: its rows changed the nominal input on some steps (the walls
+    # and the speed limit along this route), it never passed it through blindly
+    solved = [c for c in cmds if c.applied == "filter"]
+    changed = [c for c in solved if np.abs([c.a, c.omega] - c.u_ref).max() > 1e-3]
+    assert len(solved) > 60 and len(changed) >= 5, (len(solved), len(changed))
     node.trigger_deactivate()
 
 
@@ -463,7 +536,7 @@ class _Driver:
         self.odom.publish(o)
         s = LaserScan()
         s.header.frame_id = "base_link"
-        s.angle_min, s.angle_increment = 0.0, float(np.deg2rad(1.0))  # float32 fields
+        s.angle_min, s.angle_increment = AMIN, float(np.deg2rad(1.0))  # float32 fields
         s.range_min, s.range_max = 0.12, 3.5
         s.ranges = [float(r) for r in ranges]
         self.scan.publish(s)
@@ -585,6 +658,22 @@ def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
     assert p.source_timeout <= first_zero - t_last <= p.source_timeout + 1.0 / p.rate + 0.05
     assert node.last_command.applied == "stop"
     assert drv.state[-1].status[0].level == b"\x02"
+    # the watchdog timer alone: every input stops (the planner too), and zero velocity
+    # comes from the timer within one period after the timeout
+    drv.inputs(x, ranges, humans, vel)
+    drv.nominal(0.2, 0.0)
+    spin(lambda: False, 0.1)
+    drv.inputs(x, ranges, humans, vel)
+    t_last = time.monotonic()
+    drv.nominal(0.2, 0.0)
+    assert spin(lambda: node.last_command.applied == "filter", timeout=2.0)
+    n_out = len(drv.out)
+    assert spin(lambda: any(t > t_last + p.source_timeout for t, _ in drv.out[n_out:]),
+                timeout=3.0)  # fmt: skip
+    t_zero = next(t for t, m in drv.out[n_out:] if t > t_last + p.source_timeout - 0.05
+                  and (m.linear.x, m.angular.z) == (0.0, 0.0))  # fmt: skip
+    assert t_zero - t_last <= p.source_timeout + 1.0 / p.rate + 0.05
+    assert "old" in node.last_command.reason
     # deactivating publishes a last zero command
     n_out = len(drv.out)
     node.trigger_deactivate()

@@ -11,18 +11,21 @@ distance barrier has relative degree 1 in `v` only (its `L_g h` has no `omega` p
 the CBF-QP could slow down for an obstacle but never steer round it, and the speed limits
 and the acceleration bounds (what the motors can do) would be lost. The nominal
 `Twist (v_ref, omega_ref)` becomes `u_ref = (k_v (v_ref - v), omega_ref)`; the filtered
-`(a, omega)` is published as `Twist (clip(v + a dt, +-max_speed), omega)` with
-`dt = 1 / rate`, the nominal command's period. `v` is the last published speed
+`(a, omega)` is published as `Twist (clip(v + a dt, min_speed, max_speed), omega)` with
+`dt` the nominal commands' period, at most `1 / rate` (commands arriving faster never make
+the acceleration exceed its bounds). `v` is the last published speed
 (`velocity_feedback: open_loop`, as nav2's velocity_smoother; the default, since
 odometry's speed lags the command) or odometry's (`closed_loop`).
 
 **Obstacles** (group `"hits"`, one HOCBF row per sector, masked where nothing was seen):
 
-- `scan`: the nearest valid return of a `LaserScan` in each of `sectors` sectors of the
-  robot's frame (sector `k` is centred on `2 pi k / sectors`, the paper's 12 directions
-  every 30 deg), moved into the world frame with the latest odometry pose. NaN and inf
-  ranges, and ranges outside `[range_min, min(range_max, max_range)]`, are no return
-  (REP 117); a negative range or an empty scan rejects the whole message.
+- `scan`: the nearest return of a `LaserScan` (in `scan_frame`, mounted at `scan_offset`
+  in the robot's frame) in each of `sectors` sectors of the robot's frame (sector `k` is
+  centred on `2 pi k / sectors`, the paper's 12 directions every 30 deg), moved into the
+  world frame with the latest odometry pose (the robot moves at most `v / scan rate`
+  between the two: 2.6 cm at 0.26 m/s and 10 Hz). REP 117: `-inf` is a return at
+  `range_min`; NaN, `+inf` and ranges outside `[range_min, min(range_max, max_range)]` are
+  no return; a negative range, an empty scan or one that is all NaN rejects the message.
 - `map`: rays cast on an `OccupancyGrid` (cells >= 65, map_server's occupied threshold
   0.65) from the robot's position in `sectors` world-frame directions, by
   :func:`fscbf.navigation.cast_rays` (as the hospital study does).
@@ -30,16 +33,19 @@ odometry's speed lags the command) or odometry's (`closed_loop`).
 **Humans** (group `"humans"`, one row per member): a `PoseArray` of positions in the world
 frame and a `Float64MultiArray` of `(vx, vy)` per pose, in the same order (flat
 `[vx0, vy0, vx1, ...]`). The nearest `max_humans` within `sensing_range` get a row; with
-no matching velocity message the humans are taken as standing still (said in the
-report). Humans move at constant velocity within a step (the FS-CBF-QP's `d env / dt`).
+no fresh velocity message of the poses' count the humans are taken as standing still
+(said in the report). Humans move at constant velocity within a step (the FS-CBF-QP's
+`d env / dt`).
 
 **Faults.** A message that is malformed (NaN, the wrong frame, an empty scan, a negative
 range) is rejected (the method returns why) and the previous one stays in use. When
-odometry, the obstacles or the humans are older than `source_timeout`, or the nominal
-command older than `cmd_timeout`, the command is zero velocity with the reason.
-An infeasible step publishes the `on_infeasible` fallback: `brake` (full deceleration,
-`a = -v / dt` clipped to the input bounds, no turning) or `hold` (the last solved
-command).
+odometry, the scan or the humans are older than `source_timeout`, or the nominal command
+older than `cmd_timeout`, the command is zero velocity with the reason (ages are taken on
+the receiving clock, `now`, not from header stamps). An infeasible step publishes the
+`on_infeasible` fallback: `brake` (full deceleration, `a = -v / dt` clipped to the input
+bounds, no turning) or `hold` (the last solved command's speed, reached within the input
+bounds, and turn rate, for at most `cmd_timeout` after it was solved; then `brake`). A stop
+forgets the commands so far (:meth:`CommandFilter.reset`).
 """
 
 from __future__ import annotations
@@ -143,32 +149,53 @@ def scan_sectors(
     range_min: float,
     range_max: float,
     sectors: int,
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The nearest valid return per sector of a `LaserScan`, in the scan's frame.
+    """The nearest return per sector of a `LaserScan`, in the robot's frame.
 
-    Beam `i` points at `angle_min + i angle_increment`; sector `k` covers the angles within
-    `pi / sectors` of `2 pi k / sectors`. NaN, inf and ranges outside
-    `[range_min, range_max]` are no return (REP 117).
+    Beam `i` points at `angle_min + i angle_increment` in the scan's frame, which sits at
+    `offset = (x, y, yaw)` in the robot's frame (the laser's mounting). Each return is
+    moved into the robot's frame; sector `k` holds the returns whose bearing from the
+    robot's origin lies in `[2 pi k / S - pi / S, 2 pi k / S + pi / S)` (`S = sectors`),
+    and its nearest one (to the origin) is the sector's point. REP 117: `-inf` (too close
+    to measure) is a return at `range_min`; NaN, `+inf` and finite ranges outside
+    `[range_min, range_max]` are no return.
 
     **Returns:** `points: (sectors, 2)` (m; zeros where none) and `seen: (sectors,)` bool.
     """
     r = np.asarray(ranges, dtype=float)
     theta = angle_min + angle_increment * np.arange(r.size)
+    r = np.where(r == -np.inf, range_min, r)
     valid = np.isfinite(r) & (r >= range_min) & (r <= range_max)
+    ox, oy, oyaw = offset
+    rv = np.where(valid, r, 0.0)
+    beam = np.stack([ox + rv * np.cos(theta + oyaw), oy + rv * np.sin(theta + oyaw)], axis=1)
+    dist = np.hypot(beam[:, 0], beam[:, 1])
     width = 2 * math.pi / sectors
-    k = np.round(theta / width).astype(np.int64) % sectors
+    # sector k: bearings in [2 pi k / S - pi / S, 2 pi k / S + pi / S)
+    bearing = np.arctan2(beam[:, 1], beam[:, 0])
+    k = np.floor((bearing + width / 2) / width).astype(np.int64) % sectors
     idx = np.flatnonzero(valid)
-    # by sector, then range, then beam: the first of each sector is its nearest return
-    sel = idx[np.lexsort((idx, r[idx], k[idx]))]
+    # by sector, then distance, then beam: the first of each sector is its nearest return
+    sel = idx[np.lexsort((idx, dist[idx], k[idx]))]
     ks = k[sel]
     first = np.ones(len(sel), bool)
     first[1:] = ks[1:] != ks[:-1]
     sel, ks = sel[first], ks[first]
     pts = np.zeros((sectors, 2))
-    pts[ks] = r[sel, None] * np.stack([np.cos(theta[sel]), np.sin(theta[sel])], axis=1)
+    pts[ks] = beam[sel]
     seen = np.zeros(sectors, bool)
     seen[ks] = True
     return pts, seen
+
+
+def yaw_of_quaternion(x: float, y: float, z: float, w: float) -> float | None:
+    """The yaw (rad) of the rotation `(x, y, z, w)`, or None when it is not a unit
+    quaternion (norm off 1 by more than 1e-3, or not finite)."""
+    n2 = x * x + y * y + z * z + w * w
+    if not (math.isfinite(n2) and abs(n2 - 1.0) <= 2e-3):
+        return None
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def polygon_vertices(
@@ -206,7 +233,7 @@ class CommandFilter:
     Builds the robot (:class:`~fscbf.dynamics.DynamicUnicycle` with the input box), the
     barriers (walls `HOCBF(GroupCircle("hits", robot_radius + obstacle_margin))`, humans
     `HOCBF(GroupCircle("humans", robot_radius + human_radius + human_margin))`, the speed
-    limits `HOCBF(StateBounds(3, -max_speed, max_speed))`), the filter
+    limits `HOCBF(StateBounds(3, min_speed, max_speed))`), the filter
     (:class:`~fscbf.CBFQP` or :class:`~fscbf.FSCBFQP`) and compiles its warm-started step
     and the report's geometry once, here, so that no message waits for a compilation.
 
@@ -234,7 +261,7 @@ class CommandFilter:
         self.cbfs = (
             HOCBF(GroupCircle(HITS, r + p.obstacle_margin), tuple(p.obstacle_alphas)),
             HOCBF(GroupCircle(HUMANS, r + p.human_radius + p.human_margin), tuple(p.human_alphas)),
-            HOCBF(StateBounds(3, -p.max_speed, p.max_speed), (p.speed_alpha,)),
+            HOCBF(StateBounds(3, p.min_speed, p.max_speed), (p.speed_alpha,)),
         )
         if p.controller == "cbf-qp":
             self.filter: CBFQP | FSCBFQP = CBFQP(self.dynamics, self.cbfs)
@@ -246,12 +273,15 @@ class CommandFilter:
                 alpha_v=p.alpha_v,
                 epsilon=p.epsilon,
                 penalty=p.penalty,
+                barrier=p.barrier,
                 env_rate=None,  # the scene's own time dependence: constant-velocity humans
             )
         self.row_names = (
-            [f"wall {360.0 * k / p.sectors:g}deg" for k in range(p.sectors)]
+            # a scan's sectors are bearings in the robot's frame, the map's rays the world's
+            [f"wall {360.0 * k / p.sectors:g}deg" + (" world" if p.obstacle_source == "map" else "")
+             for k in range(p.sectors)]
             + [f"human slot {j}" for j in range(p.max_humans)]
-            + ["speed >= -max", "speed <= max", "a <= max", "omega <= max", "a >= min",
+            + ["speed >= min", "speed <= max", "a <= max", "omega <= max", "a >= min",
                "omega >= min"]
         )  # fmt: skip
         x0 = np.zeros(4)
@@ -285,7 +315,9 @@ class CommandFilter:
         self._human_vel: tuple[float, np.ndarray] | None = None
         self._nominal: tuple[float, float, float] | None = None
         self._v: float | None = None  # the last published speed (open loop)
-        self._last: tuple[float, float] | None = None  # the last solved (v, omega)
+        self._now = 0.0  # the time of the step being computed
+        self._last: tuple[float, float, float] | None = None  # last solved (t, v, omega)
+        self._t_step: float | None = None  # when the last command was computed
 
     # ------------------------------------------------------------------ inputs
 
@@ -315,14 +347,16 @@ class CommandFilter:
         range_min: float,
         range_max: float,
     ) -> str | None:
-        """A `LaserScan` in the robot's frame (`base_frame`; no tf is looked up)."""
+        """A `LaserScan` in `scan_frame` (default `base_frame`), mounted at `scan_offset`
+        in the robot's frame (no tf is looked up)."""
         p = self.params
         if p.obstacle_source != "scan":
             return f"a scan arrived, but obstacle_source is {p.obstacle_source!r}"
-        if frame != p.base_frame:
+        want = p.scan_frame or p.base_frame
+        if frame != want:
             return (
-                f"scan in frame {frame!r}, expected base_frame {p.base_frame!r} (publish the "
-                "scan in the robot's frame, or set base_frame)"
+                f"scan in frame {frame!r}, expected {want!r} (set scan_frame, and scan_offset "
+                "to its pose in base_frame)"
             )
         r = np.asarray(ranges, dtype=float)
         if r.size == 0:
@@ -330,13 +364,16 @@ class CommandFilter:
         finite = r[np.isfinite(r)]
         if np.any(finite < 0):
             return f"scan has negative ranges (min {finite.min():g} m)"
+        if np.all(np.isnan(r)):
+            return "scan has no valid beam (all NaN: the sensor reports errors)"
         head = (angle_min, angle_increment, range_min, range_max)
         if not all(math.isfinite(v) for v in head[:3]) or angle_increment == 0:
             return f"scan angles or range_min not finite / zero increment: {head}"
         if not range_max > range_min:
             return f"scan range_max {range_max} <= range_min {range_min}"
         hi = min(range_max, p.max_range)
-        pts, seen = scan_sectors(r, angle_min, angle_increment, range_min, hi, p.sectors)
+        off = tuple(p.scan_offset)
+        pts, seen = scan_sectors(r, angle_min, angle_increment, range_min, hi, p.sectors, off)
         self._scan = (now, pts, seen)
         return None
 
@@ -372,8 +409,12 @@ class CommandFilter:
         org = jnp.asarray(origin[:2], self.dtype)
         angles = jnp.asarray(2 * np.pi * np.arange(p.sectors) / p.sectors, self.dtype)
         rng = jnp.asarray(p.max_range, self.dtype)
-        cast = jax.jit(lambda q: cast_rays(occ_j, resolution, org, q, angles, rng))
-        jax.block_until_ready(cast(jnp.zeros(2, self.dtype)))  # compiled here, not in a step
+        res = jnp.asarray(resolution, self.dtype)
+
+        def cast(q: Any) -> Any:  # the grid is an argument: a map of a known size compiles nothing
+            return cast_rays(occ_j, res, org, q, angles, rng)
+
+        jax.block_until_ready(cast(jnp.zeros(2, self.dtype)))  # a new size compiles here
         self._grid = (now, m, cast)
         return None
 
@@ -424,12 +465,18 @@ class CommandFilter:
             checks.append("no map received yet")
         if p.use_humans:
             checks.append(old(self._humans, "humans", p.source_timeout, "source_timeout"))
+        # (stale humans' velocities do not stop the robot: they count as missing, see scene)
         checks.append(old(self._nominal, "nominal command", p.cmd_timeout, "cmd_timeout"))
         return "; ".join(c for c in checks if c)
 
     def _stop(self, reason: str) -> Command:
-        self._v = 0.0
+        self.reset()
         return Command(0.0, 0.0, "stop", "NOT_RUN", reason, Level.ERROR)
+
+    def reset(self) -> None:
+        """Forget the commands so far (after a stop, or when the node deactivates): the
+        speed is 0 again and `hold` has nothing to hold."""
+        self._v, self._last, self._t_step = 0.0, None, None
 
     def watchdog(self, now: float) -> Command | None:
         """The stop command when an input is stale or missing, else None."""
@@ -467,10 +514,12 @@ class CommandFilter:
             all_vel = np.zeros_like(all_pos)
             if len(all_pos):
                 hv = self._human_vel
-                if hv is not None and hv[1].shape == all_pos.shape:
+                fresh = hv is not None and self._now - hv[0] <= p.source_timeout
+                if fresh and hv[1].shape == all_pos.shape:
                     all_vel = hv[1]
                 else:
                     got = "none" if hv is None else f"{hv[1].shape[0]}"
+                    got = got if hv is None or fresh else f"{got} stale"
                     notes.append(
                         f"humans' velocities missing ({got} for {len(all_pos)} humans): "
                         "taken as standing still"
@@ -530,6 +579,11 @@ class CommandFilter:
             return self._stop(why)
         p = self.params
         assert self._nominal is not None
+        # the step the speed is integrated over: the commands' period, at most 1 / rate
+        # (commands faster than `rate` must not make the acceleration exceed its bounds)
+        dt = self.dt if self._t_step is None else min(self.dt, max(now - self._t_step, 1e-3))
+        self._t_step = now
+        self._now = now
         x = self.state_now()
         groups, points, notes, slots = self._scene(x)
         v_ref, omega_ref = self._nominal[1], self._nominal[2]
@@ -551,19 +605,22 @@ class CommandFilter:
         )  # fmt: skip
         if notes:
             cmd.level = Level.WARN
+        a_lo, a_hi = p.input_lo[0], p.input_hi[0]
         if status == StepStatus.SOLVED:
             a, omega = float(u[0]), float(u[1])
-            v = float(np.clip(x[3] + a * self.dt, -p.max_speed, p.max_speed))
-            self._last = (v, omega)
+            v = float(np.clip(x[3] + a * dt, p.min_speed, p.max_speed))
+            self._last = (now, v, omega)
         else:
             cmd.level = Level.ERROR
             cmd.conflicts = self._names(np.asarray(qp.conflict), slots)
-            if p.on_infeasible == "hold" and self._last is not None:
-                (v, omega), a = self._last, (self._last[0] - x[3]) / self.dt
-                cmd.applied = "hold"
+            if p.on_infeasible == "hold" and self._last and now - self._last[0] <= p.cmd_timeout:
+                # the last solved command, for at most cmd_timeout, reached within the bounds
+                _, v_hold, omega = self._last
+                a = float(np.clip((v_hold - x[3]) / dt, a_lo, a_hi))
+                v, cmd.applied = x[3] + a * dt, "hold"
             else:
-                a = float(np.clip(-x[3] / self.dt, p.input_lo[0], p.input_hi[0]))
-                v, omega = x[3] + a * self.dt, 0.0
+                a = float(np.clip(-x[3] / dt, a_lo, a_hi))
+                v, omega = x[3] + a * dt, 0.0
                 cmd.applied = "brake"
             conflict = ", ".join(cmd.conflicts) or "none named"
             cmd.reason = f"step {status.name} (conflicting rows: {conflict}): {cmd.applied}"

@@ -32,16 +32,16 @@ from geometry_msgs.msg import Point, PoseArray, Twist, TwistStamped
 from nav_msgs.msg import OccupancyGrid, Odometry
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import ColorRGBA, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ._core import Command, CommandFilter, polygon_vertices
+from ._core import Command, CommandFilter, polygon_vertices, yaw_of_quaternion
 from ._params import FilterParams
 
-__all__ = ["STATE_KEYS", "FilterNode", "yaw_of"]
+__all__ = ["STATE_KEYS", "FilterNode"]
 
 #: the `KeyValue` keys of the state message, in order
 STATE_KEYS = (
@@ -52,11 +52,6 @@ STATE_KEYS = (
 )  # fmt: skip
 
 _LEVEL = {0: DiagnosticStatus.OK, 1: DiagnosticStatus.WARN, 2: DiagnosticStatus.ERROR}
-
-
-def yaw_of(q: Any) -> float:
-    """The yaw (rad) of a `geometry_msgs/Quaternion`."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
 def _fmt(v: Any) -> str:
@@ -120,14 +115,18 @@ class FilterNode(LifecycleNode):
         self._pub_cmd = self.create_lifecycle_publisher(twist, p.cmd_vel_out_topic, 10)
         self._pub_state = self.create_lifecycle_publisher(DiagnosticArray, p.state_topic, 10)
         self._pub_markers = self.create_lifecycle_publisher(MarkerArray, p.markers_topic, 10)
+        # the latest message only (keep last 1): after a busy moment the node must not
+        # work through a backlog of old messages as if they were fresh; best effort
+        # matches reliable and best-effort publishers alike
+        latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
         subs = [
-            (Odometry, p.odom_topic, self._on_odom, 10),
-            (twist, p.cmd_vel_in_topic, self._on_cmd, 10),
-            (PoseArray, p.humans_topic, self._on_humans, qos_profile_sensor_data),
-            (Float64MultiArray, p.humans_velocity_topic, self._on_human_vel, 10),
+            (Odometry, p.odom_topic, self._on_odom, latest),
+            (twist, p.cmd_vel_in_topic, self._on_cmd, QoSProfile(depth=1)),
+            (PoseArray, p.humans_topic, self._on_humans, latest),
+            (Float64MultiArray, p.humans_velocity_topic, self._on_human_vel, latest),
         ]
         if p.obstacle_source == "scan":
-            subs.append((LaserScan, p.scan_topic, self._on_scan, qos_profile_sensor_data))
+            subs.append((LaserScan, p.scan_topic, self._on_scan, latest))
         elif p.obstacle_source == "map":
             latched = QoSProfile(
                 depth=1,
@@ -147,6 +146,8 @@ class FilterNode(LifecycleNode):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         if self._pub_cmd is not None:
             self._publish_command(0.0, 0.0)  # the last word: stand still
+        if self.core is not None:
+            self.core.reset()
         self._active = False
         if self._timer is not None:
             self.destroy_timer(self._timer)
@@ -181,13 +182,17 @@ class FilterNode(LifecycleNode):
         if self.core is None:
             return
         q, pos = msg.pose.pose.orientation, msg.pose.pose.position
+        yaw = yaw_of_quaternion(q.x, q.y, q.z, q.w)
+        if yaw is None:
+            self._reject(f"odometry orientation is not a unit quaternion: {q}")
+            return
         why = self.core.odometry(
             time.monotonic(),
             msg.header.frame_id,
             msg.child_frame_id,
             pos.x,
             pos.y,
-            yaw_of(q),
+            yaw,
             msg.twist.twist.linear.x,
         )
         self._reject(why)
@@ -210,6 +215,11 @@ class FilterNode(LifecycleNode):
         if self.core is None:
             return
         info, o = msg.info, msg.info.origin
+        q = o.orientation
+        yaw = yaw_of_quaternion(q.x, q.y, q.z, q.w)
+        if yaw is None:
+            self._reject(f"map origin orientation is not a unit quaternion: {q}")
+            return
         why = self.core.occupancy(
             time.monotonic(),
             msg.header.frame_id,
@@ -217,7 +227,7 @@ class FilterNode(LifecycleNode):
             info.width,
             info.height,
             info.resolution,
-            (o.position.x, o.position.y, yaw_of(o.orientation)),
+            (o.position.x, o.position.y, yaw),
         )
         self._reject(why)
 

@@ -40,6 +40,11 @@ def _field(default: Any, doc: str, unit: str = "") -> Any:
     return dataclasses.field(default=default, metadata={"doc": doc, "unit": unit})
 
 
+#: parameters every ROS 2 node has (nav2's parameter files set them in each section):
+#: accepted in a file and left to ROS
+ROS_BUILTINS = ("use_sim_time", "qos_overrides", "start_type_description_service")
+
+
 class _Params:
     """Shared machinery: typed coercion, validation, YAML files, ROS declaration."""
 
@@ -62,6 +67,7 @@ class _Params:
         Raises :class:`ParameterError` naming the first unknown, mistyped or invalid one."""
         hints = get_type_hints(cls)
         names = {f.name for f in cls.fields()}
+        values = {k: v for k, v in values.items() if k not in ROS_BUILTINS}
         for key in values:
             if key not in names:
                 raise ParameterError(
@@ -178,7 +184,8 @@ class FilterParams(_Params):
     The filter runs on the dynamic unicycle `x = (p_x, p_y, psi, v)`, `u = (a, omega)`
     (paper V-B/V-C): the nominal `Twist (v_ref, omega_ref)` becomes
     `u_ref = (nominal_gain (v_ref - v), omega_ref)`, and the filtered `(a, omega)` is
-    published as `Twist (v + a / rate, omega)`.
+    published as `Twist (clip(v + a dt, min_speed, max_speed), omega)`, `dt` the commands'
+    period (at most `1 / rate`).
     """
 
     NODE: ClassVar[str] = "fscbf_filter"
@@ -194,15 +201,20 @@ class FilterParams(_Params):
     alpha_v: float = _field(1.0, "FS barrier gain alpha_V", "1/s")
     epsilon: float = _field(0.01, "FS barrier offset epsilon", "m/s^2 * rad/s")
     penalty: float = _field(1000.0, "FS slack penalty M")
+    barrier: str = _field("linear", "FS barrier h_V: linear (V - epsilon) or log (log V / epsilon)")
     precision: str = _field("float64", "the filter's floating point: float32 or float64")
     rate: float = _field(
         20.0,
-        "the nominal command's rate (nav2's controller_frequency): the speed integration "
-        "step is 1 / rate, and the watchdog runs at it",
+        "the nominal commands' rate (nav2's smoothing_frequency, or controller_frequency "
+        "without the smoother): the speed is integrated over their period, at most 1 / rate, "
+        "and the watchdog runs at it",
         "Hz",
     )
     source_timeout: float = _field(
-        0.5, "odometry, scan, map or humans older than this stop the robot", "s"
+        0.5,
+        "odometry, scan or humans (and their velocities) older than this stop the robot "
+        "(the map is static once received)",
+        "s",
     )
     cmd_timeout: float = _field(0.5, "no nominal command for this long stops the robot", "s")
     on_infeasible: str = _field(
@@ -215,7 +227,12 @@ class FilterParams(_Params):
     )
     nominal_gain: float = _field(3.0, "k_v of a_ref = k_v (v_ref - v)", "1/s")
     robot_radius: float = _field(0.18, "the robot's disc", "m")
-    max_speed: float = _field(0.26, "|v| <= max_speed, as two CBFs", "m/s")
+    max_speed: float = _field(0.26, "v <= max_speed, a CBF", "m/s")
+    min_speed: float = _field(
+        -0.26,
+        "v >= min_speed, a CBF (0: never reverse, e.g. with a scanner that does not see behind)",
+        "m/s",
+    )
     speed_alpha: float = _field(2.0, "the speed CBFs' gain", "1/s")
     input_lo: tuple[float, ...] = _field(
         (-3.0, -3.0), "lower input bounds (a, omega)", "m/s^2, rad/s"
@@ -247,7 +264,14 @@ class FilterParams(_Params):
     )
     sensing_range: float = _field(4.0, "humans nearer than this get a CBF row", "m")
     world_frame: str = _field("odom", "the frame of odometry, humans and the map")
-    base_frame: str = _field("base_link", "the robot's frame (odometry's child, the scan's)")
+    base_frame: str = _field("base_link", "the robot's frame (odometry's child frame)")
+    scan_frame: str = _field("", "the LaserScan's frame; empty: base_frame")
+    scan_offset: tuple[float, ...] = _field(
+        (0.0, 0.0, 0.0),
+        "the pose (x, y, yaw) of scan_frame in base_frame: the laser's mounting, as a "
+        "static tf would give it (no tf is looked up)",
+        "m, m, rad",
+    )
     odom_topic: str = _field("odom", "nav_msgs/Odometry in")
     cmd_vel_in_topic: str = _field("cmd_vel_smoothed", "the nominal command in (Twist)")
     cmd_vel_out_topic: str = _field("cmd_vel", "the filtered command out (Twist)")
@@ -271,7 +295,14 @@ class FilterParams(_Params):
             yield from _one_of(self, "method", tuple(n for n in METHODS if n != "monte_carlo"))
             if self.method in METHODS and not estimator(self.method).differentiable:
                 yield "method", "must have a gradient (monte_carlo has none)"
+        yield from _one_of(self, "barrier", ("linear", "log"))
+        if self.barrier == "log" and not self.epsilon > 0:
+            yield "epsilon", "must be > 0 for barrier log"
         yield from _one_of(self, "precision", self.PRECISIONS)
+        if not (math.isfinite(self.min_speed) and self.min_speed <= 0):
+            yield "min_speed", "must be a finite number <= 0 (m/s)"
+        if len(self.scan_offset) != 3 or not all(math.isfinite(v) for v in self.scan_offset):
+            yield "scan_offset", "must be three finite numbers (x m, y m, yaw rad)"
         yield from _positive(
             self, "alpha_v", "penalty", "rate", "source_timeout", "cmd_timeout",
             "nominal_gain", "robot_radius", "max_speed", "speed_alpha", "max_range",

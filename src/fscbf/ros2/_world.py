@@ -38,7 +38,7 @@ __all__ = ["World"]
 
 class World:
     """The scene of `params` (see the module docstring); `start`, `goal` (m) override the
-    scenario's, `horizon` is unused (the sim runs until stopped)."""
+    scenario's. The world runs until its owner stops stepping it."""
 
     def __init__(
         self,
