@@ -46,6 +46,38 @@ from .sim import Applied as Applied
 from .sim import Trajectory as Trajectory
 from .sim import rollout as rollout
 
+__all__ = [
+    "CBFQP",
+    "CONTROLLERS",
+    "FSCBFQP",
+    "HOCBF",
+    "AbstractFilter",
+    "Applied",
+    "Box",
+    "CompiledStep",
+    "Env",
+    "FSInfo",
+    "FilterResult",
+    "FilterState",
+    "GeometryStatus",
+    "Group",
+    "Polytope",
+    "QPResult",
+    "QPStatus",
+    "StepStatus",
+    "Trajectory",
+    "cbf_qp",
+    "chebyshev_ball",
+    "compile_step",
+    "diagnose",
+    "feasible_polytope",
+    "inscribed_ellipsoid",
+    "rollout",
+    "solve_qp",
+    "volume",
+    "volume_result",
+]
+
 try:
     __version__ = version("fscbf")
 except PackageNotFoundError:  # running from a source tree without installation

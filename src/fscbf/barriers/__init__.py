@@ -30,3 +30,21 @@ from ._shapes import Circle as Circle
 from ._shapes import GroupCircle as GroupCircle
 from ._shapes import Halfspace as Halfspace
 from ._shapes import StateBounds as StateBounds
+
+__all__ = [
+    "HOCBF",
+    "AbstractBarrier",
+    "AbstractClassK",
+    "Barrier",
+    "Circle",
+    "ClassK",
+    "GroupCircle",
+    "Halfspace",
+    "Linear",
+    "StateBounds",
+    "barrier_mask",
+    "barrier_values",
+    "hocbf_rows",
+    "lie_derivatives",
+    "relative_degree",
+]

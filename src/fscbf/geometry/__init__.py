@@ -24,3 +24,23 @@ from ._volume import VolumeResult as VolumeResult
 from ._volume import estimator as estimator
 from ._volume import volume as volume
 from ._volume import volume_result as volume_result
+
+__all__ = [
+    "METHODS",
+    "ChebyshevBall",
+    "Diagnostics",
+    "Ellipsoid",
+    "Estimator",
+    "GeometryStatus",
+    "VolumeResult",
+    "bounding_box",
+    "chebyshev_ball",
+    "diagnose",
+    "ellipsoid_volume",
+    "estimator",
+    "flat_tol",
+    "inscribed_ellipsoid",
+    "unit_ball_volume",
+    "volume",
+    "volume_result",
+]

@@ -38,3 +38,26 @@ from ._sensor import RangeSensor as RangeSensor
 from ._walkers import Walkers as Walkers
 from ._walkers import WallField as WallField
 from ._walkers import wall_field as wall_field
+
+__all__ = [
+    "FLOOR_PLAN_POINTS",
+    "ROS_UNKNOWN_GREY",
+    "Costmap",
+    "MapError",
+    "OccupancyMap",
+    "Path",
+    "PlanningError",
+    "RangeSensor",
+    "RayHits",
+    "Route",
+    "Walkers",
+    "WallField",
+    "advance",
+    "cast_rays",
+    "clearance",
+    "costmap",
+    "floor_plan",
+    "load_map",
+    "plan",
+    "wall_field",
+]

@@ -24,6 +24,23 @@ from ._params import ParameterError as ParameterError
 from ._params import SimParams as SimParams
 from ._world import World as World
 
+__all__ = [
+    "OCCUPIED_THRESHOLD",
+    "STATE_KEYS",
+    "Command",
+    "CommandFilter",
+    "FilterNode",
+    "FilterParams",
+    "Level",
+    "ParameterError",
+    "SimNode",
+    "SimParams",
+    "World",
+    "polygon_vertices",
+    "require",
+    "scan_sectors",
+]
+
 _NODES = {"FilterNode": "._filter_node", "SimNode": "._sim_node", "STATE_KEYS": "._filter_node"}
 
 

@@ -13,3 +13,17 @@ from ._sweep import SweepResult as SweepResult
 from ._sweep import check_backend as check_backend
 from ._sweep import fingerprint as fingerprint
 from ._sweep import sweep as sweep
+
+__all__ = [
+    "BACKENDS",
+    "CHUNK_FAILED",
+    "POLICIES",
+    "Applied",
+    "ParameterTable",
+    "SweepResult",
+    "Trajectory",
+    "check_backend",
+    "fingerprint",
+    "rollout",
+    "sweep",
+]
