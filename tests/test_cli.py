@@ -3,6 +3,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -296,3 +297,49 @@ def test_where_the_cache_goes_and_how_it_is_turned_off(tmp_path, monkeypatch):
     monkeypatch.setenv("FSCBF_NO_CACHE", "0")
     cli._compilation_cache(False)  # so does --no-cache
     assert jax.config.jax_compilation_cache_dir == before
+
+
+def _commands(group, path=()):
+    # (typer vendors its own click: duck-typed)
+    for name, cmd in group.commands.items():
+        if hasattr(cmd, "commands"):
+            yield from _commands(cmd, (*path, name))
+        else:
+            yield (*path, name), cmd
+
+
+def test_every_option_explains_itself():
+    """Every option of every command has help text and shows a default (a value, or
+    what it falls back to, e.g. the scenario's), closed sets are choices, and no help
+    shows a Python type as a placeholder."""
+    import typer
+
+    from fscbf.cli import app
+
+    runner = CliRunner()
+    root = typer.main.get_command(app)
+    seen = 0
+    for path, cmd in _commands(root):
+        for p in cmd.params:
+            if p.param_type_name != "option" or p.name == "help":
+                continue
+            where = f"fscbf {' '.join(path)} {p.opts[0]}"
+            assert p.help, f"{where} has no help"
+            if not p.is_flag and p.default is None and not p.required:
+                says = isinstance(p.show_default, str) or "default" in p.help.lower()
+                assert says, f"{where} shows no default"
+            seen += 1
+        res = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "160"})
+        assert res.exit_code == 0, (path, res.output)
+        for odd in ("<list[", "<tuple", "<float,float>", "'fscbf')"):
+            assert odd not in res.output, f"fscbf {' '.join(path)} --help shows {odd}"
+    assert seen > 50
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    for path, _ in _commands(root):
+        assert f"`fscbf {' '.join(path)}`" in readme, f"the README does not list fscbf {path}"
+    for path, name in ((("crowd", "run"), "controller"), (("crowd", "table1"), "method"),
+                       (("hospital", "compare"), "backend")):  # fmt: skip
+        cmd = dict(_commands(root))[path]
+        opt = next(p for p in cmd.params if p.name == name)
+        # a closed set: its choices are the option's type (`<a|b|c>` in the help)
+        assert "Literal" in str(opt.type_descriptor.annotation), (path, name)

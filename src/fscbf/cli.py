@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import enum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from .bench import ENTRIES as BENCH_ENTRIES
-from .studies import CrowdScenario, DubinsScenario, ThreeCirclesScenario
+from .studies import CrowdScenario, DubinsScenario, HospitalScenario, ThreeCirclesScenario
 
 app = typer.Typer(
     help="fscbf: feasible-space control barrier functions. Case studies, demo and benchmarks.",
@@ -195,8 +195,14 @@ crowd_app = typer.Typer(
 )
 app.add_typer(crowd_app, name="crowd")
 
-Controllers = Annotated[str, typer.Option(help="'cbf-qp', 'fs-cbf-qp' or 'both'.")]
+Controllers = Annotated[
+    Literal["cbf-qp", "fs-cbf-qp", "both"],
+    typer.Option(help="Which filter: the CBF-QP, the FS-CBF-QP or both."),
+]
 FS_METHODS = ("ellipsoid", "chebyshev", "exact", "smooth")
+# the built-in scenarios' values, shown as the defaults of the options that override them
+_CROWD = CrowdScenario.load()
+_HOSPITAL = HospitalScenario.load()
 
 
 def _method(value: str | None) -> str | None:
@@ -205,12 +211,17 @@ def _method(value: str | None) -> str | None:
     return value
 
 
-Method = Annotated[
-    str | None,
-    typer.Option(
-        callback=_method, help="FS volume estimator: ellipsoid, chebyshev, exact or smooth."
-    ),
-]
+def _method_option(default: str) -> Any:
+    return typer.Option(
+        callback=_method,
+        show_default=f"the scenario's, built-in {default}",
+        help="The FS-CBF-QP's volume estimator.",
+    )
+
+
+FSMethod = Literal["ellipsoid", "chebyshev", "exact", "smooth"]
+Method = Annotated[FSMethod | None, _method_option(_CROWD.fs.method)]
+HospitalMethod = Annotated[FSMethod | None, _method_option(_HOSPITAL.fs.method)]
 
 
 def _gain(value: float | None) -> float | None:
@@ -232,7 +243,9 @@ def _positive(value: float | None) -> float | None:
 
 Dt = Annotated[
     float | None,
-    typer.Option(callback=_positive, help="Time step (s); default the scenario's 0.01."),
+    typer.Option(
+        callback=_positive, help="Time step (s).", show_default=f"the scenario's, {_CROWD.dt:g}"
+    ),
 ]
 
 
@@ -262,11 +275,11 @@ def _backend(value: str) -> str:
 
 
 Backend = Annotated[
-    str,
+    Literal["local", "ray"],
     typer.Option(
         callback=_backend,
         help="Where the batches run: `local` (this process) or `ray` (one Ray task per batch;"
-        " pip install 'fscbf[ray]').",
+        " pip install 'fscbf\\[ray]').",
     ),
 ]
 Address = Annotated[
@@ -294,6 +307,7 @@ Rows = Annotated[
     str,
     typer.Option(
         callback=_rows,
+        metavar="ROWS",
         help="Barrier rows: `exact` (the library's; default), or the authors' prototype's"
         " approximations (reproduces it; not safe): `prototype` (all of them; with --dt 0.03"
         " the prototype's setting), one switch (human_motion, half_term, frozen_zones,"
@@ -303,8 +317,14 @@ Rows = Annotated[
 Scenario = Annotated[
     Path | None,
     typer.Option(
-        help="Scenario TOML file, or a built-in variant by name (crowd: `crowd`, the authors'"
-        " scene, the default; `crowd_walking`, humans already walking)."
+        help="Scenario TOML file, or a built-in variant by name: `crowd` (the authors' scene,"
+        " the default) or `crowd_walking` (humans already walking)."
+    ),
+]
+HospitalScenarioFile = Annotated[
+    Path | None,
+    typer.Option(
+        "--scenario", help="Scenario TOML file (default: the built-in hospital scenario)."
     ),
 ]
 
@@ -320,23 +340,47 @@ def crowd_run(
     out: Out = Path("results/crowd"),
     controller: Controllers = "both",
     k_v: Annotated[
-        float | None, typer.Option(callback=_gain, help="Nominal speed gain k_v.")
+        float | None,
+        typer.Option(
+            callback=_gain,
+            help="Nominal speed gain k_v (1/s).",
+            show_default=f"the scenario's, {_CROWD.nominal.k_v:g}",
+        ),
     ] = None,
     k_x: Annotated[
-        float | None, typer.Option(callback=_gain, help="Nominal position gain k_x.")
+        float | None,
+        typer.Option(
+            callback=_gain,
+            help="Nominal position gain k_x (1/s).",
+            show_default=f"the scenario's, {_CROWD.nominal.k_x:g}",
+        ),
     ] = None,
     alpha_v: Annotated[
-        float | None, typer.Option(callback=_gain, help="FS barrier gain alpha_V (1/s).")
+        float | None,
+        typer.Option(
+            callback=_gain,
+            help="FS barrier gain alpha_V (1/s).",
+            show_default=f"the scenario's, {_CROWD.fs.alpha_v:g}",
+        ),
     ] = None,
     method: Method = None,
     dt: Dt = None,
     table_scene: Annotated[
-        int | None, typer.Option(help="Draw start and gains from this Table 1 scene (1-3).")
+        int | None,
+        typer.Option(
+            help="Draw start and gains from this Table 1 scene (1-3).",
+            show_default="the scenario's start and gains",
+        ),
     ] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the --table-scene draw.")] = 0,
     animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
     time: Annotated[
-        list[float] | None, typer.Option(help="Times of the polygon panels (repeatable).")
+        list[float] | None,
+        typer.Option(
+            metavar="SECONDS",
+            help="Times of the polygon panels (s; repeatable).",
+            show_default=f"the scenario's {', '.join(f'{t:g}' for t in _CROWD.snapshot_times)}",
+        ),
     ] = None,
     rows: Rows = "exact",
     scenario: Scenario = None,
@@ -386,10 +430,11 @@ def crowd_table1(
     address: Address = None,
     resume: Resume = False,
 ) -> None:
-    """Table 1: run times of the CBF-QP and the FS-CBF-QP (alpha_V 0.8, 1, 2) over
-    sampled starts and gains, with intrusion rates and smallest distances; writes
-    table1.json, table1.md, samples.csv. Finished batches wait in OUT/.chunks/ until
-    then (--resume continues an interrupted run)."""
+    """Table 1: run times of the CBF-QP and the FS-CBF-QP over sampled starts and gains,
+    with intrusion rates and smallest distances, for the scenario's [table1] alpha_V set
+    (built-in: 0.8, 1 and 2, the paper's) and scenes (1-3); writes table1.json, table1.md
+    and samples.csv to --out (default results/table1). Finished batches wait in
+    OUT/.chunks/ until then (--resume continues an interrupted run)."""
     from rich.progress import Progress
 
     from .studies import crowd as study
@@ -438,8 +483,9 @@ def crowd_ablation(
     variant: Annotated[
         list[str] | None,
         typer.Option(
+            metavar="VARIANT",
             help="Only these variants (repeatable; default all): exact, human_motion,"
-            " half_term, frozen_zones, humans_first, prototype, prototype-<switch>."
+            " half_term, frozen_zones, humans_first, prototype, prototype-<switch>.",
         ),
     ] = None,
     scenario: Scenario = None,
@@ -475,7 +521,12 @@ def crowd_ablation(
 @_guarded
 def crowd_kv_sweep(
     out: Out = Path("results/kv_sweep"),
-    k_v: Annotated[list[float] | None, typer.Option(help="Gains (repeatable).")] = None,
+    k_v: Annotated[
+        list[float] | None,
+        typer.Option(
+            metavar="K_V", help="Gains k_v (1/s; repeatable).", show_default="1, 1.5, 2.5"
+        ),
+    ] = None,
     method: Method = None,
     dt: Dt = None,
     scenario: Scenario = None,
@@ -654,14 +705,25 @@ MapPath = Annotated[
 ]
 Point = Annotated[
     tuple[float, float] | None,
-    typer.Option(help="X Y in m (map frame); default: the scenario's (built-in floor plan)."),
+    typer.Option(
+        metavar="X Y",
+        help="A point in m (map frame).",
+        show_default="the scenario's; built-in: the floor plan's wards",
+    ),
 ]
 Humans = Annotated[
-    int | None, typer.Option(min=1, help="Number of walking humans (default: scenario's 20).")
+    int | None,
+    typer.Option(
+        min=1,
+        help="Number of walking humans.",
+        show_default=f"the scenario's, {_HOSPITAL.humans.count}",
+    ),
 ]
 HospitalDt = Annotated[
     float | None,
-    typer.Option(callback=_positive, help="Time step (s); default the scenario's 0.05."),
+    typer.Option(
+        callback=_positive, help="Time step (s).", show_default=f"the scenario's, {_HOSPITAL.dt:g}"
+    ),
 ]
 Horizon = Annotated[
     float | None,
@@ -704,11 +766,11 @@ def hospital_run(
     humans: Humans = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the humans' routes.")] = 0,
     controller: Controllers = "both",
-    method: Method = None,
+    method: HospitalMethod = None,
     dt: HospitalDt = None,
     horizon: Horizon = None,
     animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
-    scenario: Scenario = None,
+    scenario: HospitalScenarioFile = None,
 ) -> None:
     """One scene per controller: Fig. 2b-like figure, volume over time, animations and
     metrics.json (collisions by true geometry, infeasible steps, time to goal)."""
@@ -772,13 +834,13 @@ def hospital_compare(
     start: Point = None,
     goal: Point = None,
     humans: Humans = None,
-    method: Method = None,
+    method: HospitalMethod = None,
     dt: HospitalDt = None,
     horizon: Horizon = None,
     chunk: Annotated[
         int, typer.Option(min=1, help="Runs per vmapped batch (Ctrl-C stops between batches).")
     ] = 4,
-    scenario: Scenario = None,
+    scenario: HospitalScenarioFile = None,
     backend: Backend = "local",
     address: Address = None,
     resume: Resume = False,
@@ -839,14 +901,18 @@ def bench_cmd(
     ] = False,
     json_path: Annotated[
         Path | None,
-        typer.Option("--json", help="Also write the report here as JSON (whole or not at all)."),
+        typer.Option(
+            "--json", help="Also write the report here as JSON (whole or nothing); default: none."
+        ),
     ] = None,
     only: Annotated[
         list[str] | None,
         typer.Option(
             "--only",
             metavar="ENTRY",
-            help="Run only this entry (repeatable): " + ", ".join(BENCH_ENTRIES) + ".",
+            help="Run only this entry (repeatable; default: every entry): "
+            + ", ".join(BENCH_ENTRIES)
+            + ".",
         ),
     ] = None,
     precision: Annotated[
