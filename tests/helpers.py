@@ -255,3 +255,36 @@ def cast_floats(tree, dtype):
         ),
         tree,
     )
+
+
+#: set in a child pytest started by :func:`run_in_child`
+CHILD = "FSCBF_TEST_CHILD"
+
+
+def in_child() -> bool:
+    """Whether this pytest is a child of :func:`run_in_child`."""
+    import os
+
+    return bool(os.environ.get(CHILD))
+
+
+def run_in_child(*node_ids: str, timeout: float = 600) -> None:
+    """Run the tests `node_ids` (`path::name`) in a pytest process of their own and fail
+    with its output if any fails.
+
+    For tests that start native threads which outlive them in the process (Ray's driver,
+    ROS 2's DDS participants): beside them, a later XLA computation on the same xdist
+    worker crashed the worker (a segfault in tests/test_warm_start.py, twice, never
+    alone). The tests themselves are marked `child_only` and skipped in the parent."""
+    import os
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:randomly",
+         "-m", "child_only", *node_ids],
+        env={**os.environ, CHILD: "1"}, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+    if r.returncode != 0 or " passed" not in r.stdout:
+        raise AssertionError(f"child pytest failed ({r.returncode}):\n{r.stdout[-6000:]}\n"
+                             f"{r.stderr[-3000:]}")  # fmt: skip

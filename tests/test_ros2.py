@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import rclpy
+from helpers import run_in_child
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 
 import fscbf
@@ -414,6 +415,15 @@ def test_float64_without_x64_is_a_parameter_error(monkeypatch):
 # ---------------------------------------------------------------- real ROS 2 nodes
 
 
+def test_the_ros2_graph_tests_in_a_process_of_their_own():
+    """ROS 2's DDS threads stay in the process: the tests on a real graph below run in a
+    pytest of their own (tests/helpers.py: run_in_child)."""
+    names = [n for n, f in globals().items() if n.startswith("test_") and
+             any(m.name == "child_only" for m in getattr(f, "pytestmark", []))]  # fmt: skip
+    assert len(names) == 4
+    run_in_child(*(f"{__file__}::{n}" for n in names))
+
+
 @pytest.fixture
 def ros():
     """A private rclpy context and executor; every node made with it is destroyed after."""
@@ -458,6 +468,7 @@ def _filter_node(ctx, add, **params):
     return node
 
 
+@pytest.mark.child_only
 def test_sim_and_filter_nodes_drive_the_hospital_without_a_collision(ros):
     from rclpy.lifecycle import TransitionCallbackReturn
 
@@ -561,6 +572,7 @@ class _Driver:
         return {kv.key: kv.value for kv in self.state[k].status[0].values}
 
 
+@pytest.mark.child_only
 def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
     from rclpy.lifecycle import TransitionCallbackReturn
 
@@ -690,6 +702,7 @@ def _empty_scan():
     return s
 
 
+@pytest.mark.child_only
 def test_configure_fails_on_a_bad_parameter_and_the_node_lives_on(ros):
     from rclpy.lifecycle import TransitionCallbackReturn
 
@@ -699,6 +712,7 @@ def test_configure_fails_on_a_bad_parameter_and_the_node_lives_on(ros):
     assert node.core is None
 
 
+@pytest.mark.child_only
 def test_stamped_commands_answer_with_the_nominal_stamp(ros):
     from geometry_msgs.msg import TwistStamped
 

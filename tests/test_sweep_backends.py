@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run_in_child
 
 from fscbf import CBFQP, HOCBF, StepStatus, rollout
 from fscbf._interrupt import Interrupted
@@ -284,6 +285,13 @@ def ray_local():
     cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
 
 
+def test_the_ray_backend_in_a_process_of_its_own():
+    """Ray's driver threads stay in the process that started Ray: its test runs in a
+    pytest of its own (tests/helpers.py: run_in_child)."""
+    run_in_child(f"{__file__}::test_ray_gives_the_local_numbers")
+
+
+@pytest.mark.child_only
 def test_ray_gives_the_local_numbers(ray_local, tmp_path, plain):
     res = _sweep(backend="ray", checkpoint_dir=tmp_path)
     _same(res, plain)
