@@ -14,6 +14,15 @@ from typing import Any
 import numpy as np
 from scipy.spatial import HalfspaceIntersection
 
+from ._figstyle import (
+    SYMBOL,
+    controller_style,
+    draw_zones,
+    label_axes,
+    proxies,
+    time_marks,
+)
+
 __all__ = [
     "animate_crowd",
     "plot_crowd_paths",
@@ -77,33 +86,63 @@ def plot_feasible_polygon(
     u: np.ndarray | None = None,
     lim: float | None = None,
     title: str | None = None,
+    inputs: int = 4,
+    conflict: np.ndarray | None = None,
+    labels: tuple[str, str] = ("a", "omega"),
 ) -> None:
-    """Draw the feasible control polygon (green), its constraint lines (dotted), `u_ref`
-    and the filtered `u` on `ax` (paper Fig. 3 b-d, Fig. 5 c-f)."""
+    """Draw the feasible control polygon (green) on `ax` with its rows: the CBF rows
+    dotted, the last `inputs` rows (the input box) solid, the rows of `conflict: (N,)`
+    (those that prove an empty `U_c`) thick red; `u_ref` and the filtered `u` (paper Fig.
+    3 b-d, Fig. 5 c-f). The axes are labelled `labels` (default the unicycle's
+    `(a, omega)`, with units); `lim` (default: fitted) is the half-width of the square
+    window."""
     A, b = np.asarray(A, float), np.asarray(b, float)
-    mask = np.ones(len(b), bool) if mask is None else np.asarray(mask)
+    mask = np.ones(len(b), bool) if mask is None else np.asarray(mask, bool)
+    conflict = np.zeros(len(b), bool) if conflict is None else np.asarray(conflict, bool)
     v = polygon_vertices(A, b, mask)
     pts = [v.reshape(-1, 2)] + [np.reshape(q, (1, 2)) for q in (u_ref, u) if q is not None]
-    lim = lim or 1.15 * max(1.0, float(np.abs(np.concatenate(pts)).max()))
+    finite = [q for q in pts if np.all(np.isfinite(q))]
+    lim = lim or 1.15 * max(1.0, float(np.abs(np.concatenate(finite)).max()))
     s = np.linspace(-2 * lim, 2 * lim, 2)
-    for a_i, b_i in zip(A[mask], b[mask], strict=True):
+    n_cbf = len(b) - inputs
+    for i in np.flatnonzero(mask):
+        a_i, b_i = A[i], b[i]
+        style = "conflict_row" if conflict[i] else "input_row" if i >= n_cbf else "cbf_row"
         if abs(a_i[1]) > abs(a_i[0]):
-            ax.plot(s, (b_i - a_i[0] * s) / a_i[1], ":", color="0.5", lw=0.8)
+            ax.plot(s, (b_i - a_i[0] * s) / a_i[1], **SYMBOL[style])
         elif abs(a_i[0]) > 0:
-            ax.plot((b_i - a_i[1] * s) / a_i[0], s, ":", color="0.5", lw=0.8)
+            ax.plot((b_i - a_i[1] * s) / a_i[0], s, **SYMBOL[style])
     if len(v):
-        ax.fill(v[:, 0], v[:, 1], color="tab:green", alpha=0.4, label="feasible $U_c$")
+        ax.fill(v[:, 0], v[:, 1], **SYMBOL["polygon"])
     else:
-        ax.text(0.5, 0.5, "empty", transform=ax.transAxes, ha="center", color="tab:red")
-    if u_ref is not None:
-        ax.plot(*np.asarray(u_ref), "s", color="tab:orange", label="$u_{ref}$")
-    if u is not None:
-        ax.plot(*np.asarray(u), "o", color="tab:blue", label="$u$")
+        ax.text(0.03, 0.95, "$U_c$ empty", transform=ax.transAxes, ha="left", va="top",
+                color="tab:red", fontsize=8, weight="bold",
+                bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8})  # fmt: skip
+    if u_ref is not None and np.all(np.isfinite(u_ref)):
+        ax.plot(*np.asarray(u_ref), **SYMBOL["u_ref"])
+    if u is not None and len(v) and np.all(np.isfinite(u)):
+        ax.plot(*np.asarray(u), **SYMBOL["u"])
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
     ax.set_aspect("equal")
+    label_axes(ax, *labels)
     if title:
         ax.set_title(title, fontsize=9)
+
+
+def polygon_legend() -> list[Any]:
+    """The legend handles of :func:`plot_feasible_polygon`'s symbols."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    return [
+        Patch(facecolor=SYMBOL["polygon"]["color"], alpha=0.35, label="feasible $U_c$"),
+        Line2D([], [], label="$u_{ref}$ (nominal)", **SYMBOL["u_ref"]),
+        Line2D([], [], label="$u$ (filtered)", **SYMBOL["u"]),
+        Line2D([], [], label="CBF row", **SYMBOL["cbf_row"]),
+        Line2D([], [], label="input bound", **SYMBOL["input_row"]),
+        Line2D([], [], label="conflicting rows (infeasible)", **SYMBOL["conflict_row"]),
+    ]
 
 
 def plot_trajectory_figure(
@@ -118,19 +157,27 @@ def plot_trajectory_figure(
     per snapshot (`{"t", "A", "b", "mask", "u_ref", "u", "xy"}`)."""
     plt = _plt()
     k = len(snapshots)
-    fig = plt.figure(figsize=(5 + 2.6 * ((k + 1) // 2), 5))
+    fig = plt.figure(figsize=(5 + 2.6 * ((k + 1) // 2), 5.4))
     grid = fig.add_gridspec(2, 2 + (k + 1) // 2)
     ax = fig.add_subplot(grid[:, :2])
-    for c, r in circles:
-        ax.add_patch(plt.Circle(c, r, color="k", alpha=0.85))
-    ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=1.5, label="robot")
-    ax.plot(*xy[0], "o", color="tab:blue")
-    ax.plot(*goal, "*", color="tab:red", ms=12, label="goal")
+    draw_zones(ax, circles)
+    ax.plot(xy[:, 0], xy[:, 1], label="robot (CBF-QP)", **controller_style("cbf-qp"))
+    ax.plot(*xy[0], label="start", **SYMBOL["start"])
+    ax.plot(*goal, label="goal", **SYMBOL["goal"])
+    # one window for every polygon panel
+    extent = [1.0]
+    for snap in snapshots:
+        for q in (polygon_vertices(snap["A"], snap["b"], snap["mask"]), snap["u_ref"], snap["u"]):
+            q = np.asarray(q, float).reshape(-1, 2)
+            if q.size and np.all(np.isfinite(q)):
+                extent.append(float(np.abs(q).max()))
+    lim = 1.15 * max(extent)
     for i, snap in enumerate(snapshots):
-        ax.plot(*snap["xy"], "x", color="tab:purple")
+        ax.plot(*snap["xy"], "x", color="tab:purple", label="snapshot" if i == 0 else None)
         ax.annotate(
-            f"t={snap['t']:.1f}", snap["xy"], fontsize=8, xytext=(3, 3), textcoords="offset points"
-        )
+            f"t={snap['t']:.1f} s", snap["xy"], fontsize=8, xytext=(3, 3),
+            textcoords="offset points",
+        )  # fmt: skip
         ncols = (k + 1) // 2
         sub = fig.add_subplot(grid[i // ncols, 2 + i % ncols])
         plot_feasible_polygon(
@@ -140,20 +187,25 @@ def plot_trajectory_figure(
             snap["mask"],
             snap["u_ref"],
             snap["u"],
+            lim=lim,
             title=f"t = {snap['t']:.2f} s",
+            labels=(r"$u_x$ [m/s]", r"$u_y$ [m/s]"),
         )
     ax.set_aspect("equal")
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(handles=[*ax.get_legend_handles_labels()[0], *proxies("zone")], loc="best",
+              fontsize=8)  # fmt: skip
     ax.set_title(title)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    fig.tight_layout()
+    label_axes(ax, "x", "y")
+    if snapshots:
+        fig.legend(handles=polygon_legend()[:5], loc="lower center", ncol=5, fontsize=7,
+                   frameon=False)  # fmt: skip
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     _save(fig, path, dpi=120)
     plt.close(fig)
 
 
-#: line colours by controller registry name (fscbf.CONTROLLERS)
-_COLORS = {"cbf-qp": "tab:red", "fs-cbf-qp": "tab:blue"}
+def _color(name: str, index: int = 0) -> str:
+    return controller_style(name, index)["color"]
 
 
 def _label(name: str) -> str:
@@ -163,10 +215,12 @@ def _label(name: str) -> str:
     return CONTROLLERS[name].label if name in CONTROLLERS else name
 
 
-def _draw_zones(ax: Any, zones: Sequence[tuple[Sequence[float], float]]) -> None:
-    plt = _plt()
-    for c, r in zones:
-        ax.add_patch(plt.Circle(c, r, color="k", alpha=0.85))
+def _conflict(A: np.ndarray, b: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The rows that prove `{u | A u <= b}` empty (:func:`fscbf.diagnose`): `(N,)` bool."""
+    from .geometry import diagnose
+    from .polytope import Polytope
+
+    return np.asarray(diagnose(Polytope(np.asarray(A), np.asarray(b), np.asarray(mask))).conflict)
 
 
 def _steps_run(tr: Any) -> int:
@@ -187,7 +241,7 @@ def _atomic(write: Callable[[str], None], path: str) -> None:
 
 
 def _save(fig: Any, path: str, dpi: int) -> None:
-    _atomic(lambda tmp: fig.savefig(tmp, dpi=dpi), path)
+    _atomic(lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight"), path)
 
 
 def plot_crowd_paths(
@@ -198,40 +252,74 @@ def plot_crowd_paths(
     title: str = "",
 ) -> None:
     """Robot paths of several controllers (`{registry name: Trajectory}` with `env`
-    recorded, the humans in its group `"humans"`) with the humans' paths, prohibited zones
-    and goal (paper Fig. 5 a-b). A cross marks where a controller became infeasible."""
+    recorded, the humans in its group `"humans"`) with the humans' paths, prohibited zones,
+    the start and the goal (paper Fig. 5 a-b). Dots every second along each path show
+    where the robot braked, reversed or turned; a cross marks where a controller became
+    infeasible."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    _draw_zones(ax, zones)
-    for i, (name, tr) in enumerate(trajs.items()):
-        k = _steps_run(tr)
-        x = np.asarray(tr.x)[: k + 1]
-        col = _COLORS.get(name, f"C{i}")
-        ax.plot(
-            x[:, 0],
-            x[:, 1],
-            "-",
-            color=col,
-            lw=1.8,
-            label=f"{_label(name)} ({k * float(tr.dt):.2f} s)",
-        )
-        if k < len(tr.status):
-            ax.plot(*x[-1, :2], "x", color=col, ms=10, mew=2)
+    fig, (ax, axv) = plt.subplots(
+        2, 1, figsize=(8.5, 6.2), gridspec_kw={"height_ratios": [3, 1.1]}, layout="constrained"
+    )
+    draw_zones(ax, zones)
     longest = max(trajs.values(), key=_steps_run)
     if longest.env is not None:
         hp = np.asarray(longest.env["humans"].positions)[: _steps_run(longest) + 1]
         for j in range(hp.shape[1]):
-            ax.plot(hp[:, j, 0], hp[:, j, 1], "-", color="tab:green", alpha=0.5, lw=1)
-            ax.plot(*hp[0, j], "o", color="tab:green", ms=4)
-    ax.plot(*goal, "*", color="gold", mec="k", ms=14, label="goal")
+            ax.plot(hp[:, j, 0], hp[:, j, 1], "-", **SYMBOL["human_path"])
+            ax.plot(*hp[0, j], **SYMBOL["human"])
+    handles = []
+    for i, (name, tr) in enumerate(trajs.items()):
+        k = _steps_run(tr)
+        x = np.asarray(tr.x)[: k + 1]
+        style = controller_style(name, i)
+        (line,) = ax.plot(x[:, 0], x[:, 1], label=f"{_label(name)}: {k * float(tr.dt):.2f} s",
+                          **style)  # fmt: skip
+        handles.append(line)
+        t = np.asarray(tr.t)[: k + 1]
+        time_marks(ax, t, x[:, :2], style["color"])
+        axv.plot(t, x[:, 3] if x.shape[1] > 3 else np.hypot(*np.gradient(x[:, :2], axis=0).T)
+                 / float(tr.dt), **style)  # fmt: skip
+        if k < len(tr.status):
+            ax.plot(*x[-1, :2], color=style["color"], **SYMBOL["failure"])
+            axv.plot(t[-1], x[-1, 3] if x.shape[1] > 3 else 0.0, color=style["color"],
+                     **SYMBOL["failure"])  # fmt: skip
+    x0 = np.asarray(next(iter(trajs.values())).x)[0]
+    ax.plot(*x0[:2], **SYMBOL["start"])
+    ax.plot(*goal, **SYMBOL["goal"])
     ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.legend(fontsize=8, loc="best")
-    ax.set_title(title or "robot (lines), humans (green)")
-    fig.tight_layout()
+    label_axes(ax, "x", "y")
+    handles += proxies("start", "goal", "failure", "human", "zone", "time")
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.set_title(title or "robot paths", fontsize=10)
+    axv.axhline(0.0, color="0.6", lw=0.6)
+    label_axes(axv, "t", "speed v [m/s]")
+    axv.set_title("speed along the path (< 0: reversing)", fontsize=8)
+    axv.grid(True, alpha=0.3)
     _save(fig, path, dpi=120)
     plt.close(fig)
+
+
+def _gain_paths(ax: Any, by_gain: dict[str, tuple[np.ndarray, float, str]], text: bool) -> None:
+    lines, marks = ["-", "--", ":", "-."], ["o", "s", "^", "D", "v"]
+    n = len(by_gain)
+    for i, (label, (x, T, end)) in enumerate(by_gain.items()):
+        x = np.asarray(x)
+        every = max(1, len(x) // 8)
+        tail = "" if end == "horizon" else f" ({end})"
+        ax.plot(
+            x[:, 0],
+            x[:, 1],
+            lines[i % 4],
+            color=f"C{i}",
+            marker=marks[i % 5],
+            ms=5,
+            markevery=(i * every // max(n, 1), every),
+            lw=1.5,
+            label=f"{label}: {T:.2f} s{tail}" if text else None,
+        )
+        if end != "horizon":
+            ax.plot(*x[-1, :2], color=f"C{i}", **SYMBOL["failure"])
+    ax.plot(*np.asarray(next(iter(by_gain.values()))[0])[0, :2], **SYMBOL["start"])
 
 
 def plot_kv_sweep(
@@ -241,83 +329,129 @@ def plot_kv_sweep(
     goal: Sequence[float],
 ) -> None:
     """One panel per controller (`{registry name: {label: (path (k+1, n), T, end)}}`), one
-    path per gain (paper Fig. 5 a-b); a cross marks where a run became infeasible."""
+    path per gain (paper Fig. 5 a-b), each gain in its own colour, line style and marker
+    (staggered along the path, so coinciding paths stay apart); a cross marks where a run
+    became infeasible. Paths that stay in a small part of the scene (runs that fail soon)
+    are also drawn enlarged in an inset."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 4.2), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(runs), figsize=(6.0 * len(runs), 5.4), squeeze=False, layout="constrained"
+    )
     for ax, (ctrl, by_gain) in zip(axes[0], runs.items(), strict=True):
-        _draw_zones(ax, zones)
-        for i, (label, (x, T, end)) in enumerate(by_gain.items()):
-            x = np.asarray(x)
-            ax.plot(x[:, 0], x[:, 1], "-", color=f"C{i}", label=f"{label}: {T:.2f} s")
-            if end != "horizon":
-                ax.plot(*x[-1, :2], "x", color=f"C{i}", ms=9, mew=2)
-        ax.plot(*goal, "*", color="gold", mec="k", ms=14)
+        draw_zones(ax, zones)
+        _gain_paths(ax, by_gain, text=True)
+        ax.plot(*goal, **SYMBOL["goal"])
         ax.set_aspect("equal")
+        label_axes(ax, "x", "y")
         ax.set_title(_label(ctrl))
-        ax.legend(fontsize=8)
-    fig.tight_layout()
+        pts = np.concatenate([np.asarray(x)[:, :2] for x, _, _ in by_gain.values()])
+        lo, hi = pts.min(0), pts.max(0)
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        if np.hypot(*(hi - lo)) < 0.3 * np.hypot(x1 - x0, y1 - y0):
+            c, half = (lo + hi) / 2, max(float(np.max(hi - lo)) * 0.6, 0.05)
+            ins = ax.inset_axes((0.03, 0.3, 0.36, 0.4))
+            draw_zones(ins, zones)
+            _gain_paths(ins, by_gain, text=False)
+            ins.set_xlim(c[0] - half, c[0] + half)
+            ins.set_ylim(c[1] - half, c[1] + half)
+            ins.set_aspect("equal")
+            ins.tick_params(labelsize=6)
+            ax.indicate_inset_zoom(ins, edgecolor="0.4")
+        handles = [*ax.get_legend_handles_labels()[0], *proxies("start", "goal", "failure")]
+        ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13),
+                  ncol=3, frameon=False)  # fmt: skip
     _save(fig, path, dpi=120)
     plt.close(fig)
 
 
 def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) -> None:
     """Feasible polygon with `u_ref` and the chosen `u` at each of `times`, one row per
-    controller (paper Fig. 5 c-f). Trajectories need `A, b, mask` recorded."""
+    controller (paper Fig. 5 c-f), every panel on the same `(a, omega)` window, one legend
+    for the figure. A time after a controller became infeasible shows the infeasible step
+    itself, its conflicting rows highlighted. Trajectories need `A, b, mask` recorded."""
     plt = _plt()
-    fig, axes = plt.subplots(
-        len(trajs), len(times), figsize=(2.6 * len(times), 2.7 * len(trajs)), squeeze=False
-    )
-    for row, (name, tr) in zip(axes, trajs.items(), strict=True):
+    picks: dict[str, list[tuple[int, bool]]] = {}
+    extent = [1.0]
+    for name, tr in trajs.items():
         k_run = _steps_run(tr)
-        for ax, ts in zip(row, times, strict=True):
+        picks[name] = []
+        for ts in times:
             k = min(round(ts / float(tr.dt)), len(tr.status) - 1)
-            if k > k_run:
-                ax.text(
-                    0.5,
-                    0.5,
-                    f"infeasible\nat {k_run * float(tr.dt):.2f} s",
-                    transform=ax.transAxes,
-                    ha="center",
-                    va="center",
-                    color="tab:red",
-                )
-                ax.set_title(f"{_label(name)}, t = {k * float(tr.dt):.2f} s", fontsize=8)
-                ax.set_axis_off()
-                continue
+            failed = k > k_run or (k == k_run and k_run < len(tr.status))
+            k = min(k, k_run, len(tr.status) - 1)
+            picks[name].append((k, failed))
+            v = polygon_vertices(tr.A[k], tr.b[k], tr.mask[k])
+            for q in (v.reshape(-1, 2), np.asarray(tr.u_ref[k]).reshape(1, 2)):
+                if q.size and np.all(np.isfinite(q)):
+                    extent.append(float(np.abs(q).max()))
+    lim = 1.15 * max(extent)
+    fig, axes = plt.subplots(
+        len(trajs), len(times), figsize=(2.9 * len(times), 3.0 * len(trajs) + 0.8),
+        squeeze=False, sharex=True, sharey=True,
+    )  # fmt: skip
+    for row, (name, tr) in zip(axes, trajs.items(), strict=True):
+        for ax, (k, failed) in zip(row, picks[name], strict=True):
+            t_k = k * float(tr.dt)
+            conflict = _conflict(tr.A[k], tr.b[k], tr.mask[k]) if failed else None
             plot_feasible_polygon(
-                ax,
-                tr.A[k],
-                tr.b[k],
-                tr.mask[k],
-                tr.u_ref[k],
-                tr.u[k],
-                title=f"{_label(name)}, t = {k * float(tr.dt):.2f} s",
-            )
-            ax.set_xlabel("a", fontsize=8)
-            ax.set_ylabel(r"$\omega$", fontsize=8)
-    axes[-1, 0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
+                ax, tr.A[k], tr.b[k], tr.mask[k], tr.u_ref[k], None if failed else tr.u[k],
+                lim=lim, conflict=conflict,
+                title=f"{_label(name)}, t = {t_k:.2f} s" + (" (infeasible)" if failed else ""),
+                inputs=4,
+            )  # fmt: skip
+            if failed:
+                ax.title.set_color("tab:red")
+    for ax in axes[:, 1:].ravel():
+        ax.set_ylabel("")
+    for ax in axes[:-1, :].ravel():
+        ax.set_xlabel("")
+    fig.legend(handles=polygon_legend(), loc="lower center", ncol=6, fontsize=7,
+               frameon=False)  # fmt: skip
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     _save(fig, path, dpi=110)
     plt.close(fig)
 
 
 def plot_volume_series(
-    path: str, series: Sequence[tuple[str, str, np.ndarray, np.ndarray]]
+    path: str,
+    series: Sequence[tuple[str, str, np.ndarray, np.ndarray]],
+    epsilon: float | None = None,
+    failures: dict[str, float] | None = None,
 ) -> None:
     """Volume of `U_c` over time: `[(controller registry name, quantity, t, V), ...]` with
-    `quantity` `"exact"` (solid) or an estimator's name (dashed), one colour per
-    controller."""
+    `quantity` `"exact"` (solid) or an estimator's name (dotted), one colour per
+    controller, on a log axis (an empty `U_c`, V = 0, drawn at the axis floor and marked
+    by a cross at `failures[name]`, the time the controller became infeasible); `epsilon`:
+    the FS barrier's level, a horizontal line."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 3.5))
-    for name, quantity, t, v in series:
-        style = "-" if quantity == "exact" else "--"
-        col = _COLORS.get(name, "C0")
+    fig, ax = plt.subplots(figsize=(7.0, 3.8))
+    positive = [np.asarray(v)[np.asarray(v) > 0] for _, _, _, v in series]
+    positive = [p for p in positive if p.size]
+    top = max((float(p.max()) for p in positive), default=1.0)
+    low = min((float(p.min()) for p in positive), default=top * 1e-3)
+    floor = 10 ** np.floor(np.log10(min(low, (epsilon or low) / 10, top * 1e-3)))
+    for i, (name, quantity, t, v) in enumerate(series):
+        style = controller_style(name, i)
+        if quantity != "exact":
+            style.update(ls=":", lw=1.4)
+        v = np.asarray(v, float)
         label = f"{_label(name)}: {'exact area' if quantity == 'exact' else quantity}"
-        ax.plot(t, v, style, color=col, label=label)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("volume of $U_c$")
-    ax.set_yscale("symlog", linthresh=1e-2)
-    ax.legend(fontsize=8)
+        ax.plot(t, np.where(v > 0, v, floor), label=label, **style)
+    for i, (name, t_fail) in enumerate((failures or {}).items()):
+        ax.plot(t_fail, floor, color=controller_style(name, i)["color"], clip_on=False,
+                **SYMBOL["failure"])  # fmt: skip
+    ax.annotate(r"$U_c = \emptyset$ (V = 0)", (0.005, floor), xycoords=("axes fraction", "data"),
+                ha="left", va="bottom", fontsize=7, color="0.3")  # fmt: skip
+    if epsilon:
+        ax.axhline(epsilon, color="0.4", lw=0.8, ls="-.")
+        ax.annotate(rf"$\epsilon$ = {epsilon:g}", (0.995, epsilon), xycoords=("axes fraction",
+                    "data"), ha="right", va="bottom", fontsize=7, color="0.3")  # fmt: skip
+    ax.set_yscale("log")
+    ax.set_ylim(floor * 0.8, top * 2)
+    label_axes(ax, "t", "volume")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(handles=[*ax.get_legend_handles_labels()[0], *proxies("failure")], fontsize=7,
+              loc="center right")  # fmt: skip
     fig.tight_layout()
     _save(fig, path, dpi=120)
     plt.close(fig)
@@ -329,57 +463,66 @@ def animate_crowd(
     zones: Sequence[tuple[Sequence[float], float]],
     goal: Sequence[float],
     *,
+    controller: str = "",
     title: str = "",
     safe_distance: float = 0.5,
     fps: int = 10,
+    hold: float = 2.0,
 ) -> None:
-    """A GIF: robot, humans (with safety circles) and zones on the left, the feasible
-    polygon with `u_ref` and `u` on the right, one frame per `1 / fps` s until the end or
-    the first infeasible step."""
+    """A GIF: robot, humans (with safety circles), zones, start and goal on the left (the
+    symbols of :func:`plot_crowd_paths`), the feasible polygon with `u_ref` and `u` on the
+    right (those of :func:`plot_polygon_grid`), one frame per `1 / fps` s until the end
+    or the first infeasible step. That step is shown, the robot crossed out and the
+    conflicting rows highlighted, and the last frame is held for `hold` s."""
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     dt = float(tr.dt)
     k_run = _steps_run(tr)
+    failed = k_run < len(tr.status)
     last = min(k_run, len(tr.status) - 1)
     frames = list(range(0, last + 1, max(1, round(1 / (fps * dt)))))
     if frames[-1] != last:
         frames.append(last)
+    frames += [last] * max(0, round(hold * fps))
     x = np.asarray(tr.x)
     hp = np.asarray(tr.env["humans"].positions)
-    fig, (ax, axu) = plt.subplots(1, 2, figsize=(9, 4))
+    fig, (ax, axu) = plt.subplots(1, 2, figsize=(10, 4.4))
     lo = np.minimum(np.minimum(x[:, :2].min(0), hp.reshape(-1, 2).min(0)), goal) - 0.7
     hi = np.maximum(np.maximum(x[:, :2].max(0), hp.reshape(-1, 2).max(0)), goal) + 0.7
     # one control-space window for every frame, wide enough for u_ref
-    ulim = max(4.0, 1.15 * float(np.abs(np.asarray(tr.u_ref)[frames]).max()))
+    ulim = max(4.0, 1.15 * float(np.nanmax(np.abs(np.asarray(tr.u_ref)[frames]))))
+    style = controller_style(controller)
+    title = title or _label(controller)
+    conflict = _conflict(tr.A[last], tr.b[last], tr.mask[last]) if failed else None
 
     def draw(k: int) -> None:
         ax.clear()
         axu.clear()
-        _draw_zones(ax, zones)
-        ax.plot(x[: k + 1, 0], x[: k + 1, 1], "-", color="tab:blue", lw=1.5)
-        ax.plot(*x[k, :2], "o", color="tab:blue", ms=7)
-        ax.arrow(*x[k, :2], 0.3 * np.cos(x[k, 2]), 0.3 * np.sin(x[k, 2]), width=0.02)
+        draw_zones(ax, zones)
+        ax.plot(x[: k + 1, 0], x[: k + 1, 1], **style)
+        ax.plot(*x[0, :2], **SYMBOL["start"])
+        ax.arrow(*x[k, :2], 0.3 * np.cos(x[k, 2]), 0.3 * np.sin(x[k, 2]), width=0.02,
+                 color=style["color"])  # fmt: skip
         for j in range(hp.shape[1]):
             ax.add_patch(plt.Circle(hp[k, j], safe_distance, color="tab:green", alpha=0.2))
-            ax.plot(*hp[k, j], "o", color="tab:green", ms=5)
-        ax.plot(*goal, "*", color="gold", mec="k", ms=14)
+            ax.plot(*hp[k, j], **SYMBOL["human"])
+        ax.plot(*goal, **SYMBOL["goal"])
+        end = failed and k == last
+        if end:
+            ax.plot(*x[k, :2], color=style["color"], **SYMBOL["failure"])
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal")
-        end = " (infeasible next)" if k == k_run and k_run < len(tr.status) else ""
-        ax.set_title(f"{title}  t = {k * dt:.2f} s{end}", fontsize=9)
+        label_axes(ax, "x", "y")
+        head = f"{title}  t = {k * dt:.2f} s"
+        ax.set_title(head + ("  INFEASIBLE: the filter stops" if end else ""), fontsize=9,
+                     color="tab:red" if end else "k")  # fmt: skip
         plot_feasible_polygon(
-            axu,
-            tr.A[k],
-            tr.b[k],
-            tr.mask[k],
-            tr.u_ref[k],
-            tr.u[k],
-            lim=ulim,
-            title="feasible space (a, omega)",
-        )
-        axu.legend(fontsize=7, loc="lower left")
+            axu, tr.A[k], tr.b[k], tr.mask[k], tr.u_ref[k], None if end else tr.u[k],
+            lim=ulim, conflict=conflict if end else None, title="feasible space $U_c$",
+        )  # fmt: skip
+        axu.legend(handles=polygon_legend(), fontsize=6, loc="lower left")
 
     anim = FuncAnimation(fig, draw, frames=frames)
     _atomic(lambda tmp: anim.save(tmp, writer=PillowWriter(fps=fps)), path)
@@ -431,7 +574,7 @@ def plot_hospital(
         for j in range(hp.shape[1]):
             ax.plot(hp[:, j, 0], hp[:, j, 1], "-", color="tab:blue", alpha=0.35, lw=0.6)
         x = np.asarray(tr.x)
-        col = _COLORS.get(name, "C0")
+        col = _color(name)
         ax.plot(x[:, 0], x[:, 1], "-", color=col, lw=1.6, label="driven")
         bad = np.nonzero(np.asarray(tr.status) != 0)[0]
         if len(bad):

@@ -768,7 +768,15 @@ def run(
             if CONTROLLERS[name] is FSCBFQP:
                 est = f"{method or sc.fs.method} estimate"
                 series.append((name, est, t, np.asarray(tr.fs.volume)[:k]))
-        viz.plot_volume_series(str(stage / names["volume"]), series)
+        epsilon = float(sc.fs.epsilon) if "fs-cbf-qp" in trajs else None
+        failures = {
+            n: int(tr.steps_run) * float(tr.dt)
+            for n, tr in trajs.items()
+            if int(tr.steps_run) < len(tr.status)
+        }
+        viz.plot_volume_series(
+            str(stage / names["volume"]), series, epsilon=epsilon, failures=failures
+        )
         if animate:
             for name, tr in trajs.items():
                 checkpoint()
@@ -777,7 +785,7 @@ def run(
                     tr,
                     zones,
                     goal,
-                    title=CONTROLLERS[name].label,
+                    controller=name,
                     safe_distance=sc.humans.safe_distance,
                 )
         summary["figures"] = {k: str(out / v) for k, v in names.items()}
