@@ -93,7 +93,7 @@ def proxies(*kinds: str) -> list[Any]:
     names = {
         "start": "start",
         "goal": "goal",
-        "failure": "infeasible: the filter stops",
+        "failure": "infeasible step (first)",
         "human": "humans (start dot, path)",
         "zone": "prohibited zone",
         "time": "every 1 s along a path",

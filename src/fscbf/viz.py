@@ -578,7 +578,8 @@ def plot_hospital(
         ax.plot(x[:, 0], x[:, 1], "-", color=col, lw=1.6, label="driven")
         bad = np.nonzero(np.asarray(tr.status) != 0)[0]
         if len(bad):
-            ax.plot(x[bad, 0], x[bad, 1], "x", color="tab:orange", ms=4, label="infeasible")
+            ax.plot(x[bad, 0], x[bad, 1], "x", color="tab:orange", ms=4, label="infeasible steps")
+            ax.plot(*x[bad[0], :2], color=col, **SYMBOL["failure"])
         hits = np.asarray(tr.env["hits"].positions)
         act = np.asarray(tr.env["hits"].active)
         for i, k in enumerate(snapshots[name]):
@@ -593,14 +594,17 @@ def plot_hospital(
                 label="wall points" if i == 0 else None,
             )
             ax.add_patch(plt.Circle(x[k, :2], robot_radius, fill=False, color=col, lw=1))
-        ax.plot(*x[0, :2], "o", color=col, mec="k", ms=6, label="start")
-        ax.plot(*goal, "*", color="gold", mec="k", ms=12, label="goal")
+        ax.plot(*x[0, :2], label="start", **SYMBOL["start"])
+        ax.plot(*goal, label="goal", **SYMBOL["goal"])
         ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
+        label_axes(ax, "x", "y")
         ax.set_title(_label(name), fontsize=10)
-    axes[0, 0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
+    from matplotlib.lines import Line2D
+
+    humans = Line2D([], [], color="tab:blue", alpha=0.5, lw=0.8, label="humans' tracks")
+    handles = [*axes[0, 0].get_legend_handles_labels()[0], humans, *proxies("failure")]
+    fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=4, frameon=False)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     _save(fig, path, dpi=130)
     plt.close(fig)
 

@@ -554,7 +554,16 @@ def run(
             setup.goal,
             robot_radius=sc.robot.radius,
         )
-        viz.plot_volume_series(str(stage / names["volume"]), series)
+        failures = {
+            n: float(d["first_infeasible_time"])
+            for n, d in res["controllers"].items()
+            if d.get("first_infeasible_time") is not None
+            and math.isfinite(d["first_infeasible_time"])
+        }
+        epsilon = float(sc.fs.epsilon) if "fs-cbf-qp" in trajs else None
+        viz.plot_volume_series(
+            str(stage / names["volume"]), series, epsilon=epsilon, failures=failures
+        )
         if animate:
             for name, tr in trajs.items():
                 checkpoint()
