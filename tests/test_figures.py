@@ -125,6 +125,20 @@ def test_the_gif_holds_its_last_frame_and_marks_the_failure(tmp_path):
     assert n_frames >= 3 and durations[-1] >= 2000  # the last frame, held 2 s
 
 
+def test_the_hospital_gif_holds_and_marks(tmp_path):
+    from PIL import Image
+
+    from fscbf.navigation import floor_plan
+
+    out = tmp_path / "h.gif"
+    tr = _traj(T=20, fail_at=15)
+    viz.animate_hospital(str(out), floor_plan(), np.zeros((2, 2)), tr, (3.0, 0.0),
+                         controller="cbf-qp", max_frames=10, hold=1.0)  # fmt: skip
+    with Image.open(out) as im:
+        im.seek(im.n_frames - 1)
+        assert im.info["duration"] >= 1000
+
+
 def test_hospital_and_three_circles_figures_are_labelled(tmp_path, figures):
     from fscbf.navigation import floor_plan
 

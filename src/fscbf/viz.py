@@ -622,17 +622,22 @@ def animate_hospital(
     view: float = 4.0,
     max_frames: int = 150,
     fps: int = 10,
+    hold: float = 2.0,
+    controller: str = "",
 ) -> None:
     """A GIF following the robot (a `2 view` m square window): the map, planned path, the
     robot disc and heading, the humans' discs (active rows dark), the ray hits (red) and,
-    on the right, the feasible polygon with `u_ref` and `u`. At most `max_frames` frames,
-    evenly spaced; infeasible steps are titled so."""
+    on the right, the feasible polygon with `u_ref` and `u` (the symbols of
+    :func:`plot_hospital` and :func:`plot_polygon_grid`). At most `max_frames` frames,
+    evenly spaced, the last held `hold` s; an infeasible step is titled so, the robot
+    crossed out and the conflicting rows highlighted."""
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     dt = float(tr.dt)
     steps = len(tr.status)
     frames = list(range(0, steps, max(1, math.ceil(steps / max_frames))))
+    frames += [frames[-1]] * max(0, round(hold * fps))  # hold the last frame
     x = np.asarray(tr.x)
     hp = np.asarray(tr.env["humans"].positions)
     ha = np.asarray(tr.env["humans"].active)
@@ -656,27 +661,26 @@ def animate_hospital(
             )
         pts = hits[k][act[k]]
         ax.plot(pts[:, 0], pts[:, 1], "o", color="red", ms=3)
-        ax.add_patch(plt.Circle(x[k, :2], robot_radius, color="tab:green"))
+        robot = controller_style(controller)["color"]
+        ax.add_patch(plt.Circle(x[k, :2], robot_radius, color=robot))
         ax.arrow(*x[k, :2], 0.4 * np.cos(x[k, 2]), 0.4 * np.sin(x[k, 2]), width=0.03, color="k")
-        ax.plot(*goal, "*", color="gold", mec="k", ms=12)
+        ax.plot(*goal, **SYMBOL["goal"])
+        bad = status[k] != 0
+        if bad:
+            ax.plot(*x[k, :2], color=controller_style(controller)["color"], **SYMBOL["failure"])
         ax.set_xlim(x[k, 0] - view, x[k, 0] + view)
         ax.set_ylim(x[k, 1] - view, x[k, 1] + view)
         ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        flag = "" if status[k] == 0 else "  INFEASIBLE"
-        ax.set_title(f"{title}  t = {k * dt:.1f} s  v = {x[k, 3]:.2f} m/s{flag}", fontsize=9)
+        label_axes(ax, "x", "y")
+        flag = "  INFEASIBLE: brake" if bad else ""
+        ax.set_title(f"{title}  t = {k * dt:.1f} s  v = {x[k, 3]:.2f} m/s{flag}", fontsize=9,
+                     color="tab:red" if bad else "k")  # fmt: skip
+        conflict = _conflict(tr.A[k], tr.b[k], tr.mask[k]) if bad else None
         plot_feasible_polygon(
-            axu,
-            tr.A[k],
-            tr.b[k],
-            tr.mask[k],
-            tr.u_ref[k],
-            tr.u[k],
-            lim=ulim,
-            title="feasible space (a [m/s^2], omega [rad/s])",
-        )
-        axu.legend(fontsize=7, loc="lower left")
+            axu, tr.A[k], tr.b[k], tr.mask[k], tr.u_ref[k], None if bad else tr.u[k],
+            lim=ulim, conflict=conflict, title="feasible space $U_c$",
+        )  # fmt: skip
+        axu.legend(handles=polygon_legend(), fontsize=6, loc="lower left")
 
     anim = FuncAnimation(fig, draw, frames=frames)
     _atomic(lambda tmp: anim.save(tmp, writer=PillowWriter(fps=fps)), path)
@@ -771,12 +775,12 @@ def plot_reach_paths(
             ax.plot(
                 x[:, 0], x[:, 1], styles[k % 4], color=col, lw=1.6, label=label if i == 0 else None
             )
-            ax.plot(*x[0, :2], "o", color=col, ms=4)
+            ax.plot(*x[0, :2], **{**SYMBOL["start"], "ms": 6})
             if outcome == "failed":
-                ax.plot(*x[-1, :2], "x", color=col, ms=9, mew=2)
-    ax.plot([], [], "kx", ms=9, mew=2, label="infeasible")
-    ax.plot(*goal, "*", color="gold", mec="k", ms=14, label="goal")
-    ax.legend(fontsize=7, loc="lower right")
+                ax.plot(*x[-1, :2], color=col, **SYMBOL["failure"])
+    ax.plot(*goal, label="goal", **SYMBOL["goal"])
+    handles = [*ax.get_legend_handles_labels()[0], *proxies("start", "failure")]
+    ax.legend(handles=handles, fontsize=7, loc="lower right")
     fig.colorbar(im, ax=ax, shrink=0.85).set_label("value, clipped to [0, 1]")
     if title:
         ax.set_title(title, fontsize=9)

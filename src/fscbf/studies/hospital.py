@@ -574,6 +574,7 @@ def run(
                     tr,
                     setup.goal,
                     title=CONTROLLERS[name].label,
+                    controller=name,
                     robot_radius=sc.robot.radius,
                     human_radius=sc.humans.radius,
                 )
