@@ -47,8 +47,11 @@ $(DOCS_STAMP): pyproject.toml $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[docs]'
 	touch $(DOCS_STAMP)
 
-# the documentation site -> build/site; strict: a broken reference or snippet fails
+# the documentation site -> build/site; strict: a broken reference, snippet or figure
+# fails. Its figures are made here, by the commands the pages describe (docs/figures/)
 docs: $(DOCS_STAMP)
+	FSCBF_NO_CACHE=1 $(BIN)/fscbf demo --no-animate --out docs/figures/demo
+	FSCBF_NO_CACHE=1 $(BIN)/fscbf three-circles --out docs/figures/three_circles
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 bench: $(STAMP)

@@ -272,10 +272,12 @@ def run_in_child(*node_ids: str, timeout: float = 600) -> None:
     """Run the tests `node_ids` (`path::name`) in a pytest process of their own and fail
     with its output if any fails.
 
-    For tests that start native threads which outlive them in the process (Ray's driver,
-    ROS 2's DDS participants): beside them, a later XLA computation on the same xdist
-    worker crashed the worker (a segfault in tests/test_warm_start.py, twice, never
-    alone). The tests themselves are marked `child_only` and skipped in the parent."""
+    For tests that load native runtimes which stay in the process: Ray (imported, its
+    C++ gRPC/absl/protobuf beside XLA's) and ROS 2 (DDS participants' threads). Beside
+    Ray, a later XLA compilation on the same xdist worker segfaulted (in
+    tests/test_warm_start.py, three times, never alone; the crash's module list showed
+    `ray._raylet` loaded). The tests themselves are marked `child_only` and deselected
+    in the parent (pyproject's `addopts`)."""
     import os
     import subprocess
     import sys

@@ -142,6 +142,7 @@ def test_another_sweep_in_the_folder_is_refused_or_cleared(tmp_path, plain):
     assert not np.array_equal(res.metrics["x_T"], plain.metrics["x_T"])
 
 
+@pytest.mark.child_only  # imports Ray (its cloudpickle): see the test below
 def test_the_crowd_fingerprint_is_the_same_in_another_process_and_after_pickling():
     """The crowd model holds a bound method (an address in its tree structure): the
     fingerprint must not see it, or no other process could resume."""
@@ -285,10 +286,14 @@ def ray_local():
     cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
 
 
-def test_the_ray_backend_in_a_process_of_its_own():
-    """Ray's driver threads stay in the process that started Ray: its test runs in a
-    pytest of its own (tests/helpers.py: run_in_child)."""
-    run_in_child(f"{__file__}::test_ray_gives_the_local_numbers")
+def test_the_ray_tests_in_a_process_of_their_own():
+    """Importing Ray loads its C++ runtime (gRPC, absl, protobuf) beside XLA's; a later
+    XLA compilation on that xdist worker segfaulted (three times, never alone): the tests
+    that import Ray run in a pytest of their own (tests/helpers.py: run_in_child)."""
+    run_in_child(
+        f"{__file__}::test_ray_gives_the_local_numbers",
+        f"{__file__}::test_the_crowd_fingerprint_is_the_same_in_another_process_and_after_pickling",
+    )
 
 
 @pytest.mark.child_only
