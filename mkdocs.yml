@@ -24,6 +24,7 @@ nav:
       - fscbf.dynamics: api/dynamics.md
       - fscbf.nominal: api/nominal.md
       - fscbf.sim: api/sim.md
+      - fscbf.humans: api/humans.md
       - fscbf.navigation: api/navigation.md
       - fscbf.reachability: api/reachability.md
       - fscbf.ros2: api/ros2.md
@@ -36,6 +37,9 @@ markdown_extensions:
   - pymdownx.snippets:
       base_path: ["."]
       check_paths: true
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
 plugins:
   - search
   - mkdocstrings:

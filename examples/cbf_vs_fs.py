@@ -23,7 +23,7 @@ def main(steps: int = 400) -> dict:
         fscbf.HOCBF(Circle(jnp.array([[2.0, 0.7], [2.0, -0.7]]), 0.5), (2.0, 6.0)),
         fscbf.HOCBF(GroupCircle("humans", 0.5), (2.0, 6.0)),
     ]
-    # one human crossing the gap at 0.6 m/s (constant velocity: the scene's time rate)
+    # one human crossing the gap at (-0.3, -0.6) m/s (constant velocity)
     env = fscbf.Env(0.0, humans=fscbf.Group(jnp.array([[2.6, 1.6]]), jnp.array([[-0.3, -0.6]])))
     nominal = UnicycleToGoal(jnp.array([5.0, 0.0]), k_omega=2.0, k_x=1.0, k_v=2.0)
     x0 = jnp.array([0.0, 0.05, 0.0, 1.0])

@@ -3,8 +3,9 @@ kept out of a disc, off a wall and under a speed limit by a CBF-QP.
 
     python examples/custom_dynamics.py [--steps 300]
 
-Prints where the robot ended, the closest it came to the disc (safe distance 0.5 m) and
-whether every step solved.
+The goal lies beyond the wall and the nominal law asks for 2 m/s: the wall and the speed
+barrier hold it. Prints where the robot ended, the closest it came to the disc (safe
+distance 0.5 m), its top speed and highest y, and whether every step solved.
 """
 
 import argparse
@@ -41,10 +42,10 @@ def main(steps: int = 300) -> dict:
         fscbf.HOCBF(Barrier(speed_limit), (2.0,)),
     ]
     filt = fscbf.CBFQP(robot, cbfs)
-    goal = jnp.array([3.0, 3.0])
+    goal = jnp.array([3.0, 4.5])  # beyond the wall: the nominal law would cross it
 
     def nominal(t, x, env):  # PD towards the goal, through a velocity reference
-        return 2.0 * (GoToGoal(goal, gain=1.0, max_speed=1.0)(t, x) - x[2:])
+        return 2.0 * (GoToGoal(goal, gain=1.0, max_speed=2.0)(t, x) - x[2:])
 
     x0 = jnp.zeros(4)
     traj = fscbf.rollout(filt, nominal, x0, dt=0.02, steps=steps, on_infeasible="stop")
@@ -53,6 +54,7 @@ def main(steps: int = 300) -> dict:
         "final_position": [float(v) for v in traj.x[-1, :2]],
         "closest_to_disc_m": float(gap),
         "max_speed": float(jnp.linalg.norm(traj.x[:, 2:], axis=1).max()),
+        "max_y": float(traj.x[:, 1].max()),
         "all_solved": bool(jnp.all(traj.status == fscbf.StepStatus.SOLVED)),
     }
     print(out)

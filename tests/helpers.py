@@ -287,6 +287,10 @@ def run_in_child(*node_ids: str, timeout: float = 600) -> None:
          "-m", "child_only", *node_ids],
         env={**os.environ, CHILD: "1"}, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
+    if r.returncode == 0 and " passed" not in r.stdout and " skipped" in r.stdout:
+        import pytest
+
+        pytest.skip(f"every child test was skipped: {r.stdout.strip().splitlines()[-1]}")
     if r.returncode != 0 or " passed" not in r.stdout:
         raise AssertionError(f"child pytest failed ({r.returncode}):\n{r.stdout[-6000:]}\n"
                              f"{r.stderr[-3000:]}")  # fmt: skip

@@ -1,6 +1,7 @@
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -331,6 +332,10 @@ def test_every_option_explains_itself():
             seen += 1
         res = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "160"})
         assert res.exit_code == 0, (path, res.output)
+        # rich markup eats an unescaped `[word]` (`fscbf[ray]` printed as `fscbf`)
+        texts = [cmd.help or "", *(p.help or "" for p in cmd.params)]
+        for word in re.findall(r"\[(\w+)\]", " ".join(texts)):
+            assert f"[{word}]" in res.output, f"fscbf {' '.join(path)} --help lost [{word}]"
         for odd in ("<list[", "<tuple", "<float,float>", "'fscbf')"):
             assert odd not in res.output, f"fscbf {' '.join(path)} --help shows {odd}"
     assert seen > 50

@@ -25,11 +25,12 @@ def test_every_example_is_tested():
 
 
 def test_custom_dynamics_keeps_its_barriers():
-    out = load("custom_dynamics").main(steps=150)
+    out = load("custom_dynamics").main(steps=300)
     assert out["all_solved"]
     assert out["closest_to_disc_m"] >= 0.5 - 1e-3  # the disc's safe distance
-    assert out["max_speed"] <= 1.0 + 1e-3  # the user-written speed barrier
-    assert out["final_position"][1] <= 3.5
+    # the nominal law asks for 2 m/s towards a goal beyond the wall: both barriers bind
+    assert 0.95 <= out["max_speed"] <= 1.0 + 1e-3  # the user-written speed barrier
+    assert 3.3 <= out["max_y"] <= 3.5 + 1e-3  # the wall y <= 3.5
 
 
 def test_feasible_space_matches_scipy_and_finite_differences():

@@ -431,7 +431,7 @@ def crowd_table1(
     resume: Resume = False,
 ) -> None:
     """Table 1: run times of the CBF-QP and the FS-CBF-QP over sampled starts and gains,
-    with intrusion rates and smallest distances, for the scenario's [table1] alpha_V set
+    with intrusion rates and smallest distances, for the scenario's \\[table1] alpha_V set
     (built-in: 0.8, 1 and 2, the paper's) and scenes (1-3); writes table1.json, table1.md
     and samples.csv to --out (default results/table1). Finished batches wait in
     OUT/.chunks/ until then (--resume continues an interrupted run)."""
@@ -583,7 +583,7 @@ def three_circles_cmd(
 
 
 reach_app = typer.Typer(
-    help="Paper case study 1: valid CBFs and FS-CBFs by HJ reachability (needs fscbf[hj]).",
+    help="Paper case study 1: valid CBFs and FS-CBFs by HJ reachability (needs fscbf\\[hj]).",
     no_args_is_help=True,
 )
 app.add_typer(reach_app, name="reach")
@@ -971,7 +971,7 @@ def _us(v: float) -> str:
 
 ros2_app = typer.Typer(
     help="ROS 2: the safety filter as a node beside nav2, and a simulator node to try it"
-    " (needs the [ros2] extra).",
+    " (needs the \\[ros2] extra).",
     no_args_is_help=True,
 )
 app.add_typer(ros2_app, name="ros2")

@@ -102,7 +102,7 @@ def plot_feasible_polygon(
     v = polygon_vertices(A, b, mask)
     pts = [v.reshape(-1, 2)] + [np.reshape(q, (1, 2)) for q in (u_ref, u) if q is not None]
     finite = [q for q in pts if np.all(np.isfinite(q))]
-    lim = lim or 1.15 * max(1.0, float(np.abs(np.concatenate(finite)).max()))
+    lim = lim or 1.15 * max(1.0, float(np.abs(np.concatenate(finite)).max(initial=0.0)))
     s = np.linspace(-2 * lim, 2 * lim, 2)
     n_cbf = len(b) - inputs
     for i in np.flatnonzero(mask):
@@ -213,6 +213,12 @@ def _label(name: str) -> str:
     from .controllers import CONTROLLERS
 
     return CONTROLLERS[name].label if name in CONTROLLERS else name
+
+
+def _status_name(status: Any) -> str:
+    from .controllers import StepStatus
+
+    return StepStatus(int(status)).name
 
 
 def _conflict(A: np.ndarray, b: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -427,7 +433,7 @@ def plot_volume_series(
     fig, ax = plt.subplots(figsize=(7.0, 3.8))
     positive = [np.asarray(v)[np.asarray(v) > 0] for _, _, _, v in series]
     positive = [p for p in positive if p.size]
-    top = max((float(p.max()) for p in positive), default=1.0)
+    top = max(max((float(p.max()) for p in positive), default=1.0), epsilon or 0.0)
     low = min((float(p.min()) for p in positive), default=top * 1e-3)
     floor = 10 ** np.floor(np.log10(min(low, (epsilon or low) / 10, top * 1e-3)))
     for i, (name, quantity, t, v) in enumerate(series):
@@ -436,7 +442,8 @@ def plot_volume_series(
             style.update(ls=":", lw=1.4)
         v = np.asarray(v, float)
         label = f"{_label(name)}: {'exact area' if quantity == 'exact' else quantity}"
-        ax.plot(t, np.where(v > 0, v, floor), label=label, **style)
+        # an empty U_c (V = 0) at the floor; a missing estimate (NaN) left out
+        ax.plot(t, np.where(v == 0, floor, v), label=label, **style)
     for i, (name, t_fail) in enumerate((failures or {}).items()):
         ax.plot(t_fail, floor, color=controller_style(name, i)["color"], clip_on=False,
                 **SYMBOL["failure"])  # fmt: skip
@@ -490,6 +497,8 @@ def animate_crowd(
     fig, (ax, axu) = plt.subplots(1, 2, figsize=(10, 4.4))
     lo = np.minimum(np.minimum(x[:, :2].min(0), hp.reshape(-1, 2).min(0)), goal) - 0.7
     hi = np.maximum(np.maximum(x[:, :2].max(0), hp.reshape(-1, 2).max(0)), goal) + 0.7
+    for c, r in zones:  # the zones whole in the window
+        lo, hi = np.minimum(lo, np.asarray(c) - r - 0.1), np.maximum(hi, np.asarray(c) + r + 0.1)
     # one control-space window for every frame, wide enough for u_ref
     ulim = max(4.0, 1.15 * float(np.nanmax(np.abs(np.asarray(tr.u_ref)[frames]))))
     style = controller_style(controller)
@@ -602,7 +611,14 @@ def plot_hospital(
     from matplotlib.lines import Line2D
 
     humans = Line2D([], [], color="tab:blue", alpha=0.5, lw=0.8, label="humans' tracks")
-    handles = [*axes[0, 0].get_legend_handles_labels()[0], humans, *proxies("failure")]
+    seen: dict[str, Any] = {}
+    for a in axes[0]:  # every panel's entries, once each ("driven" in each controller's colour)
+        for h, lab in zip(*a.get_legend_handles_labels(), strict=True):
+            key = f"{lab} ({a.get_title()})" if lab == "driven" else lab
+            seen.setdefault(key, h)
+    for key, h in seen.items():
+        h.set_label(key)
+    handles = [*seen.values(), humans, *proxies("failure")]
     fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=4, frameon=False)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     _save(fig, path, dpi=130)
@@ -637,6 +653,9 @@ def animate_hospital(
     dt = float(tr.dt)
     steps = len(tr.status)
     frames = list(range(0, steps, max(1, math.ceil(steps / max_frames))))
+    bad_steps = np.flatnonzero(np.asarray(tr.status) != 0)
+    # the first infeasible step and the last step are always shown
+    frames = sorted({*frames, steps - 1, *bad_steps[:1].tolist()})
     frames += [frames[-1]] * max(0, round(hold * fps))  # hold the last frame
     x = np.asarray(tr.x)
     hp = np.asarray(tr.env["humans"].positions)
@@ -672,7 +691,7 @@ def animate_hospital(
         ax.set_ylim(x[k, 1] - view, x[k, 1] + view)
         ax.set_aspect("equal")
         label_axes(ax, "x", "y")
-        flag = "  INFEASIBLE: brake" if bad else ""
+        flag = f"  {_status_name(status[k])}: fallback" if bad else ""
         ax.set_title(f"{title}  t = {k * dt:.1f} s  v = {x[k, 3]:.2f} m/s{flag}", fontsize=9,
                      color="tab:red" if bad else "k")  # fmt: skip
         conflict = _conflict(tr.A[k], tr.b[k], tr.mask[k]) if bad else None
