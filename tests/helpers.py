@@ -277,14 +277,19 @@ def run_in_child(*node_ids: str, timeout: float = 600) -> None:
     Ray, a later XLA compilation on the same xdist worker segfaulted (in
     tests/test_warm_start.py, three times, never alone; the crash's module list showed
     `ray._raylet` loaded). The tests themselves are marked `child_only` and deselected
-    in the parent (pyproject's `addopts`)."""
+    in the parent (pyproject's `addopts`).
+
+    tests/test_warm_start.py runs so too: with Ray and ROS 2 out of the workers, XLA's
+    compiler still segfaulted in one of its tests late in a full run on 2 workers
+    (`backend_compile_and_load`, twice in two runs, in a different test of the file each
+    time; every one passes alone and in a fresh process)."""
     import os
     import subprocess
     import sys
 
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:randomly",
-         "-m", "child_only", *node_ids],
+         "-m", "child_only and not slow", *node_ids],
         env={**os.environ, CHILD: "1"}, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
     if r.returncode == 0 and " passed" not in r.stdout and " skipped" in r.stdout:

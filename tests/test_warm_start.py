@@ -14,6 +14,9 @@ from fscbf import Polytope, QPStatus, cbf_qp, chebyshev_ball, inscribed_ellipsoi
 from fscbf.geometry import GeometryStatus
 from fscbf.studies import crowd
 
+# run in a pytest of its own: see tests/helpers.py (run_in_child)
+pytestmark = pytest.mark.child_only
+
 SCENE = crowd.build()
 
 

@@ -1,0 +1,11 @@
+"""Test modules that run in a pytest of their own (tests/helpers.py: run_in_child)."""
+
+from pathlib import Path
+
+from helpers import run_in_child
+
+HERE = Path(__file__).resolve().parent
+
+
+def test_warm_start_in_a_process_of_its_own():
+    run_in_child(str(HERE / "test_warm_start.py"), timeout=900)
