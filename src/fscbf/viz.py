@@ -6,7 +6,6 @@ matplotlib is imported lazily with the non-interactive Agg backend.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -652,10 +651,13 @@ def animate_hospital(
 
     dt = float(tr.dt)
     steps = len(tr.status)
-    frames = list(range(0, steps, max(1, math.ceil(steps / max_frames))))
+    # at most max_frames, evenly spaced, the last step and the first infeasible one always
+    frames = sorted({int(k) for k in np.linspace(0, steps - 1, max(max_frames, 2)).round()})
     bad_steps = np.flatnonzero(np.asarray(tr.status) != 0)
-    # the first infeasible step and the last step are always shown
-    frames = sorted({*frames, steps - 1, *bad_steps[:1].tolist()})
+    if len(bad_steps) and int(bad_steps[0]) not in frames:
+        near = min(frames[:-1] or frames, key=lambda k: abs(k - int(bad_steps[0])))
+        frames = sorted({*frames, int(bad_steps[0])} - {near} if len(frames) >= max_frames
+                        else {*frames, int(bad_steps[0])})  # fmt: skip
     frames += [frames[-1]] * max(0, round(hold * fps))  # hold the last frame
     x = np.asarray(tr.x)
     hp = np.asarray(tr.env["humans"].positions)
