@@ -33,3 +33,17 @@ def pytest_sessionfinish(session, exitstatus):
         if isinstance(logger, logging.Logger):
             for h in list(logger.handlers):
                 logger.removeHandler(h)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module. A long-lived xdist worker
+    compiles thousands of programs; late in full runs XLA's CPU compiler segfaulted in
+    `backend_compile_and_load` in whatever test came then (test_warm_start, test_sim),
+    never alone. Each executable holds memory mappings (vm.max_map_count is 65530 here);
+    releasing them between modules keeps a worker's footprint that of one module."""
+    yield
+    jax.clear_caches()
