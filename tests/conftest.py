@@ -1,27 +1,71 @@
 """Test configuration: float64 for comparisons against references (the library itself
-leaves JAX's global configuration alone), strict rank promotion, and JAX's persistent
-compilation cache only on request (:func:`pytest_configure`)."""
+leaves JAX's global configuration alone), strict rank promotion, JAX's persistent
+compilation cache in the checkout, and the two tiers (`make test`, `make test-all`)."""
 
 import os
+from pathlib import Path
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+#: JAX's persistent compilation cache for the suite: in the checkout (git-ignored), so a
+#: second `make test` loads every program the first one compiled; a fresh clone (CI)
+#: starts empty. `make clean-cache` removes it; `FSCBF_TEST_CACHE=0` turns it off.
+CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "fscbf-jax"
 
-def pytest_configure(config):
-    """`FSCBF_TEST_CACHE=1` keeps compiled programs in `.pytest_cache/fscbf-jax` for the
-    next run (tests/test_crowd.py + test_sweep.py on 2 workers: 51 s, then 15 s). Off by
-    default: a first run gains nothing (the two xdist workers compile the same programs at
-    the same time; 57-61 s against 51 s, within this machine's noise) and CI starts cold.
-    Either way the CLI tests run in this process must not fill the user's cache."""
-    if os.environ.get("FSCBF_TEST_CACHE", "") in ("", "0"):
-        os.environ["FSCBF_NO_CACHE"] = "1"
+
+def _persistent_cache() -> None:
+    if os.environ.get("FSCBF_TEST_CACHE", "1") == "0":
+        os.environ["FSCBF_NO_CACHE"] = "1"  # nor the CLI's own cache, run in this process
         return
-    path = config.rootpath / ".pytest_cache" / "fscbf-jax"
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    settings = {
+        "jax_compilation_cache_dir": str(CACHE),
+        # every program, however quick to compile: most of the suite's are small
+        "jax_persistent_cache_min_compile_time_secs": 0.0,
+        "jax_persistent_cache_min_entry_size_bytes": 0,
+    }
+    for name, value in settings.items():
+        jax.config.update(name, value)
+        # the processes the tests start (CLI runs, examples, run_in_child) share the cache
+        os.environ[name.upper()] = str(value)
+
+
+_persistent_cache()
+
+
+def _map_limit() -> int | None:
+    """A quarter of the kernel's limit on a process's memory mappings (Linux only)."""
+    try:
+        return int(Path("/proc/sys/vm/max_map_count").read_text()) // 4
+    except (OSError, ValueError):
+        return None
+
+
+MAP_LIMIT = _map_limit()
+
+
+def _mappings() -> int:
+    with open("/proc/self/maps", "rb") as f:
+        return sum(1 for _ in f)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after a test module once the worker holds many.
+
+    Late in long runs XLA's CPU compiler segfaulted (`backend_compile_and_load`) in
+    whatever test came then (test_warm_start, test_sim), never alone; every executable
+    holds memory mappings, which the kernel caps per process (`vm.max_map_count`, 65530
+    here). Clearing after every module kept a worker under 13,000 mappings in the whole
+    suite but made every module compile its programs again, eager ones included; so the
+    compiled programs are shared across modules until a quarter of the cap (where
+    /proc is missing, they are dropped after every module, as before)."""
+    yield
+    if MAP_LIMIT is None or _mappings() > MAP_LIMIT:
+        jax.clear_caches()
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -33,17 +77,3 @@ def pytest_sessionfinish(session, exitstatus):
         if isinstance(logger, logging.Logger):
             for h in list(logger.handlers):
                 logger.removeHandler(h)
-
-
-import pytest  # noqa: E402
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _release_compiled_programs():
-    """Drop JAX's compiled programs after each test module. A long-lived xdist worker
-    compiles thousands of programs; late in full runs XLA's CPU compiler segfaulted in
-    `backend_compile_and_load` in whatever test came then (test_warm_start, test_sim),
-    never alone. Each executable holds memory mappings (vm.max_map_count is 65530 here);
-    releasing them between modules keeps a worker's footprint that of one module."""
-    yield
-    jax.clear_caches()

@@ -259,6 +259,8 @@ def cast_floats(tree, dtype):
 
 #: set in a child pytest started by :func:`run_in_child`
 CHILD = "FSCBF_TEST_CHILD"
+#: set by `make test-all`: the child pytests run their tests marked `slow` too
+FULL = "FSCBF_TEST_ALL"
 
 
 def in_child() -> bool:
@@ -266,6 +268,19 @@ def in_child() -> bool:
     import os
 
     return bool(os.environ.get(CHILD))
+
+
+def requires(module: str, extra: str):
+    """Import `module`, or skip the test: it needs fscbf's `extra`, which `make test-all`
+    installs and `make test` does not (the skip's reason says so in the summary)."""
+    import importlib
+    import importlib.util
+
+    import pytest
+
+    if importlib.util.find_spec(module) is None:
+        pytest.skip(f"needs {module}: fscbf[{extra}], installed by `make test-all`")
+    return importlib.import_module(module)
 
 
 def run_in_child(*node_ids: str, timeout: float = 600) -> None:
@@ -289,7 +304,7 @@ def run_in_child(*node_ids: str, timeout: float = 600) -> None:
 
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:randomly",
-         "-m", "child_only and not slow", *node_ids],
+         "-m", "child_only" if os.environ.get(FULL) else "child_only and not slow", *node_ids],
         env={**os.environ, CHILD: "1"}, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
     if r.returncode == 0 and " passed" not in r.stdout and " skipped" in r.stdout:

@@ -50,7 +50,7 @@ def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: 
         "ellipsoid",
         pytest.param("chebyshev", marks=pytest.mark.slow),
     ],
-)  # exact (28 s) and chebyshev (~20 s) run with `make test-slow`: the same rate code as
+)  # exact (28 s) and chebyshev (~20 s) run with `make test-all`: the same rate code as
 # the ellipsoid's, the default method
 def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> None:
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method=method, compute_radius=False)

@@ -237,7 +237,7 @@ def filter_inputs(draw: st.DrawFn):
 
 @pytest.mark.parametrize(
     "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
-)  # float64 steps are the core suite's own; both run with `make test-slow`
+)  # float64 steps are the core suite's own; both run with `make test-all`
 @settings(FUZZ, max_examples=15)
 @given(inputs=filter_inputs())
 def test_filter_steps_fuzz(dtype, inputs):

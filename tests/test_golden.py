@@ -95,7 +95,7 @@ def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: flo
 
 @pytest.mark.parametrize(
     "scene", [1, pytest.param(2, marks=pytest.mark.slow), pytest.param(3, marks=pytest.mark.slow)]
-)  # scenes 2 and 3 (~28 s each) run with `make test-slow`: the same sweep, other ranges
+)  # scenes 2 and 3 (~28 s each) run with `make test-all`: the same sweep, other ranges
 def test_table1_sweeps_match_the_recorded_run_times(scene: int) -> None:
     draws = GOLDEN[f"table1_s{scene}_draws"]
     spec = {s.scene: s for s in SETUP.sc.table1.scenes}[scene]

@@ -107,7 +107,7 @@ def _results64(m: int):
     [
         (2, "float32"),
         # float64 volumes are the core suite's own (test_geometry_*); these and m = 3 in
-        # float32 (50 s) run with `make test-slow`
+        # float32 (50 s) run with `make test-all`
         pytest.param(2, "float64", marks=pytest.mark.slow),
         pytest.param(3, "float32", marks=pytest.mark.slow),
         pytest.param(3, "float64", marks=pytest.mark.slow),

@@ -14,8 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import rclpy
-from helpers import run_in_child
+from helpers import requires, run_in_child
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 
 import fscbf
@@ -421,12 +420,14 @@ def test_the_ros2_graph_tests_in_a_process_of_their_own():
     names = [n for n, f in globals().items() if n.startswith("test_") and
              any(m.name == "child_only" for m in getattr(f, "pytestmark", []))]  # fmt: skip
     assert len(names) == 4
+    requires("rclpy", "ros2")
     run_in_child(*(f"{__file__}::{n}" for n in names))
 
 
 @pytest.fixture
 def ros():
     """A private rclpy context and executor; every node made with it is destroyed after."""
+    rclpy = requires("rclpy", "ros2")
     from rclpy.executors import SingleThreadedExecutor
 
     ctx = rclpy.Context()
@@ -508,6 +509,7 @@ class _Driver:
     """A node that publishes the filter's inputs and records what comes back."""
 
     def __init__(self, ctx, add, stamped=False):
+        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseArray, Twist, TwistStamped
         from nav_msgs.msg import Odometry

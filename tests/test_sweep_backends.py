@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import run_in_child
+from helpers import requires, run_in_child
 
 from fscbf import CBFQP, HOCBF, StepStatus, rollout
 from fscbf._interrupt import Interrupted
@@ -166,7 +166,7 @@ def test_the_crowd_fingerprint_is_the_same_in_another_process_and_after_pickling
     t = crowd.table1_draws(s.sc.table1.scenes[0], 3, 0)
     fp = fingerprint(crowd._one_run, m, t, chunk=2, measure=crowd.measure)
     assert fp["fingerprint"] == other
-    cloudpickle = pytest.importorskip("ray.cloudpickle")  # as the Ray backend ships it
+    cloudpickle = requires("ray", "ray").cloudpickle  # as the Ray backend ships it
     shipped = cloudpickle.loads(cloudpickle.dumps(m))  # what a Ray task receives
     assert fingerprint(crowd._one_run, shipped, t, chunk=2, measure=crowd.measure) == fp
     m2 = crowd._batch(s, crowd.controller(s, "fs-cbf-qp", alpha_v=1.0), 0.1)
@@ -274,7 +274,7 @@ def test_bad_backend_options_are_named(tmp_path):
 def ray_local():
     """A local Ray instance with one worker; this module's functions travel by value (the
     workers cannot import a test module)."""
-    ray = pytest.importorskip("ray")
+    ray = requires("ray", "ray")
     from ray import cloudpickle
 
     cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -290,6 +290,7 @@ def test_the_ray_tests_in_a_process_of_their_own():
     """Importing Ray loads its C++ runtime (gRPC, absl, protobuf) beside XLA's; a later
     XLA compilation on that xdist worker segfaulted (three times, never alone): the tests
     that import Ray run in a pytest of their own (tests/helpers.py: run_in_child)."""
+    requires("ray", "ray")
     run_in_child(
         f"{__file__}::test_ray_gives_the_local_numbers",
         f"{__file__}::test_the_crowd_fingerprint_is_the_same_in_another_process_and_after_pickling",
