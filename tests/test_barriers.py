@@ -104,7 +104,7 @@ def test_group_circle_matches_moving_circle_and_masks():
     np.testing.assert_array_equal(ctrl.barrier_mask(env), [True, False])
 
 
-@pytest.mark.parametrize("K", [1, 7])
+@pytest.mark.parametrize("K", [1, pytest.param(7, marks=pytest.mark.slow)])  # 7: ~10 s
 def test_family_rows_are_the_members_rows(K):
     """K discs in one family give, row for row, the K one-disc HOCBFs' rows; so do K walls
     and a group of K humans (value, gradient and mask)."""
@@ -249,6 +249,7 @@ class Linear(AbstractBarrier):
         return jnp.sum(theta * x)
 
 
+@pytest.mark.slow
 def test_family_rows_in_float32():
     """JAX's default precision: a family of discs and a scene group, all inputs float32,
     give float32 rows that agree with float64 to float32 round-off."""

@@ -63,21 +63,22 @@ def test_crowd_run_writes_animations(tmp_path):
 
 
 def test_crowd_table1_end_to_end_and_reproducible(tmp_path):
-    args = ["crowd", "table1", "--samples", "3", "--seed", "5", "--dt", "0.03"]
+    # dt 0.1, 2 samples: the sweeps test_crowd's table1 compiles (the persistent cache)
+    args = ["crowd", "table1", "--samples", "2", "--seed", "5", "--dt", "0.1"]
     res = runner.invoke(app, [*args, "--out", str(tmp_path / "a"), "--method", "chebyshev"])
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "a" / "table1.json").read_text())
-    assert data["seed"] == 5 and data["samples"] == 3 and data["dt"] == 0.03
+    assert data["seed"] == 5 and data["samples"] == 2 and data["dt"] == 0.1
     assert data["volume_method"] == "chebyshev"
     assert [s["scene"] for s in data["scenes"]] == [1, 2, 3]
     for s in data["scenes"]:
-        assert s["cbf-qp"]["n"] == 3 and s["stream"] == [5, s["scene"]]
+        assert s["cbf-qp"]["n"] == 2 and s["stream"] == [5, s["scene"]]
         assert [f["alpha_v"] for f in s["fs-cbf-qp"]] == [0.8, 1.0, 2.0]
         for f in [s["cbf-qp"], *s["fs-cbf-qp"]]:
             assert 0 < f["mean"] <= 7.0
     with (tmp_path / "a" / "samples.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 3 * 3 * 4
+    assert len(rows) == 3 * 2 * 4
     # the same draws for every controller of a scene
     cols = ("px", "py", "v", "k_x", "k_v")
     first = {
@@ -162,6 +163,7 @@ def test_a_bad_output_folder_is_named(tmp_path):
         assert res.exit_code == 2 and "existing file" in res.output, res.output
 
 
+@pytest.mark.slow  # another set of sweeps (the prototype's rows), ~25 s
 def test_crowd_ablation_writes_both_files(tmp_path):
     """One variant on 2 samples (the exact rows run in every table1 test): every scene
     with T1, T2 and both intrusion rates; the variant records its switches."""
@@ -198,6 +200,7 @@ def _table1(out, *extra):
             "--method", "chebyshev", "--out", str(out), *extra]  # fmt: skip
 
 
+@pytest.mark.slow  # two and a half table1 runs, ~25 s
 def test_crowd_table1_resumes_an_interrupted_run(tmp_path, monkeypatch):
     """Interrupted in its third sweep, `table1` leaves the finished batches in
     `OUT/.chunks` and no table; `--resume` runs only the others and writes what an

@@ -92,6 +92,7 @@ def test_compiled_step_names_a_mismatched_argument() -> None:
     assert step._fn._cache_size() == 1  # a refused call compiles nothing
 
 
+@pytest.mark.slow
 def test_compiled_step_in_float32() -> None:
     """A float32 filter compiled for float32 arguments runs in float32 and matches the
     float64 step to float32's tolerance."""

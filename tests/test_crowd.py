@@ -60,7 +60,7 @@ def _brute(x: np.ndarray, humans: np.ndarray, zones: np.ndarray, k: int, r: floa
     return dh, dz, first
 
 
-@pytest.mark.parametrize("name", ["cbf-qp", "fs-cbf-qp"])
+@pytest.mark.parametrize("name", ["cbf-qp", pytest.param("fs-cbf-qp", marks=pytest.mark.slow)])
 def test_safety_metrics_against_brute_force(name):
     """One rollout per filter; then the same rollout measured with a zone moved onto the
     robot's path at step 40 (an intrusion there or earlier, as brute force says)."""
@@ -90,22 +90,23 @@ def test_safety_metrics_against_brute_force(name):
     assert got["min_distance_zones"] == pytest.approx(dz, abs=1e-12) and dz <= 0.1 + 1e-12
 
 
+@pytest.mark.slow  # table1's sweeps and a measured sweep, ~35 s (table1 end to end: test_cli)
 def test_sweep_and_table1_carry_the_safety_metrics(tmp_path):
     """`sweep(measure=crowd.measure)` gives the single rollouts' values; `table1` writes
     the rates and distances into `table1.json` and one value per run into `samples.csv`."""
     ctrl = crowd.controller(SETUP, "cbf-qp")
     table = ParameterTable.grid(k_v=[1.5, 2.5])
     res = sweep(
-        crowd._one_run, crowd._batch(SETUP, ctrl, 0.03), table, horizon=7.0, measure=crowd.measure
+        crowd._one_run, crowd._batch(SETUP, ctrl, 0.1), table, horizon=7.0, measure=crowd.measure
     )
     for i, kv in enumerate((1.5, 2.5)):
-        batch = crowd._batch(SETUP, ctrl, 0.03)
+        batch = crowd._batch(SETUP, ctrl, 0.1)
         tr = crowd._one_run(batch, {"k_v": jnp.asarray(kv)})
         single = crowd.measure(batch, tr)
         for q in crowd.SAFETY:
             np.testing.assert_allclose(res.metrics[q][i], float(single[q]), atol=1e-12)
 
-    out = crowd.table1(tmp_path, samples=2, seed=0, dt=0.03, method="chebyshev")
+    out = crowd.table1(tmp_path, samples=2, seed=0, dt=0.1, method="chebyshev")
     scene = out["scenes"][0]
     for entry in (scene["cbf-qp"], *scene["fs-cbf-qp"]):
         assert 0.0 <= entry["intrusion_rate"] <= 1.0
@@ -211,6 +212,7 @@ def test_prototype_rows_change_exactly_as_described(switch):
                 np.testing.assert_allclose(P.b[k], b, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow  # a rollout of the prototype's loop, ~12 s
 def test_humans_first_loop_steps_the_humans_before_each_qp():
     """With `humans_first` the scene the filter sees at step k holds the humans stepped
     to k + 1 (the first with the robot at x_0, the next with the robot at x_1)."""

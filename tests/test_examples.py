@@ -33,6 +33,7 @@ def test_custom_dynamics_keeps_its_barriers():
     assert 3.3 <= out["max_y"] <= 3.5 + 1e-3  # the wall y <= 3.5
 
 
+@pytest.mark.slow  # every volume method and its gradient, ~25 s
 def test_feasible_space_matches_scipy_and_finite_differences():
     ex = load("feasible_space")
     out = ex.main()
@@ -48,6 +49,7 @@ def test_feasible_space_matches_scipy_and_finite_differences():
     assert out["empty"] == "EMPTY" and out["empty_margin"] < 0
 
 
+@pytest.mark.slow  # two 250-step rollouts with the polygons recorded, ~20 s
 def test_cbf_vs_fs_the_fs_filter_outlasts_the_cbf_qp():
     out = load("cbf_vs_fs").main(steps=250)
     assert out["CBF-QP"]["T"] < 2.0 and out["CBF-QP"]["min_area"] == 0.0

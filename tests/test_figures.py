@@ -110,6 +110,7 @@ def test_crowd_figures_are_labelled_and_mark_the_failure(tmp_path, figures):
     assert _labelled(kv) == 2
 
 
+@pytest.mark.slow  # two crowd rollouts and a GIF, ~14 s
 def test_the_gif_holds_its_last_frame_and_marks_the_failure(tmp_path):
     from PIL import Image
 

@@ -47,11 +47,11 @@ def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: 
     "method",
     [
         pytest.param("exact", marks=pytest.mark.slow),
-        "ellipsoid",
+        pytest.param("ellipsoid", marks=pytest.mark.slow),
         pytest.param("chebyshev", marks=pytest.mark.slow),
     ],
-)  # exact (28 s) and chebyshev (~20 s) run with `make test-all`: the same rate code as
-# the ellipsoid's, the default method
+)  # 20-40 s each, in `make test-all`; the default tier checks the predicted rate against
+# the rollout's volume differences (test_rollout_volume_differences_match_the_predicted_rate)
 def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> None:
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method=method, compute_radius=False)
     rng = np.random.default_rng(0)
@@ -66,6 +66,7 @@ def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> Non
             assert pred == pytest.approx(fd, rel=1e-4, abs=1e-6 * max(1.0, abs(float(V))))
 
 
+@pytest.mark.slow
 def test_humans_motion_enters_the_rate() -> None:
     """Dropping `env_rate` (frozen-velocity humans) changes dV/dt measurably here, so the
     test above does check the chain rule through the crowd."""
@@ -109,7 +110,9 @@ def _fd_row(ctrl: FSCBFQP, t: float, x: jax.Array, env: object) -> tuple[float, 
     return c, np.array(lgv)
 
 
-@pytest.mark.parametrize("barrier", ["linear", "log"])
+@pytest.mark.parametrize(
+    "barrier", ["linear", pytest.param("log", marks=pytest.mark.slow)]
+)  # log: the same lifted QP with another row, ~7 s
 def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
     base = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=True)
     ctrl = FSCBFQP(
@@ -163,6 +166,7 @@ def test_infeasible_step_reports_status_and_no_fs_row() -> None:
     assert np.all(np.isfinite(np.asarray(res.u)))
 
 
+@pytest.mark.slow  # a 234-step sweep and three rollouts, ~25 s (sweeps: test_sweep.py)
 def test_fs_sweep_over_gains_matches_single_rollouts_and_records_fs() -> None:
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
     spec = SCENE.sc.table1.scenes[0]

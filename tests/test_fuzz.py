@@ -122,8 +122,12 @@ def _np(tree):
     )
 
 
-@pytest.mark.parametrize("dtype", sorted(DTYPES))
-@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize(
+    "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
+)  # float64: the geometry tests' own dtype; both run in `make test-all`
+@pytest.mark.parametrize(
+    "m", [pytest.param(1, marks=pytest.mark.slow), 2, pytest.param(3, marks=pytest.mark.slow)]
+)
 @FUZZ
 @given(data=st.data())
 def test_geometry_and_qp_fuzz(m, dtype, data):
@@ -235,6 +239,7 @@ def filter_inputs(draw: st.DrawFn):
     return x, humans, u_ref, poison
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
 )  # float64 steps are the core suite's own; both run with `make test-all`
@@ -274,7 +279,13 @@ def _rollouts(dtype: str):
     return f
 
 
-@pytest.mark.parametrize("dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "dtype",
+    [
+        pytest.param("float32", marks=pytest.mark.slow),
+        pytest.param("float64", marks=pytest.mark.slow),
+    ],
+)  # the rollout under poisoned inputs, ~14 s each; the default tier fuzzes filter steps
 @settings(FUZZ, max_examples=6)
 @given(seed=st.integers(0, 2**32 - 1), poison=st.booleans(), spread=st.floats(0, 3))
 def test_rollout_fuzz(dtype, seed, poison, spread):

@@ -46,7 +46,7 @@ def _exact_batch():
     return jax.jit(jax.vmap(lambda A, b: fscbf.volume_result(Polytope(A, b), "exact")))
 
 
-@pytest.mark.parametrize("m", [2, 3])
+@pytest.mark.parametrize("m", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_exact_with_nearly_parallel_and_duplicated_rows(m):
     """120 instances per dimension, angles down to 1e-12: float64 against qhull, float32
     against float64 on the same (float32) numbers."""
@@ -105,7 +105,10 @@ def _flat_checks(A, b, mask):
 SQUARE = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.slow)]
+)  # float32 is the harder; float64 (~17 s of compiling) in `make test-all`
 @pytest.mark.parametrize(
     "A, b",
     [
@@ -149,6 +152,7 @@ def test_lower_dimensional_sets_are_degenerate_everywhere(A, b, dtype):
             assert np.all(np.asarray(g) == 0.0), name
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [1e8, 1e-8])
 def test_scale_invariance_in_float32(scale):
     """A box of side `2 scale` in float32: every method's volume over `scale^2` matches
@@ -192,6 +196,7 @@ def _verdicts():
     return jax.jit(jax.vmap(one))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.slow)]
 )  # float64 verdicts also in test_fuzz's geometry draws
@@ -229,6 +234,7 @@ def test_emptiness_verdicts_agree_beyond_the_tolerance(dtype):
     assert np.all(out["qp"][sure_full] == fscbf.QPStatus.SOLVED)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype, far", [(jnp.float64, 1e10), (jnp.float32, 1e5)])
 def test_a_far_redundant_row_keeps_the_interior(dtype, far):
     """A triangle with a redundant row `x <= far`: every method keeps its answer (the

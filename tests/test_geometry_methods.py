@@ -75,7 +75,7 @@ def _clarabel_chebyshev(m, N):
     return cp.Problem(cp.Maximize(r), [A @ c + cp.multiply(nrm, r) <= b]), r, A, nrm, b
 
 
-@pytest.mark.parametrize("m", [2, 3])
+@pytest.mark.parametrize("m", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_chebyshev_against_highs_and_clarabel(m):
     A, b = _batch(m, m, 20, 300, "redundant")
     ball, vol, _ = run_batched(_chebyshev, *pad_batch(A, b, N=NBATCH))
@@ -93,7 +93,7 @@ def test_chebyshev_against_highs_and_clarabel(m):
         assert float(ball.radius[i]) == pytest.approx(r.value, abs=1e-6)
 
 
-@pytest.mark.parametrize("m", [2, 3])
+@pytest.mark.parametrize("m", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_ellipsoid_against_clarabel(m):
     A, b = _batch(10 + m, m, 16, 25)
     res, vol = run_batched(_ellipsoid, *pad_batch(A, b, N=NBATCH))
@@ -164,6 +164,7 @@ def _center_jacobian(A, b, mask):
     return jax.jacobian(lambda b: fscbf.chebyshev_ball(Polytope(A, b, mask)).center)(b)
 
 
+@pytest.mark.slow
 def test_chebyshev_center_gradient_and_degenerate_rows_finite():
     # the square [-1, 1]^2 with its top row duplicated and a redundant row
     A = np.array([[1.0, 0], [0, 1], [-1, 0], [0, -1], [0, 1], [1, 1]])
@@ -176,6 +177,7 @@ def test_chebyshev_center_gradient_and_degenerate_rows_finite():
     assert np.all(np.isfinite(J)) and np.all(J[:, len(b) :] == 0)
 
 
+@pytest.mark.slow  # every method at m = 2 and 3 on 60 instances, ~50 s alone
 def test_ordering_invariants():
     """chebyshev <= ellipsoid <= exact <= bounding box and smooth <= exact, on every one
     of 200 random polytopes in m = 2 and 3."""
@@ -197,6 +199,7 @@ def test_ordering_invariants():
         assert np.all(v["smooth"] > 0.2 * v["exact"])  # and not trivially so
 
 
+@pytest.mark.slow  # five sample sizes, each compiled, ~17 s
 def test_monte_carlo_converges_at_sqrt_rate():
     rng = np.random.default_rng(0)
     A, b = random_polytope(rng, 2, 12)
@@ -228,6 +231,7 @@ def _smooth_sharpness(A, b, k):
     return fscbf.volume(Polytope(A, b), "smooth", sharpness=k, resolution=400)
 
 
+@pytest.mark.slow  # a sweep of sharpness, ~7 s
 def test_smooth_approaches_exact_as_sharpness_grows():
     A, b = random_polytope(np.random.default_rng(3), 2, 10)
     P = Polytope(A, b)
@@ -240,6 +244,7 @@ def test_smooth_approaches_exact_as_sharpness_grows():
         fscbf.volume(P, "smooth", step="erf")
 
 
+@pytest.mark.slow
 def test_diagnostics_conflicts_are_irreducible():
     rng = np.random.default_rng(9)
     draws = []
@@ -380,6 +385,7 @@ def test_estimator_registry():
         estimator("exact")(P, box=None)
 
 
+@pytest.mark.slow  # every method at a shape of its own, ~18 s
 def test_no_live_rows_is_the_whole_space():
     """No rows at all (N = 0; padded to one masked row, so the all-masked path too):
     unbounded, for every method and the geometry routines, never a crash (N = 0 used to
@@ -401,6 +407,7 @@ def test_no_live_rows_is_the_whole_space():
     np.testing.assert_allclose(res.u, [0.3, -0.2])
 
 
+@pytest.mark.slow  # both dtypes of the ellipsoid, ~12 s
 def test_ellipsoid_in_float32_converges_and_matches_float64():
     """float32 tolerances (duality gap 1e-4, final decrement 1e-3): the unit square and
     random bounded polygons converge with OK to within 1e-4 of float64, and the gradient is

@@ -57,6 +57,7 @@ def steps() -> dict[str, np.ndarray]:
     }  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name", ["u_ref", "A", "b", "fs_u", "fs_V", "fs_slack", "fs_dhv", "fs_radius", "cbf_u"]
 )
@@ -64,12 +65,17 @@ def test_single_steps_match_the_recorded_answers(steps: dict, name: str) -> None
     np.testing.assert_allclose(np.asarray(steps[name]), GOLDEN[f"steps_{name}"], rtol=0, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_single_step_statuses_match(steps: dict) -> None:
     np.testing.assert_array_equal(np.asarray(steps["cbf_status"]), GOLDEN["steps_cbf_status"])
 
 
-@pytest.mark.parametrize(("dt", "k_v"), [(0.01, 2.5), (0.03, 1.5)])
-@pytest.mark.parametrize("name", ["cbf-qp", "fs-cbf-qp"])
+@pytest.mark.parametrize(
+    ("dt", "k_v"), [pytest.param(0.01, 2.5, marks=pytest.mark.slow), (0.03, 1.5)]
+)  # dt = 0.01 (700 steps, ~15 s for the FS-CBF-QP) in `make test-all`
+@pytest.mark.parametrize(
+    "name", ["cbf-qp", pytest.param("fs-cbf-qp", marks=pytest.mark.slow)]
+)  # the FS-CBF-QP's rollouts, ~15 s each (its single steps run in the default tier)
 def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: float) -> None:
     ctrl = crowd.controller(SETUP, name, compute_radius=False)
     tr = crowd.simulate(SETUP, ctrl, dt=dt, k_v=k_v, record=False)
@@ -94,8 +100,8 @@ def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: flo
 
 
 @pytest.mark.parametrize(
-    "scene", [1, pytest.param(2, marks=pytest.mark.slow), pytest.param(3, marks=pytest.mark.slow)]
-)  # scenes 2 and 3 (~28 s each) run with `make test-all`: the same sweep, other ranges
+    "scene", [pytest.param(k, marks=pytest.mark.slow) for k in (1, 2, 3)]
+)  # ~28 s each, in `make test-all`; the default tier keeps the recorded closed loops
 def test_table1_sweeps_match_the_recorded_run_times(scene: int) -> None:
     draws = GOLDEN[f"table1_s{scene}_draws"]
     spec = {s.scene: s for s in SETUP.sc.table1.scenes}[scene]

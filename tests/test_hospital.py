@@ -104,6 +104,7 @@ def test_measure_matches_brute_force_geometry() -> None:
     assert got2["collisions_humans"] == _reference(setup, tr2)["collisions_humans"] >= 1
 
 
+@pytest.mark.slow  # the stacked scenes of several seeds, ~8 s
 def test_stacked_scenes_are_the_runs_scenes() -> None:
     setups = [_setup(0), _setup(1)]
     walkers, env = hospital._stack_scenes(setups)
@@ -122,6 +123,7 @@ def test_stacked_scenes_are_the_runs_scenes() -> None:
             np.testing.assert_array_equal(e[name].positions, s.env[name].positions)
 
 
+@pytest.mark.slow  # two more hospital runs and a chunked comparison, ~40 s
 def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
     _, single0 = ran
     # the FS-CBF-QP only: it reads the scene twice (the rollout and its env_rate row)
@@ -172,6 +174,7 @@ def test_bad_input_is_named_before_computing(tmp_path) -> None:
     assert r.exit_code == 2 and "none.yaml" in r.output
 
 
+@pytest.mark.slow  # another hospital rollout, ~10 s (the GIF itself: test_figures)
 def test_animation_frames(tmp_path) -> None:
     from PIL import Image
 

@@ -88,7 +88,8 @@ _forces = eqx.filter_jit(lambda model, *a: model.forces(*a))
 _step = eqx.filter_jit(lambda model, *a: model.step(*a))
 
 
-@pytest.mark.parametrize("dt", [0.4, 0.03])
+@pytest.mark.slow
+@pytest.mark.parametrize("dt", [0.4, pytest.param(0.03, marks=pytest.mark.slow)])  # ~7 s
 def test_forces_and_step_match_pysocialforce(reference, dt: float) -> None:
     rng = np.random.default_rng(7)
     worst_f, worst_x = 0.0, 0.0

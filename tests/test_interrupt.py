@@ -85,6 +85,7 @@ app()
 """
 
 
+@pytest.mark.slow  # a fresh process compiles table1's sweeps, ~30 s
 def test_ctrl_c_stops_table1_between_batches(tmp_path) -> None:
     out = tmp_path / "table1"
     out.mkdir()

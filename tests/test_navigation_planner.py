@@ -138,6 +138,7 @@ def test_costmap_unknown_is_obstacle() -> None:
     assert cm_unknown.lethal[40, 45] and not cm_unknown.lethal[40, 46]  # 0.25, 0.30 m
 
 
+@pytest.mark.slow
 def test_floor_plan_path_between_wards(plan_map: OccupancyMap, plan_costmap: Costmap) -> None:
     start, goal = FLOOR_PLAN_POINTS["ward_sw"], FLOOR_PLAN_POINTS["ward_ne_mid"]
     path = plan(plan_costmap, start, goal)
@@ -159,6 +160,7 @@ def test_floor_plan_path_between_wards(plan_map: OccupancyMap, plan_costmap: Cos
     assert tuple(path.astar_cells[-1]) == tuple(path.cells[-1])
 
 
+@pytest.mark.slow
 def test_hospital_map_path() -> None:
     if not HOSPITAL_YAML.is_file():
         pytest.skip(f"AWS hospital map not found at {HOSPITAL_YAML}")

@@ -64,6 +64,7 @@ def test_route_progress_in_the_scene() -> None:
         Route(jnp.array([[0.0, 0.0]]), reach=0.0)
 
 
+@pytest.mark.slow
 def test_closed_routes_are_walked_for_ever() -> None:
     """With the hospital scenario's wall repulsion (U0 = 5, R = 0.1) the humans walk
     through the 1.2 m ward doors lap after lap and never leave the free space."""

@@ -52,6 +52,7 @@ def _wall_clearance(grid: OccupancyMap) -> np.ndarray:
     return ndimage.distance_transform_edt(~np.asarray(grid.occupied)) * grid.resolution
 
 
+@pytest.mark.slow  # a closed loop along the walls, ~15 s
 def test_ray_barriers_keep_the_robot_off_the_walls():
     """Driving flat out at the corridor's walls under the CBF-QP with 12 ray barriers: the
     robot's 0.18 m disc never touches an occupied cell (true geometry, not barrier values)."""

@@ -38,6 +38,7 @@ def _exact_nearest(m, p: np.ndarray) -> tuple[float, np.ndarray]:
     return float(d[k]), q[k]
 
 
+@pytest.mark.slow
 def test_wall_force_points_away_and_decays() -> None:
     m, walls = _plan()
     rng = np.random.default_rng(1)
@@ -76,6 +77,7 @@ def test_wall_force_points_away_and_decays() -> None:
     np.testing.assert_allclose(vm, fl)
 
 
+@pytest.mark.slow  # a long walk, ~11 s
 def test_long_run_stays_free_and_progresses() -> None:
     m, walls = _plan()
     walkers, env = _walkers(0)
@@ -99,6 +101,7 @@ def test_long_run_stays_free_and_progresses() -> None:
     print(f"min wall clearance {clearance:.3f} m; waypoints advanced {advanced.tolist()}")
 
 
+@pytest.mark.slow
 def test_random_is_reproducible() -> None:
     m, walls = _plan()
     small = functools.partial(Walkers.random, m, 3, legs=2, walls=walls)
@@ -109,15 +112,16 @@ def test_random_is_reproducible() -> None:
     np.testing.assert_array_equal(ea["humans_target"].positions, eb["humans_target"].positions)
     assert a.routes.shape != c.routes.shape or not np.array_equal(a.routes, c.routes)
     a, ea = _walkers(0)  # the 8 humans with 4 legs of the long run
-    for i in range(a.size):
-        real = np.asarray(a.routes[i, : int(a.lengths[i])])
-        assert bool(jnp.all(m.is_free(real)))
+    routes = [np.asarray(a.routes[i, : int(a.lengths[i])]) for i in range(a.size)]
+    assert bool(jnp.all(m.is_free(np.concatenate(routes))))  # one shape: one compilation
+    for i, real in enumerate(routes):
         assert len(real) >= 1 + 4  # a start and at least one waypoint per leg (4 legs)
         np.testing.assert_allclose(ea["humans"].positions[i], real[0])
     speed = np.linalg.norm(np.asarray(ea["humans"].velocities), axis=1)
     np.testing.assert_allclose(speed, 1.0)
 
 
+@pytest.mark.slow
 def test_robot_does_not_affect_humans() -> None:
     walkers, env = _walkers(0)
     e1 = walkers.step(env.time, env, jnp.array([5.0, 5.0, 0.0, 1.0]), jnp.zeros(2), 0.02)

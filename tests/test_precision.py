@@ -105,9 +105,9 @@ def _results64(m: int):
 @pytest.mark.parametrize(
     ("m", "dtype"),
     [
-        (2, "float32"),
-        # float64 volumes are the core suite's own (test_geometry_*); these and m = 3 in
-        # float32 (50 s) run with `make test-all`
+        # ~45 s each: every method over 40 instances in one dtype; the default tier checks
+        # each method in float32 in test_geometry_* and test_fuzz at small sizes
+        pytest.param(2, "float32", marks=pytest.mark.slow),
         pytest.param(2, "float64", marks=pytest.mark.slow),
         pytest.param(3, "float32", marks=pytest.mark.slow),
         pytest.param(3, "float64", marks=pytest.mark.slow),
@@ -140,6 +140,7 @@ def test_volumes_against_references(m, dtype):
     assert np.all(s == GeometryStatus.OK) and np.all(np.abs(vm - ref) <= 5 * se + 1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
 )  # float64 gradients are also test_geometry_*'s
@@ -178,7 +179,7 @@ def test_gradients_against_float64_finite_differences(dtype):
 
 
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
-@pytest.mark.parametrize("m", [2, 3])
+@pytest.mark.parametrize("m", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_cbf_qp_against_clarabel(m, dtype):
     A, b = _instances(m, 24, 100 + m)
     dt = DTYPES[dtype]
@@ -209,6 +210,7 @@ def _filter_steps(dtype: str):
     )
 
 
+@pytest.mark.slow  # both filters in both dtypes, ~30 s (float32 steps: test_fuzz)
 def test_filter_steps_agree_across_precisions():
     """Both filters' steps at 30 states near the crowd's start: float32's status matches
     float64's; where both kept the FS row (float32 re-solves as the CBF-QP, `fs_row`

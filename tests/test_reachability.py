@@ -109,6 +109,7 @@ def test_refined_below_candidate_with_a_smaller_set(one_disc):
     assert (V >= 0).sum() < (l >= 0).sum()
 
 
+@pytest.mark.slow
 def test_cbf_condition_holds_inside(one_disc):
     """max_u dV/dt >= 0 inside the refined safe set, up to interpolation error: at random
     states with V > 0 inside [-3, 3]^2, by the interpolant's own gradient (the
@@ -178,6 +179,7 @@ def test_interpolant_exact_at_nodes_and_periodic():
     assert np.isnan(float(tab(jnp.array([0.0, -1.01, 0.0]))))
 
 
+@pytest.mark.slow
 def test_interpolant_finite_at_every_node_float32():
     """Every node of a float32 grid is inside, the top edge too: on [0, 4] with 62 nodes
     the last node's coordinate comes out a rounding past the end."""
@@ -191,6 +193,7 @@ def test_interpolant_finite_at_every_node_float32():
     assert np.isnan(float(interpolate_table(grid, vals, edge.at[0].set(4.01))))
 
 
+@pytest.mark.slow
 def test_interpolant_gradient_against_finite_differences():
     """Inside a cell the interpolant is smooth: its autodiff gradient matches its own
     central differences (step 1e-6, points kept 1e-2 cells from the faces) to 1e-7; and
@@ -221,6 +224,7 @@ def test_interpolant_gradient_against_finite_differences():
     assert np.max(np.abs(g - central)) <= 2.0 * float(np.max(dx))
 
 
+@pytest.mark.slow
 def test_table_barrier_rows_and_outside_status():
     """A TableBarrier's HOCBF row is the interpolant's Lie derivative; outside the grid
     the filter step is BAD_INPUT, not a made-up row."""
@@ -300,6 +304,7 @@ def test_interval_far_row_float32():
     assert int(status) == int(fscbf.GeometryStatus.EMPTY)
 
 
+@pytest.mark.slow
 def test_refine_with_state_dependent_bounds_is_below_box_refinement():
     """Confining the input to a smaller box at every node can only shrink the refined set:
     the value with |u| <= 0.25 lies below the one with |u| <= 0.5 (same candidate), and
@@ -365,6 +370,7 @@ def test_not_converged_status():
     assert res.time == pytest.approx(0.5) and res.slices == 2 and res.change > 1e-3
 
 
+@pytest.mark.slow
 def test_fs_cbf_qp_with_given_vc_against_cvxpy():
     """The FS-CBF-QP with a given V_c: min ||u - u_ref||^2 + M delta^2 subject to the HOCBF
     rows, the input box and dV_c/dt >= -alpha_V V_c + delta, against cvxpy + Clarabel."""
@@ -437,6 +443,7 @@ def _labelled(fig) -> int:
     return len(panels)
 
 
+@pytest.mark.slow  # 41 x 41 x 32 and two closed loops, ~60 s
 def test_cli_reach_dubins_case1_closed_loop(tmp_path, monkeypatch):
     """`fscbf reach dubins --case 1` on 41 x 41 x 32 in float32 (its default): the files,
     the fractions and the solver's numbers; and the closed loop from (0, 0, pi/3): the

@@ -5,6 +5,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -13,6 +14,7 @@ def snippets() -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", README.read_text(), re.M | re.S)
 
 
+@pytest.mark.slow  # ~85 s: every snippet compiles its own programs (crowd, sweeps, rollouts)
 def test_readme_snippets_run_as_written(tmp_path, monkeypatch):
     import jax
 

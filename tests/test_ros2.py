@@ -38,6 +38,10 @@ BASE = dict(obstacle_source="scan", precision="float64")
 # the test scans' first beam: off the sectors' 15-deg boundaries, where a beam's sector
 # would be decided by round-off (a node and a reference may each choose either side)
 AMIN = 0.004
+# the watchdog's stop comes within one timer period after the timeout; on a loaded 2-core
+# test machine the executor and the test's own polling add up to ~0.1 s of scheduling
+# (0.68 s was measured once against 0.5 s + 1/rate + 0.05 s), so the bound allows 0.25 s
+JITTER = 0.25
 
 
 # ---------------------------------------------------------------- references
@@ -249,7 +253,10 @@ def test_polygon_vertices_match_scipy():
 # ---------------------------------------------------------------- the node's logic
 
 
-@pytest.mark.parametrize("controller", ["fs-cbf-qp", "cbf-qp"])
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "controller", [pytest.param("fs-cbf-qp", marks=pytest.mark.slow), "cbf-qp"]
+)  # the FS-CBF-QP node against the library, ~20 s of compiling
 def test_command_equals_the_library_controller(controller):
     p = FilterParams(controller=controller, **BASE)
     cf = CommandFilter(p)
@@ -669,7 +676,7 @@ def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
     first_zero = next(t for t, m in drv.out if t > t_last
                       and m.linear.x == 0.0 and m.angular.z == 0.0)  # fmt: skip
     # (the filter received the odometry after t_last, so "late" is measured generously)
-    assert p.source_timeout <= first_zero - t_last <= p.source_timeout + 1.0 / p.rate + 0.05
+    assert p.source_timeout <= first_zero - t_last <= p.source_timeout + 1.0 / p.rate + JITTER
     assert node.last_command.applied == "stop"
     assert drv.state[-1].status[0].level == b"\x02"
     # the watchdog timer alone: every input stops (the planner too), and zero velocity
@@ -686,7 +693,7 @@ def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
                 timeout=3.0)  # fmt: skip
     t_zero = next(t for t, m in drv.out[n_out:] if t > t_last + p.source_timeout - 0.05
                   and (m.linear.x, m.angular.z) == (0.0, 0.0))  # fmt: skip
-    assert t_zero - t_last <= p.source_timeout + 1.0 / p.rate + 0.05
+    assert t_zero - t_last <= p.source_timeout + 1.0 / p.rate + JITTER
     assert "old" in node.last_command.reason
     # deactivating publishes a last zero command
     n_out = len(drv.out)

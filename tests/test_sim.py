@@ -48,6 +48,7 @@ X0 = jnp.array([3.0, 0.0, jnp.pi, 1.0])
 X0_DOOMED = jnp.array([1.0, 0.0, jnp.pi, 3.0])  # 3 m/s at 1 m from the wall
 
 
+@pytest.mark.slow
 def test_moving_obstacles_safe_while_feasible():
     ctrl, nominal, env = _unicycle_scene()
     traj = rollout(ctrl, nominal, X0, dt=0.01, steps=400, env=env)
@@ -94,6 +95,7 @@ def test_brake_policy_applies_full_deceleration_and_goes_on():
     np.testing.assert_allclose(v[k + 1], v[k] - 2.0 * dt, rtol=1e-12)  # the Euler step of it
 
 
+@pytest.mark.slow  # a rollout of its own, ~8 s
 def test_hold_policy_reuses_the_last_applied_command():
     # a wall accelerating at 3 m/s^2 towards a robot that can reach 2: feasible for 0.47 s
     dyn = DynamicUnicycle()
@@ -112,6 +114,7 @@ def test_hold_policy_reuses_the_last_applied_command():
     assert int(first.applied[0]) == Applied.BRAKE
 
 
+@pytest.mark.slow
 def test_hold_never_reapplies_a_stale_brake():
     """Before the filter has solved once, every failed step brakes afresh at its own state:
     a double integrator comes to rest instead of accelerating backwards."""
@@ -124,6 +127,7 @@ def test_hold_never_reapplies_a_stale_brake():
     np.testing.assert_allclose(np.asarray(tr.x)[1:, 2], 0.0, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_empty_and_inactive_members_do_not_block_a_rollout():
     """A group with no members, and inactive members with NaN positions (rays that hit
     nothing), take no part: the eager checks skip them and the rows are masked."""
@@ -136,6 +140,7 @@ def test_empty_and_inactive_members_do_not_block_a_rollout():
         assert np.asarray(tr.solved).all()
 
 
+@pytest.mark.slow  # a float32 rollout, ~8 s
 def test_float32_state_with_x64_enabled():
     """A float32 `x0` runs in float32 even where the filter's parameters are float64."""
     ctrl, nominal, env = _unicycle_scene()
@@ -173,6 +178,7 @@ def test_the_filter_state_is_carried_through_the_scan():
     assert int(state.steps) == 3
 
 
+@pytest.mark.slow  # both filters' rollouts, ~11 s
 def test_trajectories_of_both_filters_stack_leaf_by_leaf():
     dyn = DynamicUnicycle()
     cbfs = [HOCBF(Circle(jnp.array([[0.0, 0.4], [1.0, -2.0]]), 0.5), (2.0, 6.0))]
@@ -192,6 +198,7 @@ def test_trajectories_of_both_filters_stack_leaf_by_leaf():
     assert np.all(np.asarray(b.fs.volume)[np.asarray(b.solved)] > 0)
 
 
+@pytest.mark.slow  # a vmapped rollout, ~8 s
 def test_vmap_over_initial_states_matches_single_rollouts():
     ctrl, nominal, env = _unicycle_scene()
     x0s = jnp.stack([X0, X0.at[3].set(2.5), X0.at[1].set(0.3)])
@@ -226,7 +233,14 @@ def test_nice_errors():
         CBFQP(dyn, [Circle(jnp.zeros(2), 1.0)])
 
 
-@pytest.mark.parametrize("policy", ["stop", "brake", "hold"])
+@pytest.mark.parametrize(
+    "policy",
+    [
+        "stop",
+        pytest.param("brake", marks=pytest.mark.slow),
+        pytest.param("hold", marks=pytest.mark.slow),
+    ],
+)
 def test_nan_midway_gives_status_not_crash(policy):
     dyn = SingleIntegrator2D()
     ctrl = CBFQP(dyn, [HOCBF(Circle(jnp.array([5.0, 0.0]), 0.3), 1.0)])
@@ -242,6 +256,7 @@ def test_nan_midway_gives_status_not_crash(policy):
     assert float(traj.run_time) == pytest.approx(first * 0.1)
 
 
+@pytest.mark.slow  # an FS-CBF-QP rollout of its own, ~17 s
 def test_fs_rows_dropped_are_counted_and_warned(monkeypatch):
     """A step that solves without its FS row (the volume not OK) is a plain CBF-QP step:
     counted by `Trajectory.fs_dropped` and warned about once, never silent. (A one-step cap

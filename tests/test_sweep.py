@@ -40,7 +40,7 @@ def test_uniform_draws_are_seeded_and_recorded():
     np.testing.assert_array_equal(g.column("y0"), [0, 0, 0, 0.2, 0.2, 0.2])
 
 
-@pytest.mark.parametrize("chunk", [None, 3])
+@pytest.mark.parametrize("chunk", [None, pytest.param(3, marks=pytest.mark.slow)])
 def test_sweep_matches_single_rollouts(chunk):
     table = ParameterTable.uniform({"y0": (-0.3, 0.3), "gain": (0.5, 3.0)}, 7, seed=0)
     res = sweep(one_run, CTRL, table, horizon=2.5, metrics={"x_T": final_x}, chunk=chunk)

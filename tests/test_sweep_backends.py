@@ -173,6 +173,7 @@ def test_the_crowd_fingerprint_is_the_same_in_another_process_and_after_pickling
     assert fingerprint(crowd._one_run, m2, t, chunk=2, measure=crowd.measure) != fp
 
 
+@pytest.mark.slow
 def test_another_chunk_size_agrees_to_round_off(plain):
     """No run of this table is knife-edge, so chunks of 2 (another compiled batch shape,
     which XLA may round differently) give the same statuses and numbers to 1e-12."""
