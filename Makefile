@@ -23,11 +23,14 @@ $(CORE_STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e .
 	touch $(CORE_STAMP)
 
-$(STAMP): pyproject.toml $(CORE_STAMP)
-	@echo "make: installing fscbf[dev] (pytest, ruff, the test references cvxpy, clarabel,"
-	@echo "      osqp, daqp, scikit-image, pysocialforce, hj-reachability) into $(VENV)"
+# fscbf[dev] in one pip run (the core comes with it): one resolution, not two
+$(STAMP): pyproject.toml
+	@echo "make: installing fscbf[dev] (the core, pytest, ruff, the test references cvxpy,"
+	@echo "      clarabel, osqp, daqp, scikit-image, pysocialforce, hj-reachability) into $(VENV)"
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+	touch $(CORE_STAMP) $(STAMP)
 
 $(ALL_STAMP): pyproject.toml $(STAMP)
 	@echo "make: installing fscbf[test-all] (fscbf[dev] plus Ray and ROS 2's PyPI wheels)"
@@ -49,15 +52,15 @@ lint: $(STAMP)
 # the default tier: every module against its references at small sizes (README: Development).
 # Compiled programs persist in .pytest_cache/fscbf-jax (make clean-cache empties it)
 test: lint
-	$(BIN)/python -m pytest -q -n 2
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 # every test: the default tier, the acceptance runs marked `slow`, Ray and ROS 2
 test-all: lint $(ALL_STAMP)
-	FSCBF_TEST_ALL=1 $(BIN)/python -m pytest -q -n 2 -m 'not child_only'
+	FSCBF_TEST_ALL=1 $(BIN)/python -m pytest -q -n 2 --dist loadfile -m 'not child_only'
 
 # the default tier's line coverage of src/fscbf (child pytests included)
 coverage: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --cov=fscbf --cov-report=term-missing:skip-covered
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --cov=fscbf --cov-report=term-missing:skip-covered
 
 clean-cache:
 	rm -rf .pytest_cache/fscbf-jax

@@ -22,6 +22,7 @@ def test_help_and_version():
     assert res.exit_code == 0 and fscbf.__version__ in res.output
 
 
+@pytest.mark.slow
 def test_three_circles_writes_figure_and_summary(tmp_path):
     res = runner.invoke(app, ["three-circles", "--out", str(tmp_path)])
     assert res.exit_code == 0, res.output
@@ -62,6 +63,7 @@ def test_crowd_run_writes_animations(tmp_path):
         assert (tmp_path / name).read_bytes()[:6] == b"GIF89a"
 
 
+@pytest.mark.slow
 def test_crowd_table1_end_to_end_and_reproducible(tmp_path):
     # dt 0.1, 2 samples: the sweeps test_crowd's table1 compiles (the persistent cache)
     args = ["crowd", "table1", "--samples", "2", "--seed", "5", "--dt", "0.1"]

@@ -24,6 +24,7 @@ def test_every_example_is_tested():
     assert names == tested
 
 
+@pytest.mark.slow
 def test_custom_dynamics_keeps_its_barriers():
     out = load("custom_dynamics").main(steps=300)
     assert out["all_solved"]
@@ -57,6 +58,7 @@ def test_cbf_vs_fs_the_fs_filter_outlasts_the_cbf_qp():
     assert out["FS-CBF-QP"]["min_area"] > 0
 
 
+@pytest.mark.slow
 def test_parameter_sweep_is_seeded_and_whole():
     ex = load("parameter_sweep")
     a = ex.main(samples=8, seed=3, steps=100)

@@ -126,6 +126,7 @@ def test_the_gif_holds_its_last_frame_and_marks_the_failure(tmp_path):
     assert n_frames >= 3 and durations[-1] >= 2000  # the last frame, held 2 s
 
 
+@pytest.mark.slow
 def test_the_hospital_gif_holds_and_marks(tmp_path):
     from PIL import Image
 

@@ -34,13 +34,26 @@ def _states(n: int = 4, steps: int = 60) -> list[tuple[float, jax.Array, object]
     ]
 
 
-def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: float) -> float:
-    """V at (t + h, x + h xdot, env + h env_rate): the closed loop, first order in h."""
+# compiled once per filter structure (times as arrays: a Python float would be static):
+# run eagerly, every small op of a filter step (its while loops, its conds) compiles on
+# its own, ~40 s for one test
+_step = eqx.filter_jit(lambda ctrl, t, x, env, u: ctrl(t, x, env, u))
+_volume = eqx.filter_jit(lambda ctrl, t, x, env: ctrl.volume(t, x, env)[0])
+_rate = eqx.filter_jit(lambda ctrl, t, x, env: _rate(ctrl, jnp.asarray(t), x, env))
+
+
+@eqx.filter_jit
+def _shifted(t: float, x: jax.Array, env: object, u: jax.Array, h: float):
     rate = SCENE.crowd.rate(t, env, x)
     env_h = jax.tree_util.tree_map(
         lambda e, r: e + h * r if jnp.issubdtype(e.dtype, jnp.floating) else e, env, rate
     )
-    return float(ctrl.volume(t + h, x + h * SCENE.dynamics(x, u), env_h)[0])
+    return t + h, x + h * SCENE.dynamics(x, u), env_h
+
+
+def _along(ctrl: FSCBFQP, t: float, x: jax.Array, env: object, u: jax.Array, h: float) -> float:
+    """V at (t + h, x + h xdot, env + h env_rate): the closed loop, first order in h."""
+    return float(_volume(ctrl, *_shifted(jnp.asarray(t), x, env, u, jnp.asarray(h))))
 
 
 @pytest.mark.parametrize(
@@ -56,7 +69,7 @@ def test_volume_rate_is_the_derivative_along_the_closed_loop(method: str) -> Non
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method=method, compute_radius=False)
     rng = np.random.default_rng(0)
     for t, x, env in _states():
-        V, status, drift, lgv, _ = ctrl.volume_rate(t, x, env)
+        V, status, drift, lgv, _ = _rate(ctrl, jnp.asarray(t), x, env)
         assert int(status) == GeometryStatus.OK
         for u in rng.uniform(-2, 2, (2, 2)):
             u = jnp.asarray(u)
@@ -74,8 +87,8 @@ def test_humans_motion_enters_the_rate() -> None:
     without = eqx.tree_at(lambda c: c.env_rate, with_rate, None, is_leaf=lambda v: v is None)
     diffs = []
     for t, x, env in _states():
-        d1 = with_rate.volume_rate(t, x, env)[2]
-        d0 = without.volume_rate(t, x, env)[2]
+        d1 = _rate(with_rate, jnp.asarray(t), x, env)[2]
+        d0 = _rate(without, jnp.asarray(t), x, env)[2]
         diffs.append(abs(float(d1 - d0)) / max(1e-9, abs(float(d1))))
     assert max(diffs) > 1e-3
 
@@ -127,11 +140,11 @@ def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
     )
     for t, x, env in _states():
         u_ref = SCENE.nominal(t, x, env)
-        res = ctrl(t, x, env, u_ref)
+        res = _step(ctrl, jnp.asarray(t), x, env, u_ref)
         assert int(res.status) == QPStatus.SOLVED
         P = res.polytope
         A, b = np.asarray(P.A), np.asarray(P.b)
-        V = float(base.volume(t, x, env)[0])
+        V = float(_volume(base, jnp.asarray(t), x, env))
         c, lgv = _fd_row(ctrl, t, x, env)
         h = V - 0.01 if barrier == "linear" else np.log(V / 0.01)
         s = 1.0 if barrier == "linear" else 1.0 / V
@@ -158,7 +171,7 @@ def test_infeasible_step_reports_status_and_no_fs_row() -> None:
     env = SCENE.env.replace(
         humans=Group(humans.positions.at[0].set(x[:2] + 0.3), humans.velocities)
     )
-    res = ctrl(0.0, x, env, jnp.zeros(2))
+    res = _step(ctrl, jnp.asarray(0.0), x, env, jnp.zeros(2))
     assert int(res.status) == QPStatus.INFEASIBLE
     assert not bool(res.fs.fs_row)
     assert float(res.fs.chebyshev_radius) < 0
@@ -214,11 +227,11 @@ def test_lifted_qp_is_projected_onto_the_rows_of_u_c() -> None:
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
     for t, x, env in _states():
         u_ref = SCENE.nominal(t, x, env)
-        res = ctrl(t, x, env, u_ref)
+        res = _step(ctrl, jnp.asarray(t), x, env, u_ref)
         P, qp = res.polytope, res.qp
         assert qp.active.shape == qp.multipliers.shape == (P.A.shape[0],)
         assert bool(res.fs.fs_row)
-        _, _, _, lgv, _ = ctrl.volume_rate(t, x, env)
+        _, _, _, lgv, _ = _rate(ctrl, jnp.asarray(t), x, env)
         lam, mu = np.asarray(qp.multipliers), float(res.fs.fs_multiplier)
         A, b, u = np.asarray(P.A), np.asarray(P.b), np.asarray(res.u)
         grad = (u - np.asarray(u_ref)) + A.T @ lam + mu * (-np.asarray(lgv))

@@ -134,6 +134,7 @@ def test_robot_does_not_affect_humans() -> None:
     np.testing.assert_array_equal(r1["humans"].velocities, r2["humans"].velocities)
 
 
+@pytest.mark.slow
 def test_rate_matches_finite_difference_and_others_pass_through() -> None:
     walkers, env0 = _walkers(0)
     # a few steps in, so that the humans are mid-leg (away from events)

@@ -161,6 +161,7 @@ def _smooth_table(n: int = 41) -> tuple[Grid, Table]:
     return grid, Table(grid, vals)
 
 
+@pytest.mark.slow
 def test_interpolant_exact_at_nodes_and_periodic():
     grid, tab = _smooth_table()
     s = grid.states().reshape(-1, 3)
