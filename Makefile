@@ -50,7 +50,8 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check src tests benchmarks examples
 
 # the default tier: every module against its references at small sizes (README: Development).
-# Compiled programs persist in .pytest_cache/fscbf-jax (make clean-cache empties it)
+# Compiled programs persist in .pytest_cache/fscbf-jax (make clean-cache empties it);
+# --dist loadfile: a test file's shared programs compile on one worker, not on both
 test: lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 

@@ -9,6 +9,7 @@ import pytest
 from fscbf import bench
 
 
+@pytest.mark.slow
 def test_report_schema_and_ratios(tmp_path) -> None:
     before = dict(jax.config.values)
     report = bench.run(quick=True, only=("cbf_qp_step",))

@@ -41,11 +41,15 @@ def _crowd_run(out, *extra):
     )  # fmt: skip
 
 
-def test_crowd_run_writes_figures_and_summary(tmp_path):
-    res = _crowd_run(tmp_path, "--no-animate")
+@pytest.mark.parametrize(
+    "controller", [pytest.param("both", marks=pytest.mark.slow), "fs-cbf-qp"]
+)  # one rollout to compile in the default tier, two in `make test-all`
+def test_crowd_run_writes_figures_and_summary(tmp_path, controller):
+    res = _crowd_run(tmp_path, "--no-animate", "--controller", controller)
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert set(summary["controllers"]) == {"cbf-qp", "fs-cbf-qp"}
+    want = {"cbf-qp", "fs-cbf-qp"} if controller == "both" else {controller}
+    assert set(summary["controllers"]) == want
     for name in ("paths.png", "polygons.png", "volume.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(tmp_path.glob("*.gif"))

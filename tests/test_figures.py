@@ -74,6 +74,7 @@ def _labelled(fig):
 ZONES = [((1.0, 1.0), 0.5), ((2.0, -1.0), 0.5)]
 
 
+@pytest.mark.slow
 def test_crowd_figures_are_labelled_and_mark_the_failure(tmp_path, figures):
     trajs = {"cbf-qp": _traj(fail_at=30), "fs-cbf-qp": _traj()}
     viz.plot_crowd_paths(str(tmp_path / "paths.png"), trajs, ZONES, (3.0, 0.0))

@@ -39,7 +39,7 @@ def _states(n: int = 4, steps: int = 60) -> list[tuple[float, jax.Array, object]
 # its own, ~40 s for one test
 _step = eqx.filter_jit(lambda ctrl, t, x, env, u: ctrl(t, x, env, u))
 _volume = eqx.filter_jit(lambda ctrl, t, x, env: ctrl.volume(t, x, env)[0])
-_rate = eqx.filter_jit(lambda ctrl, t, x, env: _rate(ctrl, jnp.asarray(t), x, env))
+_rate = eqx.filter_jit(lambda ctrl, t, x, env: ctrl.volume_rate(t, x, env))
 
 
 @eqx.filter_jit
@@ -164,6 +164,7 @@ def test_fs_qp_matches_cvxpy_with_finite_difference_row(barrier: str) -> None:
         assert float(res.fs.chebyshev_radius) > 0
 
 
+@pytest.mark.slow
 def test_infeasible_step_reports_status_and_no_fs_row() -> None:
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="ellipsoid")
     x = jnp.array([-1.0, 0.2, 0.0, 2.0])  # fast, with a human placed inside the safe distance
@@ -220,6 +221,7 @@ def test_bad_arguments_are_named() -> None:
     assert P.A.shape == (13, 2) and bool(P.mask.all())
 
 
+@pytest.mark.slow
 def test_lifted_qp_is_projected_onto_the_rows_of_u_c() -> None:
     """`FilterResult.qp` of the FS-CBF-QP describes the N rows of U_c and `fs` the FS row:
     together they satisfy the KKT conditions of eq. (12) in u (stationarity with the FS

@@ -295,6 +295,7 @@ CASES = {
 }
 
 
+@pytest.mark.slow
 @settings(max_examples=80, deadline=None)
 @given(
     method=st.sampled_from(sorted(METHODS)),

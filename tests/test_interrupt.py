@@ -26,6 +26,20 @@ main_thread_only = pytest.mark.skipif(
 )
 
 
+@pytest.fixture(autouse=True)
+def _sigint_is_python_s():
+    """A suite started in the background (`make test &`, nohup) inherits SIGINT ignored,
+    which `defer_sigint` leaves alone on purpose; these tests need Python's own handler."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 def _sigint_self() -> None:
     os.kill(os.getpid(), signal.SIGINT)
     time.sleep(0.05)  # the Python-level handler runs at the next bytecode boundary
@@ -37,6 +51,15 @@ def test_outside_defer_sigint_nothing_changes() -> None:
     import fscbf.cli  # noqa: F401  (importing installs no handler)
 
     assert signal.getsignal(signal.SIGINT) is before
+
+
+@main_thread_only
+def test_an_ignored_sigint_stays_ignored() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a background job's (the fixture restores)
+    with defer_sigint():
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        checkpoint()  # nothing requested: a no-op
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 @main_thread_only

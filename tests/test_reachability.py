@@ -255,6 +255,7 @@ def test_save_and_load_tables(tmp_path):
         load_tables(tmp_path / "x.npz")
 
 
+@pytest.mark.slow
 def test_feasible_space_table_against_linprog():
     """The interval of U_c (HOCBF rows of three discs, relative degree 2, plus the input
     box) at every node, against scipy's linprog (min and max u)."""

@@ -77,6 +77,7 @@ def test_stops_at_first_infeasible_step():
     assert 0 in conflict and 5 in conflict
 
 
+@pytest.mark.slow
 def test_brake_policy_applies_full_deceleration_and_goes_on():
     ctrl, nominal, env = _unicycle_scene()
     dt = 0.01

@@ -225,6 +225,7 @@ def test_a_failing_chunk_is_retried_then_recorded(tmp_path, plain, monkeypatch):
     assert again.ran == [3]
 
 
+@pytest.mark.slow
 def test_an_error_inside_xla_fails_only_its_chunk(plain):
     """A host callback that raises for one row (gain > 2.8: row 4, in chunk 1) is an XLA
     runtime error of the whole chunk; the other chunks' results are unchanged."""
