@@ -51,17 +51,18 @@ lint: $(STAMP)
 
 # the default tier: every module against its references at small sizes (README: Development).
 # Compiled programs persist in .pytest_cache/fscbf-jax (make clean-cache empties it);
-# --dist loadfile: a test file's shared programs compile on one worker, not on both
+# --dist worksteal: a file's tests mostly stay on one worker (its programs compile once),
+# and a worker that runs dry takes tests from the other
 test: lint
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 # every test: the default tier, the acceptance runs marked `slow`, Ray and ROS 2
 test-all: lint $(ALL_STAMP)
-	FSCBF_TEST_ALL=1 $(BIN)/python -m pytest -q -n 2 --dist loadfile -m 'not child_only'
+	FSCBF_TEST_ALL=1 $(BIN)/python -m pytest -q -n 2 --dist worksteal -m 'not child_only'
 
 # the default tier's line coverage of src/fscbf (child pytests included)
 coverage: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --cov=fscbf --cov-report=term-missing:skip-covered
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal --cov=fscbf --cov-report=term-missing:skip-covered
 
 clean-cache:
 	rm -rf .pytest_cache/fscbf-jax

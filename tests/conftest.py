@@ -7,6 +7,7 @@ from pathlib import Path
 
 import jax
 import pytest
+from helpers import FULL
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -34,6 +35,19 @@ def _persistent_cache() -> None:
 
 
 _persistent_cache()
+
+
+def _quick_compiles() -> None:
+    """The default tier compiles with XLA's CPU backend at optimisation level 0: the same
+    programs (HLO), ~20 % less compile time for a rollout, slower runs of what are short
+    runs. `make test-all` (FSCBF_TEST_ALL) compiles as users do, at the default level."""
+    if os.environ.get(FULL) or "xla_backend_optimization_level" in os.environ.get("XLA_FLAGS", ""):
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+
+
+_quick_compiles()
 
 
 def _map_limit() -> int | None:

@@ -127,7 +127,7 @@ def _np(tree):
 )  # float64: the geometry tests' own dtype; both run in `make test-all`
 @pytest.mark.parametrize(
     "m", [pytest.param(1, marks=pytest.mark.slow), 2, pytest.param(3, marks=pytest.mark.slow)]
-)
+)  # m = 2 in float32 in the default tier
 @FUZZ
 @given(data=st.data())
 def test_geometry_and_qp_fuzz(m, dtype, data):

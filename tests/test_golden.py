@@ -74,8 +74,8 @@ def test_single_step_statuses_match(steps: dict) -> None:
     ("dt", "k_v"), [pytest.param(0.01, 2.5, marks=pytest.mark.slow), (0.03, 1.5)]
 )  # dt = 0.01 (700 steps, ~15 s for the FS-CBF-QP) in `make test-all`
 @pytest.mark.parametrize(
-    "name", ["cbf-qp", pytest.param("fs-cbf-qp", marks=pytest.mark.slow)]
-)  # the FS-CBF-QP's rollouts, ~15 s each (its single steps run in the default tier)
+    "name", [pytest.param(n, marks=pytest.mark.slow) for n in ("cbf-qp", "fs-cbf-qp")]
+)  # ~5-15 s each; the golden answers are the acceptance tier's (`make test-all`)
 def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: float) -> None:
     ctrl = crowd.controller(SETUP, name, compute_radius=False)
     tr = crowd.simulate(SETUP, ctrl, dt=dt, k_v=k_v, record=False)

@@ -27,21 +27,31 @@ def _setup(seed: int = 0):
     return hospital._setup_for(None, None, SHORT["start"], SHORT["goal"], 3, seed, 0.1, 60.0)
 
 
+# the FS-CBF-QP alone in the default tier (one rollout to compile); both in `make test-all`
+FS = ("fs-cbf-qp",)
+BOTH = ("cbf-qp", "fs-cbf-qp")
+
+
 @functools.cache
-def _run(tmp: str):
-    return hospital.run(tmp, seed=0, animate=False, **SHORT)
+def _run(tmp: str, controllers: tuple[str, ...]):
+    return hospital.run(tmp, seed=0, animate=False, controllers=controllers, **SHORT)
+
+
+def _ran(tmp_path_factory, controllers: tuple[str, ...]):
+    out = tmp_path_factory.mktemp("hospital")
+    return out, _run(str(out), controllers)
 
 
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory):
-    out = tmp_path_factory.mktemp("hospital")
-    return out, _run(str(out))
+    return _ran(tmp_path_factory, FS)
 
 
-def test_run_writes_metrics_and_figures(ran) -> None:
-    out, _ = ran
+@pytest.mark.parametrize("controllers", [FS, pytest.param(BOTH, marks=pytest.mark.slow)])
+def test_run_writes_metrics_and_figures(ran, tmp_path_factory, controllers) -> None:
+    out, _ = ran if controllers == FS else _ran(tmp_path_factory, controllers)
     on_disk = json.loads((out / "metrics.json").read_text())
-    assert on_disk["controllers"].keys() == {"cbf-qp", "fs-cbf-qp"}
+    assert on_disk["controllers"].keys() == set(controllers)
     for name, d in on_disk["controllers"].items():
         assert d["reached_goal"], name
         assert 0 < d["time_to_goal"] < 60.0

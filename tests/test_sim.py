@@ -57,6 +57,7 @@ def test_moving_obstacles_safe_while_feasible():
     assert float(traj.x[-1, 0]) > 0.0  # stopped before the wall
 
 
+@pytest.mark.slow
 def test_stops_at_first_infeasible_step():
     # 3 m/s at 1 m from the wall needs a <= -5 m/s^2; the bound is -2: infeasible at once
     ctrl, nominal, env = _unicycle_scene()
