@@ -259,16 +259,19 @@ def test_nan_midway_gives_status_not_crash(policy):
 
 
 @pytest.mark.slow  # an FS-CBF-QP rollout of its own, ~17 s
-def test_fs_rows_dropped_are_counted_and_warned(monkeypatch):
+def test_fs_rows_dropped_are_counted_and_warned(monkeypatch, request):
     """A step that solves without its FS row (the volume not OK) is a plain CBF-QP step:
     counted by `Trajectory.fs_dropped` and warned about once, never silent. (A one-step cap
-    on the ellipsoid's Newton loop makes every volume NOT_CONVERGED; seven obstacles give a
-    shape no other test compiles, so the patched constant is traced.)"""
+    on the ellipsoid's Newton loop makes every volume NOT_CONVERGED; JAX's compiled programs
+    are dropped before and after, so that the patched constant is traced, not a program
+    another test compiled, and that no later test gets the patched one.)"""
     import fscbf.geometry._ellipsoid as ellipsoid
     import fscbf.sim._rollout as rollout_module
     from fscbf import Box, GeometryStatus
 
+    jax.clear_caches()
     monkeypatch.setattr(ellipsoid, "MAX_NEWTON", 1)
+    request.addfinalizer(jax.clear_caches)
     monkeypatch.setattr(rollout_module, "_WARNED", set())
     dyn = SingleIntegrator2D(input_set=Box(-jnp.ones(2), jnp.ones(2)))
     centers = jnp.stack([jnp.array([3.0 + k, 2.0 + 0.1 * k]) for k in range(7)])
