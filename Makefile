@@ -60,7 +60,8 @@ test: lint
 test-all: lint $(ALL_STAMP)
 	FSCBF_TEST_ALL=1 $(BIN)/python -m pytest -q -n 2 --dist worksteal -m 'not child_only'
 
-# the default tier's line coverage of src/fscbf (child pytests included)
+# the default tier's line coverage of src/fscbf (code run only in a child process, such
+# as the ROS 2 nodes, is not measured)
 coverage: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist worksteal --cov=fscbf --cov-report=term-missing:skip-covered
 

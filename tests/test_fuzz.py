@@ -239,10 +239,8 @@ def filter_inputs(draw: st.DrawFn):
     return x, humans, u_ref, poison
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
-)  # float64 steps are the core suite's own; both run with `make test-all`
+@pytest.mark.slow  # both filters over random states, ~20 s per dtype
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
 @settings(FUZZ, max_examples=15)
 @given(inputs=filter_inputs())
 def test_filter_steps_fuzz(dtype, inputs):

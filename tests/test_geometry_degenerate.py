@@ -105,10 +105,8 @@ def _flat_checks(A, b, mask):
 SQUARE = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.slow)]
-)  # float32 is the harder; float64 (~17 s of compiling) in `make test-all`
+@pytest.mark.slow  # every method and its gradient per dtype, ~17 s of compiling each
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize(
     "A, b",
     [
@@ -196,10 +194,8 @@ def _verdicts():
     return jax.jit(jax.vmap(one))
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.slow)]
-)  # float64 verdicts also in test_fuzz's geometry draws
+@pytest.mark.slow  # every method on 200 polytopes per dtype, ~17 s each
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_emptiness_verdicts_agree_beyond_the_tolerance(dtype):
     """200 random 2-D polytopes around the empty/nonempty boundary (a box shifted so its
     margin is `+-10^U(-7, 0)`, plus random rows): wherever the Chebyshev margin is beyond

@@ -57,7 +57,7 @@ def steps() -> dict[str, np.ndarray]:
     }  # fmt: skip
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # the recorded answers are the acceptance tier's (~20 s to compile)
 @pytest.mark.parametrize(
     "name", ["u_ref", "A", "b", "fs_u", "fs_V", "fs_slack", "fs_dhv", "fs_radius", "cbf_u"]
 )

@@ -88,8 +88,8 @@ _forces = eqx.filter_jit(lambda model, *a: model.forces(*a))
 _step = eqx.filter_jit(lambda model, *a: model.step(*a))
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("dt", [0.4, pytest.param(0.03, marks=pytest.mark.slow)])  # ~7 s
+@pytest.mark.slow  # pysocialforce's own run and ours per dt, ~7-20 s each
+@pytest.mark.parametrize("dt", [0.4, 0.03])
 def test_forces_and_step_match_pysocialforce(reference, dt: float) -> None:
     rng = np.random.default_rng(7)
     worst_f, worst_x = 0.0, 0.0

@@ -140,10 +140,8 @@ def test_volumes_against_references(m, dtype):
     assert np.all(s == GeometryStatus.OK) and np.all(np.abs(vm - ref) <= 5 * se + 1e-6)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)]
-)  # float64 gradients are also test_geometry_*'s
+@pytest.mark.slow  # four methods' gradients per dtype, ~30 s each (float64: test_geometry_*)
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_gradients_against_float64_finite_differences(dtype):
     """dV/db of exact, chebyshev, ellipsoid and smooth against central differences of the
     float64 value (the gradient at a generic instance is unique)."""

@@ -253,10 +253,8 @@ def test_polygon_vertices_match_scipy():
 # ---------------------------------------------------------------- the node's logic
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "controller", [pytest.param("fs-cbf-qp", marks=pytest.mark.slow), "cbf-qp"]
-)  # the FS-CBF-QP node against the library, ~20 s of compiling
+@pytest.mark.slow  # the node's step against the library's, ~15-20 s of compiling each
+@pytest.mark.parametrize("controller", ["fs-cbf-qp", "cbf-qp"])
 def test_command_equals_the_library_controller(controller):
     p = FilterParams(controller=controller, **BASE)
     cf = CommandFilter(p)
