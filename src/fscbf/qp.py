@@ -20,6 +20,17 @@ feasible, so
 
 Precision: float64 gives solutions to ~1e-12; float32 works with tolerances to ~1e-5.
 
+Derivatives (forward and reverse mode, with respect to `H`, `c`, `A`, `b`): the active
+set is chosen without gradient (the loop runs on `stop_gradient`-ed data), and `u` and
+the multipliers are differentiated through the KKT system of that final working set
+`W`, $H u + c + A_W^\top \lambda_W = 0$, $A_W u = b_W$ (one `jax.custom_jvp`, linear in
+the tangents, so JAX transposes it for `grad`). Where strict complementarity holds this
+is the exact derivative; where the active set is about to change (an active row with a
+zero multiplier, or an inactive row with zero slack) it is the one-sided derivative of
+the side on which the final working set stays optimal: rows in `W` are held as
+equalities, rows outside it are ignored. A step that is not `SOLVED` (infeasible, not
+converged, bad input) has a zero derivative; its status says so.
+
 Reference: D. Goldfarb and A. Idnani, "A numerically stable dual method for solving
 strictly convex quadratic programs", Math. Programming 27 (1983) 1-33.
 """
@@ -262,6 +273,37 @@ def _polish(G: Array, h: Array, z0: Array, s: _State) -> Array:
     return z
 
 
+@jax.custom_jvp
+def _on_working_set(
+    H: Array, c: Array, A: Array, b: Array, u: Array, lam: Array, W: Array, ok: Array
+) -> tuple[Array, Array]:
+    """`(u, lam)` as solved; the JVP is that of the equality-constrained QP on the working
+    set `W: (m,)` (row indices, -1 = empty slot): the KKT system
+    `[[H, A_W^T], [A_W, 0]] (du, dlam_W) = (-(dH u + dc + dA^T lam), db_W - dA_W u)`,
+    zero where `ok` is False. `A: (N, m)` with `N >= 1`."""
+    return u, lam
+
+
+@_on_working_set.defjvp
+def _on_working_set_jvp(primals, tangents):  # type: ignore[no-untyped-def]
+    H, c, A, b, u, lam, W, ok = primals
+    dH, dc, dA, db = tangents[:4]
+    N, m = A.shape
+    valid = W >= 0
+    Wi = jnp.where(valid, W, 0)
+    AW = jnp.where(valid[:, None], A[Wi], 0.0)
+    Hs = 0.5 * (H + H.T)
+    dHs = 0.5 * (dH + dH.T)
+    K = jnp.block([[Hs, AW.T], [AW, -jnp.diag(jnp.where(valid, 0.0, 1.0))]])
+    K = jnp.where(ok, K, jnp.eye(2 * m, dtype=K.dtype))  # never a singular solve
+    r1 = -(dHs @ u + dc + dA.T @ lam)
+    r2 = jnp.where(valid, db[Wi] - jnp.sum(dA[Wi] * u[None, :], axis=1), 0.0)
+    sol = jnp.linalg.solve(K, jnp.concatenate([r1, r2]))
+    du = jnp.where(ok, sol[:m], 0.0)
+    dlam = jnp.zeros(N, sol.dtype).at[jnp.where(valid, W, N)].set(sol[m:], mode="drop")
+    return (u, lam), (du, jnp.where(ok, dlam, 0.0))
+
+
 @functools.partial(jax.jit, static_argnames=("max_iter", "tol", "identity"))
 def solve_qp(
     H: Array,
@@ -292,7 +334,9 @@ def solve_qp(
       infeasible QP the final active set and the certificate rows may differ.
 
     **Returns:** a :class:`QPResult`. Unbatched; use `jax.vmap` for batches. Jit-compiled
-    (once per shape and dtype).
+    (once per shape and dtype). `u` and `multipliers` are differentiable (forward and
+    reverse mode) in `H`, `c`, `P.A`, `P.b` through the final working set (see the
+    module docstring: one-sided at active-set changes, zero when not `SOLVED`).
     """
     A, b, mask = P.A, P.b, P.mask
     N, m = A.shape
@@ -302,6 +346,9 @@ def solve_qp(
         raise ValueError(f"`c` must have shape ({m},) to match `A` {A.shape}; got {c.shape}.")
     dtype = jnp.result_type(A.dtype, b.dtype, H.dtype, c.dtype)
     A, b, H, c = (v.astype(dtype) for v in (A, b, H, c))
+    diff = (H, c, jnp.where(mask[:, None], A, 0.0), jnp.where(mask, b, 0.0))
+    # the solver picks the working set without gradient; `_on_working_set` differentiates
+    A, b, H, c = (jax.lax.stop_gradient(v) for v in (A, b, H, c))
     feas_tol, dep_tol = _tolerances(dtype)
     feas_tol = feas_tol if tol is None else tol
     max_iter = 5 * (N + m) if max_iter is None else int(max_iter)
@@ -358,11 +405,18 @@ def solve_qp(
     u = s.z if identity else jax.scipy.linalg.solve_triangular(L.T, s.z, lower=False)
     status = jnp.where(bad, QPStatus.BAD_INPUT, s.status).astype(jnp.int32)
     u = jnp.where(bad, 0.0, u)
+    lam = jnp.where(bad, 0.0, s.lam / scale)
+    Hd, cd, Ad, bd = diff
+    if N == 0:  # one vacuous row for the derivative's shapes
+        Ad, bd, lam_d = jnp.zeros((1, m), dtype), jnp.ones(1, dtype), jnp.zeros(1, dtype)
+    else:
+        lam_d = lam
+    u, lam_d = _on_working_set(Hd, cd, Ad, bd, u, lam_d, s.W, status == QPStatus.SOLVED)
     return QPResult(
         u=u,
         status=status,
         active=s.in_w[:N] & ~bad,
-        multipliers=jnp.where(bad, 0.0, s.lam / scale),
+        multipliers=lam_d[:N],
         conflict=s.conflict & ~bad,
         iterations=s.it,
     )

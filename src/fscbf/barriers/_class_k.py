@@ -8,6 +8,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
@@ -31,7 +32,8 @@ class Linear(AbstractClassK):
             raise ValueError(f"class-K `gain` must be > 0; got {self.gain}.")
 
     def __call__(self, h: Array) -> Array:
-        return self.gain * h
+        # in `h`'s dtype: a float64 array gain must not promote a float32 rollout
+        return jnp.asarray(self.gain, dtype=jnp.result_type(h)) * h
 
 
 class ClassK(AbstractClassK):
@@ -44,10 +46,24 @@ class ClassK(AbstractClassK):
 
 
 def as_class_k(alpha: Any, k: int) -> AbstractClassK:
-    """`alphas[k]` as a class-K function: a number is a linear gain, a callable is used as
-    is; anything else raises a `TypeError` naming `alphas[k]`."""
+    """`alphas[k]` as a class-K function: a number or a scalar array (a traced one too, so
+    gains can be differentiated and vmapped) is a linear gain, a callable is used as is;
+    anything else raises a `TypeError` naming `alphas[k]`. A Python number stays a Python
+    number (static under `jit`: one compile per value); an array is a pytree leaf (one
+    compile for every value)."""
     if isinstance(alpha, AbstractClassK):
         return alpha
+    if isinstance(alpha, jax.Array | np.ndarray | np.generic):
+        if jnp.ndim(alpha) != 0 or not jnp.issubdtype(jnp.result_type(alpha), jnp.number):
+            raise TypeError(
+                f"`alphas[{k}]` as an array must be a real scalar (a linear gain); got "
+                f"shape {jnp.shape(alpha)}, dtype {jnp.result_type(alpha)}."
+            )
+        if isinstance(alpha, np.ndarray | np.generic):
+            return Linear(float(alpha))
+        if not jnp.issubdtype(alpha.dtype, jnp.floating):
+            alpha = alpha.astype(jnp.result_type(float))
+        return Linear(alpha)
     if callable(alpha):
         return ClassK(alpha)
     try:

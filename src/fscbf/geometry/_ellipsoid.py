@@ -50,10 +50,14 @@ $\lambda^2 < 10^{-8}$, or once $\lambda^2 < 10^{-4}$ and a step no longer halves
 200 steps, or at a non-finite Newton step (in either phase): `NOT_CONVERGED`.
 
 The gradient with respect to `A`, `b` is implicit differentiation of the optimality
-condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_vjp`):
-$\bar\theta = -(\partial_\theta \nabla_z\phi_t)^\top H^{-1} \bar z$ with the Newton Hessian
+condition $\nabla_z \phi_t(z^\star; A, b) = 0$ at the final `t` (a `jax.custom_jvp`):
+$\dot z = -H^{-1} (\partial_\theta \nabla_z\phi_t)\,\dot\theta$ with the Newton Hessian
 $H = \nabla_z^2\phi_t$ (the same closed form and small Cholesky), never an unrolled
-iteration.
+iteration. It is linear in $\dot\theta$, so JAX transposes it for reverse mode
+($\bar\theta = -(\partial_\theta \nabla_z\phi_t)^\top H^{-1} \bar z$), and it is plain JAX
+on the solution, which is itself the custom rule again: the rule differentiates once
+more, so the volume has second derivatives (the FS-CBF-QP's row holds $\nabla V$) in
+forward and reverse mode.
 """
 
 from __future__ import annotations
@@ -303,45 +307,34 @@ def _solve(a: Array, b: Array, live: Array, z0: Array, m: int) -> tuple[Array, A
     return out.z, out.t, out.it, out.conv
 
 
-@jax.custom_vjp
+@jax.custom_jvp
 def _optimal_z(a: Array, b: Array, live: Array, z_star: Array, t_fin: Array) -> Array:
-    """The identity on the solved `z_star`, whose VJP carries the implicit derivative
+    """The identity on the solved `z_star`, whose JVP carries the implicit derivative
     of `z_star(a, b)` (the solve itself runs under `stop_gradient`)."""
     return z_star
 
 
-def _fwd(a, b, live, z0, t_fin):  # type: ignore[no-untyped-def]
-    return z0, (a, b, live, z0, t_fin)
-
-
-def _bwd(res, zbar):  # type: ignore[no-untyped-def]
-    """`theta_bar = -(d_theta grad phi_t)^T H^{-1} zbar`. With `F = t phi_t` and
-    `v = (d^2 F)^{-1} zbar` this is `d_theta sum_i r_i / q_i`, `r_i = Dq_i(z)[v]` (the
-    `log det` term does not depend on `A`, `b`): one small solve, first-order autodiff."""
-    a, b, live, z, t = res
+def _barrier_gradient(z: Array, t: Array, a: Array, b: Array, live: Array) -> Array:
+    """`grad_z F(z; a, b)`, `F = t phi_t`: `(nz,)`."""
     m = a.shape[1]
-    nb = z.shape[0] - m
-    ac = [a[:, j] for j in range(m)]
-    _, H, _ = _newton(z, t, ac, b, live, m)
-    v = jnp.stack(cholesky_solve(H, [zbar[k] for k in range(z.shape[0])]))
-    B, V = _mat(z, m), _mat(v, m)
-
-    def f(a_: Array, b_: Array) -> Array:
-        ac_ = [a_[:, j] for j in range(m)]
-        s = b_ - sum(ac_[j] * z[nb + j] for j in range(m))
-        y = [sum(B[p][q] * ac_[q] for q in range(m)) for p in range(m)]
-        vy = [sum(V[p][q] * ac_[q] for q in range(m)) for p in range(m)]
-        q = s * s - sum(yp * yp for yp in y)
-        r = -2.0 * s * sum(ac_[j] * v[nb + j] for j in range(m)) - 2.0 * sum(
-            yp * vp for yp, vp in zip(y, vy, strict=True)
-        )
-        return jnp.sum(jnp.where(live, r / jnp.where(live, q, 1.0), 0.0))
-
-    abar, bbar = jax.grad(f, argnums=(0, 1))(a, b)
-    return abar, bbar, None, jnp.zeros_like(z), jnp.zeros_like(t)
+    return jnp.stack(_newton(z, t, [a[:, j] for j in range(m)], b, live, m)[0])
 
 
-_optimal_z.defvjp(_fwd, _bwd)
+@_optimal_z.defjvp
+def _optimal_z_jvp(primals, tangents):  # type: ignore[no-untyped-def]
+    """`dz = -H^{-1} (d_theta grad_z F) dtheta`, implicit differentiation of the
+    centring condition `grad_z F(z*; a, b) = 0` at the final `t`, with the Newton Hessian
+    `H` (the closed form and the small Cholesky of the solve): linear in `(da, db)`, so
+    JAX transposes it for reverse mode. `z` is `_optimal_z` itself again, so that the rule
+    differentiates once more (second derivatives of the volume)."""
+    a, b, live, z_star, t = primals
+    da, db = tangents[:2]
+    z = _optimal_z(a, b, live, z_star, t)
+    m = a.shape[1]
+    _, H, _ = _newton(z, t, [a[:, j] for j in range(m)], b, live, m)
+    _, dg = jax.jvp(lambda a_, b_: _barrier_gradient(z, t, a_, b_, live), (a, b), (da, db))
+    dz = cholesky_solve(H, [-dg[k] for k in range(z.shape[0])])
+    return z, jnp.stack(dz)
 
 
 def _phase1(  # type: ignore[no-untyped-def]

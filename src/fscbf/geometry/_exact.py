@@ -16,7 +16,10 @@ $$\frac{\partial V}{\partial b_i} = \frac{\mathrm{vol}_{m-1}(F_i)}{\|a_i\|}, \qq
 \frac{\partial V}{\partial a_i} = -\frac{1}{\|a_i\|}\int_{F_i} u\, dS .$$
 
 At degenerate configurations (a row through a vertex, duplicated rows) it is one
-valid element of the generalised gradient and always finite.
+valid element of the generalised gradient and always finite. It is a `jax.custom_jvp`
+(forward and reverse mode), and its second derivative is automatic differentiation of
+the facet measures `F_i`, `S_i` through the vertices (piecewise smooth: exact away from
+the configurations where two vertices swap order).
 """
 
 from __future__ import annotations
@@ -96,8 +99,9 @@ def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
         p = a[i] * b[i]
         a2 = a @ T  # (N, d-1): rows restricted to the hyperplane of row i
         b2 = b - a @ p
-        n2 = jnp.linalg.norm(a2, axis=1)
-        par = n2 <= eps_a
+        sq2 = jnp.sum(a2 * a2, axis=1)
+        par = sq2 <= eps_a * eps_a
+        n2 = jnp.sqrt(jnp.where(par, 1.0, sq2))  # no sqrt(0): finite second derivatives
         other = idx != i
         same = a @ a[i] > 0
         # same direction: the tighter offset wins (ties: the lower index), decided on the
@@ -185,23 +189,46 @@ def _polygon(a: Array, b: Array, live: Array) -> _Measure:
     return _Measure(vol, moment, unbounded | no_rows, jnp.any(touches) | no_rows, F, S)
 
 
-@jax.custom_vjp
-def _with_facet_gradient(a: Array, b: Array, vol: Array, F: Array, S: Array) -> Array:
-    """`vol`, carrying the analytic gradient `dV/db_i = F_i`, `dV/da_i = -S_i` (unit rows)
-    of the measure computed once, without gradient, by `_measure`."""
+def _facet_terms(a: Array, b: Array, live: Array) -> tuple[Array, Array]:
+    """`(F, S)` of `_measure`, zero where the set is unbounded: plain JAX, so its own
+    derivative (the second derivative of the volume) is autodiff through the vertices."""
+    meas = _measure(a, b, live, a.shape[1])
+    ok = jax.lax.stop_gradient(~meas.unbounded)
+    return jnp.where(ok, meas.F, 0.0), jnp.where(ok[..., None], meas.S, 0.0)
+
+
+@jax.custom_jvp
+def _facets(a: Array, b: Array, live: Array, F: Array, S: Array) -> tuple[Array, Array]:
+    """The given `(F, S)` (computed once, without gradient), differentiated as
+    :func:`_facet_terms`."""
+    return F, S
+
+
+@_facets.defjvp
+def _facets_jvp(primals, tangents):  # type: ignore[no-untyped-def]
+    a, b, live, F, S = primals
+    _, (dF, dS) = jax.jvp(lambda a_, b_: _facet_terms(a_, b_, live), (a, b), tangents[:2])
+    return (F, S), (dF, dS)
+
+
+@jax.custom_jvp
+def _with_facet_gradient(
+    a: Array, b: Array, live: Array, vol: Array, F: Array, S: Array
+) -> Array:
+    """`vol`, carrying the analytic derivative `dV/db_i = F_i`, `dV/da_i = -S_i` (unit
+    rows) of the measure computed once, without gradient, by `_measure`. The rule is
+    linear in `(da, db)` (JAX transposes it for reverse mode) and reads `F`, `S` through
+    `_facets`, so it differentiates once more: second derivatives in both modes."""
     return vol
 
 
-def _facet_fwd(a, b, vol, F, S):  # type: ignore[no-untyped-def]
-    return vol, (F, S)
-
-
-def _facet_bwd(res, g):  # type: ignore[no-untyped-def]
-    F, S = res
-    return -g * S, g * F, jnp.zeros_like(g), jnp.zeros_like(F), jnp.zeros_like(S)
-
-
-_with_facet_gradient.defvjp(_facet_fwd, _facet_bwd)
+@_with_facet_gradient.defjvp
+def _with_facet_gradient_jvp(primals, tangents):  # type: ignore[no-untyped-def]
+    a, b, live, vol, F, S = primals
+    da, db = tangents[:2]
+    out = _with_facet_gradient(a, b, live, vol, F, S)
+    F, S = _facets(a, b, live, F, S)
+    return out, jnp.sum(F * db) - jnp.sum(S * da)
 
 
 def exact_volume(P: Polytope) -> tuple[Array, Array]:
@@ -219,7 +246,7 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
     meas = jax.lax.stop_gradient(_measure(rows.a, rows.b, rows.live, m))
     ok = ~meas.unbounded
     F, S = jnp.where(ok, meas.F, 0.0), jnp.where(ok, meas.S, 0.0)
-    v = _with_facet_gradient(rows.a, rows.b, meas.vol, F, S) * s**m
+    v = _with_facet_gradient(rows.a, rows.b, rows.live, meas.vol, F, S) * s**m
     empty = rows.empty_zero_row | ~meas.nonempty
     eps = jnp.finfo(rows.a.dtype).eps
     # two opposite rows (within the round-off `_polygon` calls parallel) whose offsets

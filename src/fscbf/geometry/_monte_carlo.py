@@ -7,6 +7,8 @@ $$\hat V = \mathrm{vol}(\text{box}) \cdot \frac1K \sum_{k=1}^K \mathbb 1(p_k \in
 Its standard error is $\mathrm{vol}(\text{box})\sqrt{\hat q (1 - \hat q) / K}$. The
 estimate is piecewise constant in `A`, `b`, so its gradient is zero almost everywhere:
 use `"smooth"` or `"exact"` for gradients (the paper's own observation, section IV-D).
+Differentiating it (`grad`, `jvp`, any order) raises a `ValueError` that says so, never
+a silent zero.
 """
 
 from __future__ import annotations
@@ -18,6 +20,26 @@ from jax import Array
 from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
 from ._status import GeometryStatus, clean_rows, finish, rescaled
+
+
+MESSAGE = (
+    'volume(..., method="monte_carlo") was differentiated: its estimate is piecewise '
+    "constant in `A` and `b`, so its derivative is zero almost everywhere and says nothing. "
+    'Use method="smooth" (a smooth under-approximation, paper Theorem 2), "exact" '
+    '(m <= 3), "chebyshev" or "ellipsoid" for gradients, or wrap the polytope in '
+    "jax.lax.stop_gradient if a zero derivative is what you want."
+)
+
+
+@jax.custom_jvp
+def _refuse_derivative(a: Array, b: Array, v: Array) -> Array:
+    """`v`; differentiating it with respect to `a` or `b` raises (never a silent zero)."""
+    return v
+
+
+@_refuse_derivative.defjvp
+def _refuse_derivative_jvp(primals, tangents):  # type: ignore[no-untyped-def]
+    raise ValueError(MESSAGE)
 
 
 def monte_carlo_volume(
@@ -51,4 +73,5 @@ def monte_carlo_volume(
     thin = flat | (ok & (q == 0))
     status = jnp.where(thin, GeometryStatus.EMPTY if given else GeometryStatus.DEGENERATE, status)
     v, status = finish(v, status, keep=ok)
-    return jax.lax.stop_gradient(v), jax.lax.stop_gradient(jnp.where(ok, se, 0.0)), status
+    v = _refuse_derivative(rows.a, rows.b, jax.lax.stop_gradient(v))
+    return v, jax.lax.stop_gradient(jnp.where(ok, se, 0.0)), status
