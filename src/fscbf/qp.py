@@ -286,7 +286,7 @@ def _on_working_set(
 
 @_on_working_set.defjvp
 def _on_working_set_jvp(primals, tangents):  # type: ignore[no-untyped-def]
-    H, c, A, b, u, lam, W, ok = primals
+    H, _, A, _, u, lam, W, ok = primals
     dH, dc, dA, db = tangents[:4]
     N, m = A.shape
     valid = W >= 0

@@ -212,9 +212,7 @@ def _facets_jvp(primals, tangents):  # type: ignore[no-untyped-def]
 
 
 @jax.custom_jvp
-def _with_facet_gradient(
-    a: Array, b: Array, live: Array, vol: Array, F: Array, S: Array
-) -> Array:
+def _with_facet_gradient(a: Array, b: Array, live: Array, vol: Array, F: Array, S: Array) -> Array:
     """`vol`, carrying the analytic derivative `dV/db_i = F_i`, `dV/da_i = -S_i` (unit
     rows) of the measure computed once, without gradient, by `_measure`. The rule is
     linear in `(da, db)` (JAX transposes it for reverse mode) and reads `F`, `S` through

@@ -21,7 +21,6 @@ from ..polytope import Box, Polytope
 from ._chebyshev import sampling_box
 from ._status import GeometryStatus, clean_rows, finish, rescaled
 
-
 MESSAGE = (
     'volume(..., method="monte_carlo") was differentiated: its estimate is piecewise '
     "constant in `A` and `b`, so its derivative is zero almost everywhere and says nothing. "
