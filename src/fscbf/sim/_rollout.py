@@ -130,9 +130,18 @@ class Trajectory(eqx.Module):
         return self.steps_run * self.dt
 
 
-def _check_args(dt: Any, steps: Any, on_infeasible: Any) -> None:
+def _check_args(dt: Any, steps: Any, on_infeasible: Any, checkpoint: Any = None) -> None:
     if not isinstance(steps, int | np.integer) or steps < 1:
         raise ValueError(f"`steps` must be a positive int; got {steps!r}.")
+    if checkpoint is not None and (
+        isinstance(checkpoint, bool)
+        or not isinstance(checkpoint, int | np.integer)
+        or not 1 <= checkpoint <= steps
+    ):
+        raise ValueError(
+            f"`checkpoint` must be None or an int of steps per rematerialised block, "
+            f"1 <= checkpoint <= steps ({steps}); got {checkpoint!r}."
+        )
     if not isinstance(dt, jax.core.Tracer):
         dt_np = np.asarray(dt)
         if dt_np.shape != () or not np.isfinite(dt_np) or dt_np <= 0:
@@ -154,6 +163,7 @@ def rollout(
     on_infeasible: str = "stop",
     record_polytope: bool = False,
     record_env: bool = False,
+    checkpoint: int | None = None,
 ) -> Trajectory:
     """Simulate `steps` closed-loop Euler steps from `x0`.
 
@@ -168,12 +178,26 @@ def rollout(
     - `on_infeasible`: `"stop"` (default), `"brake"` or `"hold"` (module docstring).
     - `record_polytope`: also return every step's `A, b, mask` (memory `T * N * m`).
     - `record_env`: also return the scene at every step (e.g. the humans' positions).
+    - `checkpoint`: rematerialisation for reverse mode (`jax.grad` of a function of the
+      trajectory), which otherwise keeps every step's intermediates (memory ~ `T` times
+      one step's residuals). `1`: `jax.checkpoint` per step, only the carry (state, scene,
+      filter state) is stored per step and each step is recomputed once on the way back;
+      `k > 1`: blocks of `k` steps, carries stored at block boundaries (`T / k`) and one
+      block's residuals at a time (`k ~ sqrt(T)` balances the two). Either costs about
+      one more forward pass; values and gradients are unchanged. Default None.
 
     **Returns:** a :class:`Trajectory`. jit-compiled; `jax.vmap` it over `x0`, gains, ...
     for sweeps. Eager inputs are checked first (`dt`, `steps`, `on_infeasible`, `x0` shape
     and finiteness, each HOCBF's relative degree).
+
+    **Gradients:** differentiable in forward and reverse mode with respect to `x0`, `dt`,
+    `t0`, the scene and every array leaf of the controller and the nominal controller
+    (gains, radii, positions, bounds): the QPs and volumes differentiate through their
+    final active sets (see :func:`fscbf.solve_qp`); a step that did not solve contributes
+    no gradient through its `u` (under `"stop"` the held state then depends on the
+    earlier steps only).
     """
-    _check_args(dt, steps, on_infeasible)
+    _check_args(dt, steps, on_infeasible, checkpoint)
     x0 = jnp.asarray(x0)
     if not isinstance(x0, jax.core.Tracer) and not _has_tracer(env):
         controller.check(t0, x0, env)
@@ -189,6 +213,7 @@ def rollout(
         on_infeasible,
         record_polytope,
         record_env,
+        checkpoint,
     )
     if not _has_tracer(tr.fs.fs_row):
         _warn_dropped(controller, tr)
@@ -253,6 +278,7 @@ def _rollout(
     on_infeasible: str,
     record_polytope: bool,
     record_env: bool,
+    checkpoint: int | None = None,
 ) -> Trajectory:
     dyn = controller.dynamics
     dtype = x0.dtype if jnp.issubdtype(x0.dtype, jnp.floating) else jnp.result_type(float)
@@ -330,8 +356,8 @@ def _rollout(
         jnp.asarray(False),
         jnp.asarray(True),
     )
-    (x_T, env_T, _, _, _, running_T), rec = jax.lax.scan(
-        step, carry0, jnp.arange(steps, dtype=dtype)
+    (x_T, env_T, _, _, _, running_T), rec = _scan(
+        step, carry0, jnp.arange(steps, dtype=dtype), checkpoint
     )
     t_T = t0 + steps * dt
     xs = jnp.concatenate([x0[None], rec["x_next"]])
@@ -359,3 +385,25 @@ def _rollout(
         if not record_env
         else jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), rec["env"], env_T),
     )
+
+
+def _scan(step: Callable, carry: Any, ks: Array, block: int | None) -> tuple[Any, Any]:
+    """`lax.scan(step, carry, ks)`, rematerialised in blocks of `block` steps for reverse
+    mode (see :func:`rollout`'s `checkpoint`)."""
+    if block is None:
+        return jax.lax.scan(step, carry, ks)
+    if block == 1:
+        return jax.lax.scan(jax.checkpoint(step, prevent_cse=False), carry, ks)
+    nb, rem = divmod(ks.shape[0], block)
+
+    def run(c: Any, kb: Array) -> tuple[Any, Any]:
+        return jax.lax.scan(step, c, kb)
+
+    carry, rec = jax.lax.scan(
+        jax.checkpoint(run, prevent_cse=False), carry, ks[: nb * block].reshape(nb, block)
+    )
+    rec = jax.tree_util.tree_map(lambda a: a.reshape(nb * block, *a.shape[2:]), rec)
+    if rem:
+        carry, tail = jax.checkpoint(run, prevent_cse=False)(carry, ks[nb * block :])
+        rec = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), rec, tail)
+    return carry, rec
