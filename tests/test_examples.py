@@ -20,7 +20,13 @@ def load(name: str):
 
 def test_every_example_is_tested():
     names = {p.stem for p in EXAMPLES.glob("*.py")}
-    tested = {"custom_dynamics", "feasible_space", "cbf_vs_fs", "parameter_sweep"}
+    tested = {
+        "custom_dynamics",
+        "feasible_space",
+        "cbf_vs_fs",
+        "parameter_sweep",
+        "gradients_through_a_rollout",
+    }
     assert names == tested
 
 
@@ -66,3 +72,14 @@ def test_parameter_sweep_is_seeded_and_whole():
     assert len(a) == 8 and a.table.seed == 3
     np.testing.assert_array_equal(a.T, b.T)  # the same seed, the same numbers
     assert np.all((a.T > 0) & (a.T <= 1.0 + 1e-9))
+
+
+@pytest.mark.slow  # a reverse pass through a 150-step FS crowd rollout, ~40 s
+def test_gradients_through_a_rollout_match_finite_differences():
+    """d min_h / d (alpha_1, alpha_2, alpha_V) of a crowd rollout against central
+    differences; h = 1e-4, since the rollout's own round-off (~1e-11 in min_h after 150
+    closed-loop steps) is the differences' floor."""
+    out = load("gradients_through_a_rollout").main(steps=150, h=1e-4)
+    g, fd = np.asarray(out["grad"]), np.asarray(out["finite_differences"])
+    assert np.all(np.abs(g) > 1e-3)  # every gain moves the closest approach
+    np.testing.assert_allclose(g, fd, rtol=1e-4)

@@ -94,7 +94,7 @@ class SocialForce(eqx.Module):
         r"""Pairwise forces $w_{ab} f_{ab}$: `pos, vel, e: (K, 2)` -> `(K, K, 2)`
         (force on `a` from `b`; zero on the diagonal)."""
         k = pos.shape[0]
-        speed = jnp.sqrt(jnp.sum(vel**2, axis=-1))
+        _, speed = _unit(vel)  # no sqrt(0): a standing agent keeps forward mode finite
         r = pos[:, None, :] - pos[None, :, :]
         off = ~jnp.eye(k, dtype=bool)
         # a safe dummy on the diagonal keeps the gradient finite (and unused)
