@@ -36,9 +36,7 @@ def main(steps: int = 150, method: str = "chebyshev", h: float = 1e-4) -> dict:
     s = crowd.build()
     theta = jnp.asarray([*s.sc.alphas, s.sc.fs.alpha_v], dtype=float)
     loss = jax.jit(lambda th: smallest_barrier(th, steps, method))
-    value, grad = jax.jit(jax.value_and_grad(lambda th: smallest_barrier(th, steps, method)))(
-        theta
-    )
+    value, grad = jax.jit(jax.value_and_grad(lambda th: smallest_barrier(th, steps, method)))(theta)
     fd = jnp.stack([(loss(theta + h * e) - loss(theta - h * e)) / (2 * h) for e in jnp.eye(3)])
     out = {
         "theta": [float(v) for v in theta],
