@@ -8,6 +8,9 @@ the same run (or, for Table 1, the authors' published per-step time):
   + cvxpy/Clarabel (QP); `fs_cbf_qp_step_batched`: per robot in a vmapped batch;
 - `volume_<method>_m<m>_N<N>`: value + gradient of the volume against cvxpylayers (value +
   gradient; chebyshev, ellipsoid) or scipy's qhull (value only; exact);
+- `grad_rollout_cbf_qp`, `grad_rollout_fs_cbf_qp`: value and gradient of a 200-step
+  crowd rollout in the gains against the forward rollout alone; `grad_qp`: the QP's
+  gradient against cvxpylayers' on the same problem;
 - `table1`: Table 1 end to end per robot-step (3 scenes x samples x 4 controllers,
   compilation included) against the authors' ~49 ms per step (:data:`AUTHORS_STEP_S`).
 
@@ -621,12 +624,122 @@ def bench_hj_refine(quick: bool, dtype: Any, precision: str, seed: int) -> list[
     ]
 
 
+# --- gradients -----------------------------------------------------------------------
+
+
+def _crowd_gain_loss(name: str, steps: int) -> tuple[Callable, jax.Array]:
+    """`loss(theta)`: the smallest active barrier value of a crowd rollout with the gains
+    `theta = (alpha_1, alpha_2, alpha_V)`, and the scenario's `theta`."""
+    import fscbf
+    from fscbf.studies import crowd
+
+    s = crowd.build()
+
+    def loss(theta: jax.Array) -> jax.Array:
+        cbfs = tuple(fscbf.HOCBF(c.barrier, (theta[0], theta[1])) for c in s.cbfs)
+        ctrl = crowd.controller(s._replace(cbfs=cbfs), name, alpha_v=theta[2])
+        tr = fscbf.rollout(ctrl, s.nominal, s.x0, dt=s.sc.dt, steps=steps, env=s.env,
+                           env_step=s.crowd.step)  # fmt: skip
+        return jnp.min(jnp.where(tr.h_mask, tr.h, jnp.inf))
+
+    return loss, jnp.asarray([*s.sc.alphas, s.sc.fs.alpha_v], dtype=float)
+
+
+def bench_grad(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
+    """`grad_rollout_<controller>`: value and gradient (reverse mode) of a 200-step crowd
+    rollout's smallest barrier value in `(alpha_1, alpha_2, alpha_V)` against the forward
+    rollout alone (the ratio is the forward's share: 1 / the cost of the gradient), with
+    the compiled program's temporary memory; checked against central differences.
+    `grad_qp`: the VJP of the CBF-QP's `u*` in `(A, b, u_ref)` against cvxpylayers'
+    (diffcp) on the same QP."""
+    (layers,) = _need("cvxpylayers.jax")
+    import cvxpy as cp
+
+    import fscbf
+
+    steps = 50 if quick else 200
+    reps = 3 if quick else 5
+    out = []
+    for name in ("cbf-qp", "fs-cbf-qp"):
+        loss, theta = _crowd_gain_loss(name, steps)
+        theta = theta.astype(dtype)
+        fwd = jax.jit(loss)
+        vag = jax.jit(jax.value_and_grad(loss))
+        t_fwd = median_time(lambda: jax.block_until_ready(fwd(theta)), reps)  # noqa: B023
+        t_vag = median_time(lambda: jax.block_until_ready(vag(theta)), reps)  # noqa: B023
+        _, g = vag(theta)
+        h = 1e-4 if dtype == jnp.float64 else 1e-2
+        e = jnp.zeros_like(theta).at[0].set(h)
+        fd = (fwd(theta + e) - fwd(theta - e)) / (2 * h)
+        rel = float(abs(g[0] - fd) / max(abs(float(fd)), 1e-12))
+        mem = vag.lower(theta).compile().memory_analysis()
+        temp = None if mem is None else getattr(mem, "temp_size_in_bytes", None)
+        out.append(
+            _entry(
+                f"grad_rollout_{name.replace('-', '_')}",
+                t_vag,
+                "the forward rollout alone",
+                t_fwd,
+                precision,
+                agreement={"rel_err_d_alpha1_vs_central_difference": rel},
+                steps=steps,
+                temp_memory_mb=None if temp is None else temp / 2**20,
+                note="value_and_grad of min h over the rollout in (alpha_1, alpha_2, "
+                "alpha_V), reverse mode without checkpointing",
+            )
+        )
+    # the QP's gradient against cvxpylayers on the cbf_qp_step scene
+    ctrl, _ = _qp_scene()
+    # two rows active (a disc and a bound), so the gradient in A and b is not zero
+    x = jnp.asarray([-1.0, -1.2, 0.0, 1.5], dtype)
+    P = ctrl.constraints(jnp.asarray(0.0, dtype), x, None)
+    u_ref = jnp.asarray([3.0, 0.0], dtype)
+    N, m = P.A.shape
+    w = jnp.asarray(np.random.default_rng(seed).normal(size=m), dtype)
+    u = cp.Variable(m)
+    Ap, bp, up = cp.Parameter((N, m)), cp.Parameter(N), cp.Parameter(m)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u - up)), [Ap @ u <= bp])
+    layer = layers.CvxpyLayer(prob, parameters=[Ap, bp, up], variables=[u])
+
+    def theirs(A: jax.Array, b: jax.Array, ur: jax.Array) -> jax.Array:
+        (sol,) = layer(A, b, ur, solver_args={"eps": 1e-10, "max_iters": 100000})
+        return jnp.dot(sol, w)
+
+    def ours(A: jax.Array, b: jax.Array, ur: jax.Array) -> jax.Array:
+        return jnp.dot(fscbf.cbf_qp(fscbf.Polytope(A, b, P.mask), ur).u, w)
+
+    ours_g = jax.jit(jax.grad(ours, argnums=(0, 1, 2)))
+    theirs_g = jax.grad(theirs, argnums=(0, 1, 2))
+    args = (P.A, P.b, u_ref)
+    err = max(
+        float(jnp.max(jnp.abs(a - b))) for a, b in zip(ours_g(*args), theirs_g(*args), strict=True)
+    )
+    if err > 1e-4:
+        raise RuntimeError(f"grad_qp: ours and cvxpylayers' gradients differ by {err:.2e}")
+    t_ours = median_time(lambda: jax.block_until_ready(ours_g(*args)), 20 if quick else 200)
+    t_ref = median_time(lambda: jax.block_until_ready(theirs_g(*args)), 3 if quick else 20)
+    out.append(
+        _entry(
+            "grad_qp",
+            t_ours,
+            "cvxpylayers (diffcp)",
+            t_ref,
+            precision,
+            agreement={"max_abs_dgrad": err},
+            rows=int(N),
+            note="grad of w . u* in (A, b, u_ref), the cbf_qp_step scene's QP",
+        )
+    )
+    return out
+
+
 _BENCHES = {
     "cbf_qp_step": bench_cbf_qp,
     "fs_cbf_qp_step": bench_fs,
     "volume": bench_volume,
     "table1": bench_table1,
     "hj_refine": bench_hj_refine,
+    "grad": bench_grad,
 }
 #: the suite's entries, in the order they run (`--only` takes these names)
 ENTRIES = tuple(_BENCHES)

@@ -188,7 +188,8 @@ def rollout(
 
     **Returns:** a :class:`Trajectory`. jit-compiled; `jax.vmap` it over `x0`, gains, ...
     for sweeps. Eager inputs are checked first (`dt`, `steps`, `on_infeasible`, `x0` shape
-    and finiteness, each HOCBF's relative degree).
+    and finiteness, each HOCBF's relative degree; the last two only where `x0`, the scene
+    and the controller are concrete, not traced by an outer `jit`, `grad` or `vmap`).
 
     **Gradients:** differentiable in forward and reverse mode with respect to `x0`, `dt`,
     `t0`, the scene and every array leaf of the controller and the nominal controller
@@ -199,8 +200,11 @@ def rollout(
     """
     _check_args(dt, steps, on_infeasible, checkpoint)
     x0 = jnp.asarray(x0)
-    if not isinstance(x0, jax.core.Tracer) and not _has_tracer(env):
-        controller.check(t0, x0, env)
+    if not (_has_tracer(x0) or _has_tracer(env) or _has_tracer(controller)):
+        # concrete inputs: the eager checks, even inside an outer `jit` (whose constants
+        # are traced unless evaluated now); with traced gains or scene, skipped
+        with jax.ensure_compile_time_eval():
+            controller.check(t0, x0, env)
     tr = _rollout(
         controller,
         nominal,
