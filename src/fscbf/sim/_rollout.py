@@ -184,7 +184,8 @@ def rollout(
       filter state) is stored per step and each step is recomputed once on the way back;
       `k > 1`: blocks of `k` steps, carries stored at block boundaries (`T / k`) and one
       block's residuals at a time (`k ~ sqrt(T)` balances the two). Either costs about
-      one more forward pass; values and gradients are unchanged. Default None.
+      one more forward pass; values and gradients are the same up to round-off (XLA
+      fuses the recomputed steps differently). Default None.
 
     **Returns:** a :class:`Trajectory`. jit-compiled; `jax.vmap` it over `x0`, gains, ...
     for sweeps. Eager inputs are checked first (`dt`, `steps`, `on_infeasible`, `x0` shape
