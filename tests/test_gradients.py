@@ -246,7 +246,9 @@ def _scene_loss(theta: jnp.ndarray, name: str, steps: int = 40, **kw: object) ->
         filt = fscbf.FSCBFQP(robot, [cbf], method=name, alpha_v=av)
     nominal = UnicycleToGoal(jnp.array([5.0, 0.0]), k_omega=2.0, k_x=1.0, k_v=k_v)
     tr = fscbf.rollout(filt, nominal, X0.at[1].set(y0), dt=0.02, steps=steps, **kw)
-    return jnp.sum(tr.x[-1]) + jnp.mean(tr.h) + jnp.sum(tr.u**2) * 1e-2
+    # (+ the FS filter's Chebyshev margins; NaN, so nothing, for the CBF-QP)
+    margin = jnp.nansum(tr.fs.chebyshev_radius) * 1e-2
+    return jnp.sum(tr.x[-1]) + jnp.mean(tr.h) + jnp.sum(tr.u**2) * 1e-2 + margin
 
 
 THETA = jnp.array([2.0, 6.0, 1.0, 0.5, 2.0, 2.0, 0.05])

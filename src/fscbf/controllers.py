@@ -381,7 +381,8 @@ class FSCBFQP(AbstractFilter):
     - `volume_options`: keyword options of the estimator (see :func:`fscbf.volume`); kept
       as static (hashable) configuration.
     - `compute_radius`: also compute the signed Chebyshev radius of `U_c` each step (one
-      LP; `FSInfo.chebyshev_radius`, NaN when off; default True; not differentiated).
+      LP; `FSInfo.chebyshev_radius`, NaN when off; default True; differentiable like
+      :func:`~fscbf.chebyshev_ball`).
     - `fs_cbf`: a valid FS-CBF $\mathcal V_c(t, x, \mathrm{env})$ in place of the estimated
       volume (paper Theorem 1), e.g. the refined table of
       :func:`fscbf.reachability.refine` as a :class:`~fscbf.reachability.TableBarrier`: a
@@ -481,8 +482,9 @@ class FSCBFQP(AbstractFilter):
         P = self.constraints(t, x, env)
         ball = None
         if basis is not None:  # one LP (warm-started on `basis`): the margin, and the
-            # ellipsoid's start in place of its phase I
-            ball = chebyshev_ball(jax.lax.stop_gradient(P), basis=basis)
+            # ellipsoid's start in place of its phase I (which takes it without gradient;
+            # the reported radius keeps its own)
+            ball = chebyshev_ball(P, basis=basis)
         if self.fs_cbf is not None:
             vals = self.fs_cbf.values(self.dynamics, t, x, env)
             if vals.shape != (1,):
