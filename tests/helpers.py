@@ -169,7 +169,10 @@ def run_batched(fn: Callable, *args: np.ndarray, chunk: int = 100):
 def _volume_and_grad(method: str, A: Array, b: Array, mask: Array, key: Array):
     def vol(A: Array, b: Array):
         opts = {"key": key} if method == "monte_carlo" else {}
-        r = fscbf.volume_result(fscbf.Polytope(A, b, mask), method, **opts)
+        P = fscbf.Polytope(A, b, mask)
+        # Monte Carlo refuses to be differentiated; its zero derivative is asked for
+        P = jax.lax.stop_gradient(P) if method == "monte_carlo" else P
+        r = fscbf.volume_result(P, method, **opts)
         return r.volume, r
 
     (_, r), g = jax.value_and_grad(vol, argnums=(0, 1), has_aux=True)(A, b)
