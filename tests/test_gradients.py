@@ -390,3 +390,17 @@ def test_gains_are_data_and_still_validated_when_concrete() -> None:
     # a float64 gain does not promote a float32 row
     h32 = jnp.float32(0.5)
     assert fscbf.barriers.Linear(jnp.asarray(2.0, jnp.float64))(h32).dtype == jnp.float32
+
+
+def test_rollout_checks_still_run_with_traced_gains() -> None:
+    """A wrong HOCBF degree is caught inside an outer `jit` over the gains (the barrier's
+    own parameters concrete), before anything is compiled."""
+    zones = Circle(ZONES, 0.5)
+    nominal = UnicycleToGoal(jnp.array([5.0, 0.0]), k_omega=2.0, k_x=1.0, k_v=2.0)
+
+    def run(a1: jnp.ndarray) -> jnp.ndarray:
+        filt = fscbf.CBFQP(ROBOT, [fscbf.HOCBF(zones, (a1,))])  # degree 1: the barrier's is 2
+        return fscbf.rollout(filt, nominal, X0, dt=0.02, steps=5).x
+
+    with pytest.raises(ValueError, match="relative degree 2"):
+        jax.jit(run)(2.0)

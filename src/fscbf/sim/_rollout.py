@@ -190,7 +190,8 @@ def rollout(
     **Returns:** a :class:`Trajectory`. jit-compiled; `jax.vmap` it over `x0`, gains, ...
     for sweeps. Eager inputs are checked first (`dt`, `steps`, `on_infeasible`, `x0` shape
     and finiteness, each HOCBF's relative degree; the last two only where `x0`, the scene
-    and the controller are concrete, not traced by an outer `jit`, `grad` or `vmap`).
+    and the barriers' parameters are concrete, not traced by an outer `jit`, `grad` or
+    `vmap`).
 
     **Gradients:** differentiable in forward and reverse mode with respect to `x0`, `dt`,
     `t0`, the scene and every array leaf of the controller and the nominal controller
@@ -201,11 +202,15 @@ def rollout(
     """
     _check_args(dt, steps, on_infeasible, checkpoint)
     x0 = jnp.asarray(x0)
-    if not (_has_tracer(x0) or _has_tracer(env) or _has_tracer(controller)):
-        # concrete inputs: the eager checks, even inside an outer `jit` (whose constants
-        # are traced unless evaluated now); with traced gains or scene, skipped
-        with jax.ensure_compile_time_eval():
-            controller.check(t0, x0, env)
+    if not (_has_tracer(x0) or _has_tracer(env)):
+        # the eager checks, even inside an outer `jit` (whose constants are traced unless
+        # evaluated now); skipped where they would need a traced value of the controller
+        # (a traced radius: checked wherever it is concrete), never for traced gains
+        try:
+            with jax.ensure_compile_time_eval():
+                controller.check(t0, x0, env)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            pass
     tr = _rollout(
         controller,
         nominal,
