@@ -16,7 +16,8 @@ from fscbf.nominal import UnicycleToGoal
 
 
 def _random_qps(seed: int, count: int, N: int, m: int) -> tuple[np.ndarray, ...]:
-    """`count` random strictly convex QPs with `N` rows around the origin (nonempty)."""
+    """`count` random strictly convex QPs with `N` rows around the origin (nonempty), with
+    a general `H` and `c` (helpers.random_qp gives the CBF-QP's identity objective)."""
     rng = np.random.default_rng(seed)
     R = rng.normal(size=(count, m, m))
     H = np.einsum("kij,klj->kil", R, R) + 0.5 * np.eye(m)
@@ -152,7 +153,9 @@ def test_qp_gradient_matches_cvxpylayers() -> None:
 
 
 def _polygon(seed: int, m: int, N: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """A random bounded polytope around the origin: `N` random unit-ish normals."""
+    """A random bounded polytope around the origin: `N` random unit-ish normals (no box,
+    unlike helpers.random_polytope: two opposite box rows can make the Chebyshev centre
+    non-unique, where its derivative is one-sided)."""
     rng = np.random.default_rng(seed)
     a = rng.normal(size=(N, m))
     a = a / np.linalg.norm(a, axis=1, keepdims=True) * rng.uniform(0.7, 1.3, (N, 1))
@@ -237,7 +240,8 @@ def _scene_loss(theta: jnp.ndarray, name: str, steps: int = 40, **kw: object) ->
     `alpha_1, alpha_2`, the FS row's `alpha_v`, the zones' radius, the nominal `k_v`, the
     input bound and the initial state."""
     a1, a2, av, radius, k_v, u_max, y0 = theta
-    cbf = fscbf.HOCBF(Circle(ZONES, radius), (a1, a2))
+    dt = theta.dtype  # the scene in theta's precision (float32 or float64)
+    cbf = fscbf.HOCBF(Circle(ZONES.astype(dt), radius), (a1, a2))
     robot = fscbf.dynamics.DynamicUnicycle(
         input_set=fscbf.Box(-u_max * jnp.ones(2), u_max * jnp.ones(2))
     )
@@ -245,8 +249,8 @@ def _scene_loss(theta: jnp.ndarray, name: str, steps: int = 40, **kw: object) ->
         filt = fscbf.CBFQP(robot, [cbf])
     else:
         filt = fscbf.FSCBFQP(robot, [cbf], method=name, alpha_v=av)
-    nominal = UnicycleToGoal(jnp.array([5.0, 0.0]), k_omega=2.0, k_x=1.0, k_v=k_v)
-    tr = fscbf.rollout(filt, nominal, X0.at[1].set(y0), dt=0.02, steps=steps, **kw)
+    nominal = UnicycleToGoal(jnp.array([5.0, 0.0], dt), k_omega=2.0, k_x=1.0, k_v=k_v)
+    tr = fscbf.rollout(filt, nominal, X0.astype(dt).at[1].set(y0), dt=0.02, steps=steps, **kw)
     # (+ the FS filter's Chebyshev margins; NaN, so nothing, for the CBF-QP)
     margin = jnp.nansum(tr.fs.chebyshev_radius) * 1e-2
     return jnp.sum(tr.x[-1]) + jnp.mean(tr.h) + jnp.sum(tr.u**2) * 1e-2 + margin
@@ -404,3 +408,52 @@ def test_rollout_checks_still_run_with_traced_gains() -> None:
 
     with pytest.raises(ValueError, match="relative degree 2"):
         jax.jit(run)(2.0)
+
+
+def test_gradients_in_float32() -> None:
+    """JAX's default precision: the QP's JVP and the exact and Chebyshev volumes' first and
+    second derivatives in float32 against float64's, on the same instances."""
+    H, c, A, b = _random_qps(9, 100, 8, 2)
+    dH, dc, dA, db = _directions(9, H, c, A, b)
+
+    def jvps(dtype):
+        args = [jnp.asarray(v, dtype) for v in (H, c, A, b, dH, dc, dA, db)]
+        res = jax.vmap(lambda *a: fscbf.solve_qp(a[0], a[1], fscbf.Polytope(a[2], a[3])))(*args[:4])
+        return res, jax.vmap(lambda *a: jax.jvp(_u, a[:4], a[4:])[1])(*args)
+
+    r64, j64 = jvps(jnp.float64)
+    r32, j32 = jvps(jnp.float32)
+    slack = b - np.einsum("kij,kj->ki", A, r64.u)
+    margin = np.where(r64.active, r64.multipliers, slack).min(axis=1)
+    # the same working set, well away from a change (float32 rounds at ~1e-6 relative)
+    use = (r64.status == 0) & (r32.status == 0) & (margin > 1e-2)
+    use &= np.all(np.asarray(r32.active) == np.asarray(r64.active), axis=1)
+    assert use.sum() > 50
+    assert np.asarray(j32).dtype == np.float32
+    scale = 1.0 + np.abs(np.asarray(j64)).max(axis=1, keepdims=True)
+    np.testing.assert_array_less((np.abs(np.asarray(j32) - j64) / scale)[use], 1e-3)
+    A2, b2 = _polygon(13, 2, 7)
+    rng = np.random.default_rng(5)
+    dA2, db2 = rng.normal(size=A2.shape), rng.normal(size=b2.shape)
+    for method in ("exact", "chebyshev"):
+
+        def grad_b(A_, b_, method=method):
+            return jax.grad(lambda bb: fscbf.volume(fscbf.Polytope(A_, bb), method))(b_)
+
+        out = {}
+        for dtype in (jnp.float32, jnp.float64):
+            p = [jnp.asarray(v, dtype) for v in (A2, b2, dA2, db2)]
+            g, hv = jax.jvp(grad_b, (p[0], p[1]), (p[2], p[3]))
+            assert g.dtype == dtype
+            out[dtype] = (np.asarray(g, float), np.asarray(hv, float))
+        for x32, x64 in zip(out[jnp.float32], out[jnp.float64], strict=True):
+            np.testing.assert_allclose(x32, x64, rtol=1e-3, atol=1e-3 * np.abs(x64).max())
+
+
+@pytest.mark.slow  # ~20 s: a float32 rollout's grad compiled
+def test_rollout_gradient_in_float32() -> None:
+    """A float32 CBF-QP rollout's gradient against the float64 one (40 steps)."""
+    g64 = jax.jit(jax.grad(lambda th: _scene_loss(th, "cbf-qp")))(THETA)
+    g32 = jax.jit(jax.grad(lambda th: _scene_loss(th, "cbf-qp")))(THETA.astype(jnp.float32))
+    assert g32.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(g32, float), g64, rtol=1e-3, atol=1e-4)

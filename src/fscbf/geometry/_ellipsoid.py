@@ -314,10 +314,13 @@ def _optimal_z(a: Array, b: Array, live: Array, z_star: Array, t_fin: Array) -> 
     return z_star
 
 
-def _barrier_gradient(z: Array, t: Array, a: Array, b: Array, live: Array) -> Array:
-    """`grad_z F(z; a, b)`, `F = t phi_t`: `(nz,)`."""
+def _barrier_derivatives(
+    z: Array, t: Array, a: Array, b: Array, live: Array
+) -> tuple[Array, list[list[Array]]]:
+    """`(grad_z F, Hessian_z F)` at `z` for `F = t phi_t`: `(nz,)` and nested lists."""
     m = a.shape[1]
-    return jnp.stack(_newton(z, t, [a[:, j] for j in range(m)], b, live, m)[0])
+    g, H, _ = _newton(z, t, [a[:, j] for j in range(m)], b, live, m)
+    return jnp.stack(g), H
 
 
 @_optimal_z.defjvp
@@ -330,9 +333,10 @@ def _optimal_z_jvp(primals, tangents):  # type: ignore[no-untyped-def]
     a, b, live, z_star, t = primals
     da, db = tangents[:2]
     z = _optimal_z(a, b, live, z_star, t)
-    m = a.shape[1]
-    _, H, _ = _newton(z, t, [a[:, j] for j in range(m)], b, live, m)
-    _, dg = jax.jvp(lambda a_, b_: _barrier_gradient(z, t, a_, b_, live), (a, b), (da, db))
+    # one pass for the Hessian and the gradient's tangent (the Hessian's own is unused)
+    (_, H), (dg, _) = jax.jvp(
+        lambda a_, b_: _barrier_derivatives(z, t, a_, b_, live), (a, b), (da, db)
+    )
     dz = cholesky_solve(H, [-dg[k] for k in range(z.shape[0])])
     return z, jnp.stack(dz)
 
