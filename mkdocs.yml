@@ -28,6 +28,8 @@ nav:
       - fscbf.navigation: api/navigation.md
       - fscbf.reachability: api/reachability.md
       - fscbf.ros2: api/ros2.md
+      - fscbf.studies: api/studies.md
+      - fscbf.schema: api/schema.md
 markdown_extensions:
   - admonition
   - tables

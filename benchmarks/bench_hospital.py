@@ -27,7 +27,7 @@ import equinox as eqx  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_compile import machine  # noqa: E402
 
-from fscbf.studies import hospital  # noqa: E402
+from fscbf.studies import HospitalScenario, hospital  # noqa: E402
 
 AWS = Path(__file__).resolve().parents[2] / "shared" / "maps" / "aws_hospital" / "hospital.yaml"
 
@@ -38,21 +38,22 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
+    sc = HospitalScenario.load().replace(humans={"count": args.humans})
     if AWS.exists():
-        kw = dict(map_path=AWS, start=(0.0, -33.0), goal=(-10.0, 18.0))
+        sc = sc.replace(map={"path": str(AWS), "start": [0.0, -33.0], "goal": [-10.0, 18.0]})
         where = "AWS hospital, (0, -33) -> (-10, 18)"
     else:
-        kw, where = {}, "built-in floor plan (AWS map not found)"
-    setup = hospital.build(humans=args.humans, seed=args.seed, **kw)
+        where = "built-in floor plan (AWS map not found)"
+    setup = hospital.build(sc, seed=args.seed)
     sim_s = setup.steps * setup.sc.dt
     results = []
     print(f"{where}: {args.humans} humans, {setup.steps} steps of {setup.sc.dt} s")
     for name in ("cbf-qp", "fs-cbf-qp"):
-        m = hospital._batch(setup, hospital.controller(setup, name), record=False)
+        m = hospital.batch(setup, hospital.controller(setup, name))
         t0 = time.perf_counter()
-        run = eqx.filter_jit(hospital._simulate).lower(m).compile()
+        run = eqx.filter_jit(hospital.one_run).lower(m, {}).compile()
         t1 = time.perf_counter()
-        jax.block_until_ready(run(m).x)
+        jax.block_until_ready(run(m, {}).x)
         t2 = time.perf_counter()
         results.append(
             {

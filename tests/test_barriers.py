@@ -300,3 +300,59 @@ def test_waypoint_follower_is_the_unicycle_law_towards_the_target_clipped():
     np.testing.assert_allclose(fol, free, atol=1e-12)  # no clipping when the cap is far
     capped = WaypointFollower(2.0, 1.5, 3.0, max_speed=0.26)(0.0, x, env)
     np.testing.assert_allclose(capped, [3.0 * (0.26 - 0.1), free[1]], atol=1e-12)
+
+
+def test_row_labels_follow_the_polytope_rows_family_by_family():
+    """`row_labels` against `feasible_polytope`: the rows labelled as a family's are that
+    family's own rows, computed alone; the families name themselves."""
+    from fscbf.barriers import StateBounds
+    from fscbf.constraints import feasible_row_labels, named_rows
+
+    dyn = dynamics.DynamicUnicycle(
+        input_set=fscbf.Box(-2 * jnp.ones(2), 2 * jnp.ones(2), names=("a", "omega"))
+    )
+    rng = np.random.default_rng(3)
+    env = Env(
+        0.0,
+        humans=Group(
+            jnp.asarray(rng.normal(size=(3, 2)) * 2), jnp.asarray(rng.normal(size=(3, 2)))
+        ),
+        hits=Group(jnp.asarray(rng.normal(size=(5, 2)) * 2)),
+    )
+
+    def gap(t, x, env):
+        return x[0] - 3.0
+
+    cbfs = (
+        HOCBF(GroupCircle("hits", R), (2.0, 6.0)),
+        HOCBF(Circle(jnp.asarray(rng.normal(size=(2, 2))), 0.3), (1.0, 1.0), name="pillars"),
+        HOCBF(StateBounds(3, -0.5, 0.5), (2.0,)),
+        HOCBF(GroupCircle("humans", R), (2.0, 6.0)),
+        HOCBF(gap, (1.0, 1.0)),
+    )
+    x = jnp.array([0.3, -0.2, 0.7, 0.1])
+    P = fscbf.feasible_polytope(dyn, cbfs, 0.0, x, env)
+    labels = feasible_row_labels(dyn, cbfs, env)
+    assert len(labels) == P.num_rows == 5 + 2 + 2 + 3 + 1 + 4
+    families = ["hits", "pillars", "x[3]", "humans", "gap"]
+    assert [c.label for c in cbfs] == families
+    for c, fam in zip(cbfs, families, strict=True):
+        at = [i for i, lab in enumerate(labels) if lab.family == fam]
+        assert [labels[i].member for i in at] == list(range(len(at)))
+        alone = c.rows(dyn, 0.0, x, env)
+        np.testing.assert_array_equal(P.A[np.array(at)], alone.A)
+        np.testing.assert_array_equal(P.b[np.array(at)], alone.b)
+    assert [str(labels[i]) for i in (7, 8)] == ["x[3] >= min", "x[3] <= max"]
+    assert [str(lab) for lab in labels[-4:]] == [
+        "a <= max",
+        "omega <= max",
+        "a >= min",
+        "omega >= min",
+    ]
+    rows = np.zeros(P.num_rows, bool)
+    rows[[1, 12, 15]] = True
+    assert [str(lab) for lab in named_rows(labels, rows)] == ["hits 1", "gap 0", "a >= min"]
+    with pytest.raises(ValueError, match="`rows`"):
+        named_rows(labels, rows[:-1])
+    with pytest.raises(ValueError, match="`name`"):
+        HOCBF(gap, 1.0, name="")

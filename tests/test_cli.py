@@ -142,7 +142,7 @@ def test_a_broken_scenario_is_refused_before_computing(tmp_path):
         (["crowd", "kv-sweep", "--k-v", "-1"], "--k-v"),
         (["crowd", "table1", "--rows", "nonsense"], "--rows"),
         (["crowd", "run", "--rows", "prototype-nonsense"], "--rows"),
-        (["crowd", "ablation", "--variant", "exact", "--variant", "bogus"], "--rows"),
+        (["crowd", "ablation", "--variant", "exact", "--variant", "bogus"], "--variant"),
         (["crowd", "ablation", "--samples", "0"], "--samples"),
         (["hospital", "run", "--dt", "1", "--horizon", "0.5"], "--dt"),
         (["hospital", "run", "--humans", "0"], "--humans"),
@@ -213,12 +213,12 @@ def test_crowd_table1_resumes_an_interrupted_run(tmp_path, monkeypatch):
     uninterrupted run writes, then removes the folder."""
     from fscbf._interrupt import Interrupted
     from fscbf.sim import _sweep as sweep_module
-    from fscbf.studies import crowd
+    from fscbf.studies import table1
 
     ref = runner.invoke(app, _table1(tmp_path / "ref"))
     assert ref.exit_code == 0, ref.output
     assert not (tmp_path / "ref" / ".chunks").exists()
-    real, count = crowd.sweep, [0]
+    real, count = table1.sweep, [0]
 
     def stop_in_the_third(*args, **kwargs):
         count[0] += 1
@@ -227,7 +227,7 @@ def test_crowd_table1_resumes_an_interrupted_run(tmp_path, monkeypatch):
         return real(*args, **kwargs)
 
     out = tmp_path / "run"
-    monkeypatch.setattr(crowd, "sweep", stop_in_the_third)
+    monkeypatch.setattr(table1, "sweep", stop_in_the_third)
     res = runner.invoke(app, _table1(out))
     assert res.exit_code == 130 and "interrupted; nothing written" in res.output, res.output
     kept = sorted(str(p.relative_to(out / ".chunks")) for p in (out / ".chunks").rglob("*.npz"))
@@ -240,7 +240,7 @@ def test_crowd_table1_resumes_an_interrupted_run(tmp_path, monkeypatch):
     ]
     assert sorted(p.name for p in out.iterdir()) == [".chunks"]
 
-    monkeypatch.setattr(crowd, "sweep", real)
+    monkeypatch.setattr(table1, "sweep", real)
     ran, block = [], sweep_module._run_block
     monkeypatch.setattr(sweep_module, "_run_block", lambda *a: ran.append(1) or block(*a))
     res = runner.invoke(app, [*_table1(out), "--resume"])

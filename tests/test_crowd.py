@@ -14,9 +14,11 @@ import numpy as np
 import pytest
 
 from fscbf.sim import ParameterTable, sweep
-from fscbf.studies import crowd
+from fscbf.studies import CrowdRun, Table1Result, crowd, table1
 
 SETUP = crowd.build()
+#: the scene at the authors' dt = 0.03 (the social force's step width follows it)
+SETUP_03 = crowd.build(SETUP.sc.replace(dt=0.03))
 
 
 def _wrap(a: float) -> float:
@@ -40,8 +42,8 @@ def test_the_default_nominal_is_the_prototypes_law(x):
 def test_the_default_scene_starts_the_humans_at_rest_with_step_width_dt():
     assert np.all(np.asarray(SETUP.env["humans"].velocities) == 0.0)
     assert SETUP.crowd.model.step_width == SETUP.sc.dt == 0.01
-    assert crowd.build(dt=0.03).crowd.model.step_width == 0.03
-    walking = crowd.build(crowd.CrowdScenario.load("crowd_walking"), dt=0.03)
+    assert SETUP_03.crowd.model.step_width == SETUP_03.sc.dt == 0.03
+    walking = crowd.build(crowd.CrowdScenario.load("crowd_walking").replace(dt=0.03))
     assert walking.crowd.model.step_width == 0.4  # the variant gives it
     assert np.allclose(np.linalg.norm(np.asarray(walking.env["humans"].velocities), axis=1), 1.0)
 
@@ -64,14 +66,14 @@ def _brute(x: np.ndarray, humans: np.ndarray, zones: np.ndarray, k: int, r: floa
 def test_safety_metrics_against_brute_force(name):
     """One rollout per filter; then the same rollout measured with a zone moved onto the
     robot's path at step 40 (an intrusion there or earlier, as brute force says)."""
-    ctrl = crowd.controller(SETUP, name, method="chebyshev", compute_radius=False)
-    dt = 0.03
-    batch = crowd._batch(SETUP, ctrl, dt)
-    tr = crowd._one_run(batch, {})
+    ctrl = crowd.controller(SETUP_03, name, method="chebyshev", compute_radius=False)
+    dt = SETUP_03.sc.dt
+    batch = crowd.batch(SETUP_03, ctrl)
+    tr = crowd.one_run(batch, {})
     x = np.asarray(tr.x)
     humans = np.asarray(tr.env["humans"].positions)
     k = int(tr.steps_run)
-    zones = np.asarray(SETUP.sc.obstacles.centers)
+    zones = np.asarray(SETUP_03.sc.obstacles.centers)
     got = {q: float(v) for q, v in crowd.measure(batch, tr).items()}
     dh, dz, first = _brute(x, humans, zones, k, 0.5, dt)
     assert got["min_distance_humans"] == pytest.approx(dh, abs=1e-12)
@@ -94,20 +96,24 @@ def test_safety_metrics_against_brute_force(name):
 def test_sweep_and_table1_carry_the_safety_metrics(tmp_path):
     """`sweep(measure=crowd.measure)` gives the single rollouts' values; `table1` writes
     the rates and distances into `table1.json` and one value per run into `samples.csv`."""
-    ctrl = crowd.controller(SETUP, "cbf-qp")
+    sc = SETUP.sc.replace(dt=0.1, fs={"method": "chebyshev"})
+    setup = crowd.build(sc)
+    ctrl = crowd.controller(setup, "cbf-qp")
     table = ParameterTable.grid(k_v=[1.5, 2.5])
-    res = sweep(
-        crowd._one_run, crowd._batch(SETUP, ctrl, 0.1), table, horizon=7.0, measure=crowd.measure
-    )
+    res = sweep(crowd.one_run, crowd.batch(setup, ctrl), table, horizon=7.0, measure=crowd.measure)
     for i, kv in enumerate((1.5, 2.5)):
-        batch = crowd._batch(SETUP, ctrl, 0.1)
-        tr = crowd._one_run(batch, {"k_v": jnp.asarray(kv)})
+        batch = crowd.batch(setup, ctrl)
+        tr = crowd.one_run(batch, {"k_v": jnp.asarray(kv)})
         single = crowd.measure(batch, tr)
         for q in crowd.SAFETY:
             np.testing.assert_allclose(res.metrics[q][i], float(single[q]), atol=1e-12)
 
-    out = crowd.table1(tmp_path, samples=2, seed=0, dt=0.1, method="chebyshev")
+    result = table1.table1(sc, tmp_path, samples=2, seed=0)
+    assert isinstance(result, Table1Result) and result.dt == 0.1
+    assert result.volume_method == "chebyshev"
+    out = result.to_json()
     scene = out["scenes"][0]
+    assert result.scenes[0] == scene
     for entry in (scene["cbf-qp"], *scene["fs-cbf-qp"]):
         assert 0.0 <= entry["intrusion_rate"] <= 1.0
         assert entry["min_distance_humans"]["min"] <= entry["min_distance_humans"]["mean"]
@@ -124,6 +130,30 @@ def test_sweep_and_table1_carry_the_safety_metrics(tmp_path):
         if r["scene"] == "1" and r["controller"] == "cbf-qp"
     ]
     assert min(cbf) == pytest.approx(scene["cbf-qp"]["min_distance_humans"]["min"], rel=1e-5)
+
+    # the result set round-trips: its JSON and `samples.csv` read back give the result
+    loaded = Table1Result.load(tmp_path)
+    assert loaded == result
+    assert loaded.to_json() == out
+    assert loaded.sample_rows == result.sample_rows and len(loaded.sample_rows) == len(rows)
+    assert Table1Result.load(tmp_path / "table1.json") == result
+
+
+@pytest.mark.slow  # one CBF-QP rollout recording polytopes and the scene, ~25 s
+def test_a_crowd_run_round_trips_through_its_files(tmp_path):
+    """`crowd.run` returns a `CrowdRun` whose `summary.json` reads back as the same
+    result, with the safety of `measure` and the scenario's overrides in it."""
+    sc = SETUP.sc.replace(dt=0.1, nominal={"k_v": 2.5})
+    res = crowd.run(sc, tmp_path, controllers=("cbf-qp",), animate=False)
+    assert isinstance(res, CrowdRun) and res.dt == 0.1 and res.k_v == 2.5
+    c = res.controllers["cbf-qp"]
+    assert 0 < c.run_time_s <= sc.horizon and c.min_volume is None and c.method is None
+    assert c.min_distance_humans is not None and c.min_distance_humans > 0
+    assert CrowdRun.load(tmp_path) == res
+    assert json.loads((tmp_path / "summary.json").read_text()) == res.to_json()
+    assert "min_volume" not in res.to_json()["controllers"]["cbf-qp"]
+    for name in ("paths.png", "polygons.png", "volume.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 # ------------------------------------------------------------ the prototype's rows
@@ -216,19 +246,19 @@ def test_prototype_rows_change_exactly_as_described(switch):
 def test_humans_first_loop_steps_the_humans_before_each_qp():
     """With `humans_first` the scene the filter sees at step k holds the humans stepped
     to k + 1 (the first with the robot at x_0, the next with the robot at x_1)."""
-    ctrl = crowd.controller(SETUP, "cbf-qp", rows="humans_first")
-    dt = 0.03
-    batch = crowd._batch(SETUP, ctrl, dt, "humans_first")
+    ctrl = crowd.controller(SETUP_03, "cbf-qp", rows="humans_first")
+    dt = SETUP_03.sc.dt
+    batch = crowd.batch(SETUP_03, ctrl, "humans_first")
     assert batch.humans_first
-    tr = crowd._one_run(batch, {})
+    tr = crowd.one_run(batch, {})
     x = np.asarray(tr.x)
-    env0 = SETUP.env
+    env0 = SETUP_03.env
     u0 = jnp.zeros(2)
-    e1 = SETUP.crowd.step(0.0, env0, jnp.asarray(x[0]), u0, dt)
+    e1 = SETUP_03.crowd.step(0.0, env0, jnp.asarray(x[0]), u0, dt)
     np.testing.assert_allclose(tr.env["humans"].positions[0], e1["humans"].positions, atol=1e-12)
     assert float(tr.env.time[0]) == 0.0  # labelled with the robot's time
     u = np.asarray(tr.u_applied[0])
-    e2 = SETUP.crowd.step(dt, e1, jnp.asarray(x[1]), jnp.asarray(u), dt)
+    e2 = SETUP_03.crowd.step(dt, e1, jnp.asarray(x[1]), jnp.asarray(u), dt)
     np.testing.assert_allclose(tr.env["humans"].positions[1], e2["humans"].positions, atol=1e-12)
 
 

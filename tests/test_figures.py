@@ -41,13 +41,13 @@ def _traj(T=60, dt=0.05, fail_at=None, n_humans=2, seed=0):
 def figures(monkeypatch):
     """The figures the plotting functions save (and the files they write)."""
     saved = []
-    real = viz._save
+    real = viz._common._save
 
     def capture(fig, path, dpi):
         saved.append(fig)
         real(fig, path, dpi)
 
-    monkeypatch.setattr(viz, "_save", capture)
+    monkeypatch.setattr(viz._common, "_save", capture)
     return saved
 
 

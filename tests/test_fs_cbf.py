@@ -13,7 +13,11 @@ import numpy as np
 import pytest
 from helpers import scipy_volume
 
-from fscbf import CBFQP, FSCBFQP, GeometryStatus, Group, QPStatus, rollout
+import fscbf
+from fscbf import CBFQP, FSCBFQP, GeometryStatus, Group, QPStatus, feasible_polytope, rollout
+from fscbf.barriers import HOCBF, Circle
+from fscbf.controllers import EstimatedVolume, GivenVolume
+from fscbf.dynamics import SingleIntegrator2D
 from fscbf.sim import sweep
 from fscbf.studies import crowd
 
@@ -25,7 +29,7 @@ def _states(n: int = 4, steps: int = 60) -> list[tuple[float, jax.Array, object]
     """`(t, x, env)` along an FS-CBF-QP rollout of the crowd scene (humans moving); one
     rollout for the whole module."""
     ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
-    tr = crowd.simulate(SCENE, ctrl, dt=0.01, record=True)
+    tr = crowd.simulate(SCENE, ctrl, record=True)  # at the scenario's dt = 0.01
     assert int(tr.steps_run) > steps
     ks = np.linspace(5, steps, n).astype(int)
     envs = tr.env
@@ -182,15 +186,16 @@ def test_infeasible_step_reports_status_and_no_fs_row() -> None:
 
 @pytest.mark.slow  # a 234-step sweep and three rollouts, ~25 s (sweeps: test_sweep.py)
 def test_fs_sweep_over_gains_matches_single_rollouts_and_records_fs() -> None:
-    ctrl = crowd.controller(SCENE, "fs-cbf-qp", method="exact", compute_radius=False)
-    spec = SCENE.sc.table1.scenes[0]
+    scene = crowd.build(SCENE.sc.replace(dt=0.03))  # both runs on the same scene
+    ctrl = crowd.controller(scene, "fs-cbf-qp", method="exact", compute_radius=False)
+    spec = scene.sc.table1.scenes[0]
     table = crowd.table1_draws(spec, 3, seed=1)
-    out = sweep(crowd._one_run, crowd._batch(SCENE, ctrl, 0.03), table, horizon=7.0)
+    out = sweep(crowd.one_run, crowd.batch(scene, ctrl), table, horizon=7.0)
     assert out.T.shape == (3,) and table.seed == 1 and table.stream == (spec.scene,)
     for i in range(3):
         p = table.row(i)
-        x0 = SCENE.x0.at[0].set(p["px"]).at[1].set(p["py"]).at[3].set(p["v"])
-        tr = crowd.simulate(SCENE, ctrl, dt=0.03, x0=x0, k_x=p["k_x"], k_v=p["k_v"], record=False)
+        x0 = scene.x0.at[0].set(p["px"]).at[1].set(p["py"]).at[3].set(p["v"])
+        tr = crowd.simulate(scene, ctrl, x0=x0, k_x=p["k_x"], k_v=p["k_v"], record=False)
         assert min(float(tr.run_time), 7.0) == pytest.approx(out.T[i])
         assert tr.fs.volume.shape == (234,)  # ceil(7 / 0.03) steps cover the horizon
 
@@ -214,11 +219,59 @@ def test_bad_arguments_are_named() -> None:
         FSCBFQP(d, c, penalty=-1.0)
     with pytest.raises(TypeError, match="env_rate"):
         FSCBFQP(d, c, env_rate=3)
+    with pytest.raises(TypeError, match="`fs_cbf`"):
+        FSCBFQP(d, c, fs_cbf=3)
     with pytest.raises(TypeError, match="cbfs"):
         FSCBFQP(d, [1.0])
     # one family of 4 zones and one of 5 humans: 9 CBF rows over the 4 bound rows
     P = CBFQP(d, c).constraints(0.0, SCENE.x0, SCENE.env)
     assert P.A.shape == (13, 2) and bool(P.mask.all())
+
+
+@eqx.filter_jit
+def _two_steps(ctrl: FSCBFQP, t: jax.Array, x: jax.Array, u_ref: jax.Array):
+    """A cold step and the warm one after it (on the first's active rows)."""
+    cold, state = ctrl.step(ctrl.init(t, x), t, x, None, u_ref)
+    return cold, ctrl.step(state, t, x, None, u_ref)[0]
+
+
+def test_a_given_vc_and_an_estimator_are_one_volume_source() -> None:
+    """Both volume sources go through the filter's one path: a given `V_c` equal to the
+    exact area of `U_c` (moving discs: its row has a time derivative) gives the steps of
+    `method="exact"`, cold and warm, where the FS row binds."""
+    d = SingleIntegrator2D()
+    discs = Circle(
+        jnp.array([[0.8, 0.3], [-0.2, 0.9]]),
+        jnp.array([0.5, 0.4]),
+        velocity=jnp.array([[-0.3, 0.1], [0.2, -0.2]]),
+    )
+    c = (HOCBF(discs, 1.0),)
+
+    def area(t, x, env):
+        return fscbf.volume(feasible_polytope(d, c, t, x, env), "exact")
+
+    kw = dict(alpha_v=2.0, epsilon=1.04, compute_radius=False)
+    by_method = FSCBFQP(d, c, method="exact", **kw)
+    given = FSCBFQP(d, c, fs_cbf=area, **kw)
+    assert isinstance(by_method.volume_source, EstimatedVolume)
+    assert isinstance(given.volume_source, GivenVolume)
+    assert (by_method.method, given.method) == ("exact", "fs_cbf")
+    assert by_method.fs_cbf is None and given.fs_cbf is given.volume_source.barrier
+    assert given.volume_source.signed and not by_method.volume_source.signed
+    assert not by_method.volume_source.takes_ball
+    assert FSCBFQP(d, c).volume_source.takes_ball  # the ellipsoid: the registry says so
+    t, x, u_ref = jnp.asarray(0.1), jnp.array([0.0, 0.1]), jnp.array([1.0, 0.6])
+    for a, b in zip(
+        _two_steps(by_method, t, x, u_ref), _two_steps(given, t, x, u_ref), strict=True
+    ):
+        assert bool(a.fs.fs_row) and bool(b.fs.fs_row)
+        assert int(a.fs.volume_status) == int(b.fs.volume_status) == GeometryStatus.OK
+        for name in ("volume", "h_v", "dh_v", "slack", "fs_multiplier"):
+            va, vb = float(getattr(a.fs, name)), float(getattr(b.fs, name))
+            assert vb == pytest.approx(va, rel=1e-12, abs=1e-12), name
+        np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(np.asarray(b.qp.active), np.asarray(a.qp.active))
+        assert bool(a.fs.fs_active) and float(a.fs.fs_multiplier) > 0.1  # the FS row binds
 
 
 @pytest.mark.slow

@@ -357,6 +357,8 @@ def test_estimator_registry():
     assert smooth.options == {"sharpness", "resolution", "box", "step"} and smooth.required == ()
     for n in ("exact", "chebyshev", "ellipsoid"):
         assert estimator(n).options == frozenset() and estimator(n).required == ()
+    # the ellipsoid starts from a given Chebyshev ball (the FS-CBF-QP's margin LP's)
+    assert [n for n in METHODS if estimator(n).takes_ball] == ["ellipsoid"]
     with pytest.raises(ValueError, match=r"`method` must be one of \('exact', 'monte_carlo'"):
         estimator("simplex")
     with pytest.raises(ValueError, match="`method`"):
@@ -378,6 +380,14 @@ def test_estimator_registry():
             fscbf.volume_result(P, "simplex")
     with pytest.raises(ValueError, match="unknown option `samples`"):
         estimator("chebyshev").check({"samples": 3})
+    ball = fscbf.chebyshev_ball(P)
+    with pytest.raises(ValueError, match="unknown option `ball`"):
+        fscbf.volume(P, "ellipsoid", ball=ball)  # the FS filter's seam, not an option
+    with pytest.raises(TypeError, match="`ball`"):
+        estimator("exact")(P, ball=ball)
+    warm = estimator("ellipsoid")(P, ball=ball)
+    assert int(warm.status) == GeometryStatus.OK
+    assert float(warm.volume) == pytest.approx(float(fscbf.volume(P, "ellipsoid")), rel=1e-6)
     estimator("monte_carlo").check({"key": jax.random.key(0), "samples": 8}, m=7)
     # calling an estimator checks and then estimates (traced here, not run)
     out = jax.eval_shape(lambda: estimator("exact")(P))

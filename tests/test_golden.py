@@ -77,8 +77,9 @@ def test_single_step_statuses_match(steps: dict) -> None:
     "name", [pytest.param(n, marks=pytest.mark.slow) for n in ("cbf-qp", "fs-cbf-qp")]
 )  # ~5-15 s each; the golden answers are the acceptance tier's (`make test-all`)
 def test_closed_loops_match_the_recorded_rollouts(name: str, dt: float, k_v: float) -> None:
-    ctrl = crowd.controller(SETUP, name, compute_radius=False)
-    tr = crowd.simulate(SETUP, ctrl, dt=dt, k_v=k_v, record=False)
+    setup = crowd.build(SETUP.sc.replace(dt=dt))  # crowd_walking fixes the step width
+    ctrl = crowd.controller(setup, name, compute_radius=False)
+    tr = crowd.simulate(setup, ctrl, k_v=k_v, record=False)
     key = f"{'cbf' if name == 'cbf-qp' else 'fs'}_dt{dt}_kv{k_v}"
     assert float(tr.run_time) == pytest.approx(float(GOLDEN[f"{key}_T"]), abs=1e-12)
     k = int(tr.steps_run)
@@ -107,14 +108,15 @@ def test_table1_sweeps_match_the_recorded_run_times(scene: int) -> None:
     spec = {s.scene: s for s in SETUP.sc.table1.scenes}[scene]
     table = crowd.table1_draws(spec, 4, 0)
     np.testing.assert_array_equal(table.values, draws)
-    batch = crowd._batch(SETUP, crowd.controller(SETUP, "cbf-qp"), 0.03)
-    cbf = sweep(crowd._one_run, batch, table, horizon=SETUP.sc.horizon)
+    setup = crowd.build(SETUP.sc.replace(dt=0.03))
+    batch = crowd.batch(setup, crowd.controller(setup, "cbf-qp"))
+    cbf = sweep(crowd.one_run, batch, table, horizon=setup.sc.horizon)
     np.testing.assert_allclose(cbf.T, GOLDEN[f"table1_s{scene}_cbf_T"], atol=1e-12)
     np.testing.assert_allclose(
         cbf.metrics["min_h"], GOLDEN[f"table1_s{scene}_cbf_minh"], atol=1e-10
     )
-    fs = crowd.controller(SETUP, "fs-cbf-qp", alpha_v=0.8, compute_radius=False)
-    out = sweep(crowd._one_run, crowd._batch(SETUP, fs, 0.03), table, horizon=7.0, chunk=3)
+    fs = crowd.controller(setup, "fs-cbf-qp", alpha_v=0.8, compute_radius=False)
+    out = sweep(crowd.one_run, crowd.batch(setup, fs), table, horizon=7.0, chunk=3)
     np.testing.assert_allclose(out.T, GOLDEN[f"table1_s{scene}_fs0.8_T"], atol=1e-12)
     np.testing.assert_allclose(
         out.metrics["min_h"], GOLDEN[f"table1_s{scene}_fs0.8_minh"], atol=1e-7

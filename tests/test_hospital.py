@@ -16,15 +16,17 @@ from typer.testing import CliRunner
 
 from fscbf.cli import app
 from fscbf.navigation import PlanningError
-from fscbf.studies import hospital
+from fscbf.studies import HospitalRun, HospitalScenario, hospital, hospital_compare
 
 # out of the south-west ward through its door into the main corridor (about 10 m)
-SHORT = dict(start=(5.0, 3.2), goal=(10.0, 9.0), humans=3, dt=0.1, horizon=60.0)
+SHORT = HospitalScenario.load().replace(
+    map={"start": [5.0, 3.2], "goal": [10.0, 9.0]}, humans={"count": 3}, dt=0.1, horizon=60.0
+)
 
 
 @functools.cache
 def _setup(seed: int = 0):
-    return hospital._setup_for(None, None, SHORT["start"], SHORT["goal"], 3, seed, 0.1, 60.0)
+    return hospital.build(SHORT, seed=seed)
 
 
 # the FS-CBF-QP alone in the default tier (one rollout to compile); both in `make test-all`
@@ -34,7 +36,7 @@ BOTH = ("cbf-qp", "fs-cbf-qp")
 
 @functools.cache
 def _run(tmp: str, controllers: tuple[str, ...]):
-    return hospital.run(tmp, seed=0, animate=False, controllers=controllers, **SHORT)
+    return hospital.run(SHORT, tmp, seed=0, animate=False, controllers=controllers)
 
 
 def _ran(tmp_path_factory, controllers: tuple[str, ...]):
@@ -60,6 +62,7 @@ def test_run_writes_metrics_and_figures(ran, tmp_path_factory, controllers) -> N
         assert d["wall_s_per_sim_s"] > 0
         assert len(d["volume_exact"]["t"]) == len(d["volume_exact"]["value"]) > 10
     assert on_disk["controllers"]["fs-cbf-qp"]["method"] == "chebyshev"
+    assert HospitalRun.load(out) == _run(str(out), controllers)  # typed again, as written
     for f in ("hospital.png", "volume.png"):
         assert (out / f).stat().st_size > 10_000
 
@@ -94,12 +97,16 @@ def _reference(setup, tr) -> dict:
     }
 
 
+def _numbers(metrics: dict) -> dict:
+    return {k: np.asarray(v).item() for k, v in metrics.items()}
+
+
 def test_measure_matches_brute_force_geometry() -> None:
     setup = _setup()
     # a closer human margin than the barrier's makes contacts likely: walk through them
     ctrl = hospital.controller(setup, "cbf-qp")
     tr = hospital.simulate(setup, ctrl)
-    got = hospital._scalars(hospital._measure(hospital._batch(setup, ctrl, True), tr))
+    got = _numbers(hospital.measure(hospital.batch(setup, ctrl, record=True), tr))
     ref = _reference(setup, tr)
     for key, v in ref.items():
         if isinstance(v, bool | int):
@@ -110,14 +117,14 @@ def test_measure_matches_brute_force_geometry() -> None:
     hp = np.array(tr.env["humans"].positions)
     hp[5:9, 0] = np.asarray(tr.x)[5:9, :2]  # human 0 on the robot for 4 states
     tr2 = eqx.tree_at(lambda t: t.env.groups["humans"].positions, tr, jnp.asarray(hp))
-    got2 = hospital._scalars(hospital._measure(hospital._batch(setup, ctrl, True), tr2))
+    got2 = _numbers(hospital.measure(hospital.batch(setup, ctrl, record=True), tr2))
     assert got2["collisions_humans"] == _reference(setup, tr2)["collisions_humans"] >= 1
 
 
 @pytest.mark.slow  # the stacked scenes of several seeds, ~8 s
 def test_stacked_scenes_are_the_runs_scenes() -> None:
     setups = [_setup(0), _setup(1)]
-    walkers, env = hospital._stack_scenes(setups)
+    walkers, env = hospital_compare.stack_scenes(setups)
     for i, s in enumerate(setups):
         w = jax.tree_util.tree_map(lambda a, i=i: a[i], walkers)
         ref = s.scene.walkers
@@ -138,16 +145,16 @@ def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
     _, single0 = ran
     # the FS-CBF-QP only: it reads the scene twice (the rollout and its env_rate row)
     fs = ("fs-cbf-qp",)
-    single1 = hospital.run(tmp_path / "one", seed=1, animate=False, controllers=fs, **SHORT)
-    res = hospital.compare(tmp_path, runs=2, seed=0, chunk=2, controllers=fs, **SHORT)
+    single1 = hospital.run(SHORT, tmp_path / "one", seed=1, animate=False, controllers=fs)
+    res = hospital_compare.compare(SHORT, tmp_path, runs=2, seed=0, chunk=2, controllers=fs)
     assert (tmp_path / "compare.md").read_text().startswith("# Hospital comparison")
     assert not (tmp_path / ".chunks").exists()  # removed once the set is written
     on_disk = json.loads((tmp_path / "compare.json").read_text())
     assert on_disk["seeds"] == [0, 1]
     for name in fs:
         for i, single in enumerate((single0, single1)):
-            got = res["controllers"][name]["runs"][i]
-            one = single["controllers"][name]
+            got = res.controllers[name]["runs"][i]
+            one = single.controllers[name]
             for key in (
                 "reached_goal",
                 "infeasible_steps",
@@ -159,21 +166,22 @@ def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
                 np.testing.assert_allclose(
                     got[key], one[key], rtol=1e-6, err_msg=f"{name} {i} {key}"
                 )
-        table = res["controllers"][name]["table"]
+        table = res.controllers[name]["table"]
         assert table["reached_goal"]["n"] == 2
 
 
 def test_bad_input_is_named_before_computing(tmp_path) -> None:
+    sc = HospitalScenario.load().replace(humans={"count": 1})
     with pytest.raises(PlanningError, match=r"start .* (inside an obstacle|lethal)"):
-        hospital.run(tmp_path, start=(0.05, 0.05), goal=(10.0, 9.0), humans=1)
+        hospital.run(sc.replace(map={"start": [0.05, 0.05], "goal": [10.0, 9.0]}), tmp_path)
     with pytest.raises(PlanningError, match=r"goal .* outside the map"):
-        hospital.run(tmp_path, start=(5.0, 3.2), goal=(50.0, 9.0), humans=1)
-    with pytest.raises(ValueError, match="humans"):
-        hospital.build(humans=0)
+        hospital.run(sc.replace(map={"start": [5.0, 3.2], "goal": [50.0, 9.0]}), tmp_path)
+    with pytest.raises(ValueError, match=r"humans\.count: expected an integer >= 1"):
+        sc.replace(humans={"count": 0})
     with pytest.raises(ValueError, match="seed"):
-        hospital.build(seed=-1)
+        hospital.build(sc, seed=-1)
     with pytest.raises(ValueError, match=r"cbf|controller|unknown"):
-        hospital.run(tmp_path, controllers=("nonsense",))
+        hospital.run(sc, tmp_path, controllers=("nonsense",))
     assert not any(tmp_path.iterdir())
     r = CliRunner().invoke(
         app, ["hospital", "run", "--start", "0.05", "0.05", "--out", str(tmp_path)]
@@ -191,7 +199,8 @@ def test_animation_frames(tmp_path) -> None:
     from fscbf import viz
 
     setup = _setup()
-    tr = hospital._np(hospital.simulate(setup, hospital.controller(setup, "fs-cbf-qp")))
+    tr = hospital.simulate(setup, hospital.controller(setup, "fs-cbf-qp"))
+    tr = jax.tree_util.tree_map(np.asarray, tr)
     gif = tmp_path / "a.gif"
     planned = np.asarray(setup.path.points)
     viz.animate_hospital(str(gif), setup.map, planned, tr, setup.goal, title="t", max_frames=4)

@@ -94,14 +94,14 @@ def test_an_interrupted_result_set_leaves_the_previous_one(tmp_path) -> None:
 CHILD = """
 import signal, sys
 signal.signal(signal.SIGINT, signal.default_int_handler)  # even if pytest ignores SIGINT
-from fscbf.studies import crowd
-real, count = crowd.sweep, [0]
+from fscbf.studies import table1
+real, count = table1.sweep, [0]
 def traced(*args, **kwargs):
     count[0] += 1
     k = count[0]
     kwargs["progress"] = lambda i, n: print(f"sweep {k} batch {i}/{n}", file=sys.stderr, flush=True)
     return real(*args, **kwargs)
-crowd.sweep = traced
+table1.sweep = traced
 from fscbf.cli import app
 sys.argv[0] = "fscbf"
 app()

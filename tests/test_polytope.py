@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import fscbf
-from fscbf.polytope import concatenate, input_polytope, normalize_rows
+from fscbf.polytope import RowLabel, concatenate, input_polytope, input_row_labels, normalize_rows
 
 
 def test_box_rows_and_contains():
@@ -69,3 +69,26 @@ def test_nice_errors():
             fscbf.Polytope(jnp.ones((1, 2)), jnp.ones(1)),
             fscbf.Polytope(jnp.ones((1, 3)), jnp.ones(1)),
         )
+
+
+def test_box_rows_are_labelled_in_their_own_order():
+    """Each label names the bound its row is: `u_j <= hi_j` is the row `e_j`, `hi_j`."""
+    lo, hi = jnp.array([-1.0, -3.0, 0.5]), jnp.array([2.0, 0.5, 4.0])
+    box = fscbf.Box(lo, hi, names=("a", "omega", "j"))
+    P, labels = box.as_polytope(), box.row_labels()
+    assert len(labels) == P.num_rows == 6
+    for i, lab in enumerate(labels):
+        assert lab.is_input and lab.member == i
+        name, op, side = str(lab).split()
+        j = ("a", "omega", "j").index(name)
+        sign = 1.0 if op == "<=" else -1.0
+        assert side == ("max" if op == "<=" else "min")
+        np.testing.assert_array_equal(P.A[i], sign * np.eye(3)[j])
+        assert float(P.b[i]) == (float(hi[j]) if op == "<=" else -float(lo[j]))
+    # unnamed inputs are u[j]; a polytope's rows are numbered
+    assert str(fscbf.Box(-jnp.ones(2), jnp.ones(2)).row_labels()[3]) == "u[1] >= min"
+    poly = fscbf.Polytope(jnp.ones((3, 2)), jnp.ones(3))
+    assert [str(lab) for lab in input_row_labels(poly)] == ["input 0", "input 1", "input 2"]
+    assert str(RowLabel("humans", 3)) == "humans 3" and not RowLabel("humans", 3).is_input
+    with pytest.raises(ValueError, match="`names`"):
+        fscbf.Box(-jnp.ones(2), jnp.ones(2), names=("a",))

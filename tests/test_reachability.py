@@ -427,13 +427,13 @@ def _keep_figures(monkeypatch) -> list:
     from fscbf import viz
 
     figures = []
-    save = viz._save
+    save = viz._common._save
 
     def keep(fig, path, dpi):
         figures.append(fig)
         save(fig, path, dpi)
 
-    monkeypatch.setattr(viz, "_save", keep)
+    monkeypatch.setattr(viz._common, "_save", keep)
     return figures
 
 
@@ -498,20 +498,24 @@ def test_reach_all_cases_figure(tmp_path, monkeypatch):
     """All three cases on a tiny grid (no closed loop): the six-panel Fig. 4 and one
     figure per case, every panel labelled; the aggressive gains leave part of the
     compatible space outside the invariant set."""
-    from fscbf.studies import dubins
+    from fscbf.studies import DubinsResult, DubinsScenario, dubins
 
     figures = _keep_figures(monkeypatch)
-    s = dubins.run(tmp_path, case="all", shape=(21, 21, 12), loop=False)
+    sc = DubinsScenario.load().replace(grid={"shape": [21, 21, 12]})
+    s = dubins.run(sc, tmp_path, case="all", loop=False)
+    assert isinstance(s, DubinsResult) and s.grid["shape"] == [21, 21, 12]
     assert {p.name for p in tmp_path.iterdir()} == {
         *(f"case{k}{e}" for k in (1, 2, 3) for e in (".png", "_tables.npz")),
         "fig4.png",
         "summary.json",
     }
     assert [_labelled(f) for f in figures] == [2, 2, 2, 6]
-    assert set(s["cases"]) == {"1", "2", "3"}
-    assert s["cases"]["2"]["compatible_not_invariant_fraction"] > 0
+    assert set(s.cases) == {"1", "2", "3"}
+    assert s.cases["2"].compatible_not_invariant_fraction > 0
+    assert s.to_json()["cases"]["2"]["compatible_not_invariant_fraction"] > 0
+    assert all(c.closed_loop is None for c in s.cases.values())  # loop=False
     with pytest.raises(ValueError, match="case"):
-        dubins.run(tmp_path / "x", case=4)
+        dubins.run(sc, tmp_path / "x", case=4)
 
 
 def test_refine_takes_a_candidate_of_another_float_dtype():

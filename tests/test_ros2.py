@@ -126,7 +126,7 @@ def expected_env(p, ranges, x, humans, vel, f32=False):
 
 
 def test_parameters_round_trip_through_a_ros_parameter_file(tmp_path):
-    assert list(FilterParams().problems()) == [] and list(SimParams().problems()) == []
+    assert list(FilterParams().validate()) == [] and list(SimParams().validate()) == []
     f = tmp_path / "p.yaml"
     f.write_text(FilterParams(controller="cbf-qp", sectors=8).to_yaml())
     assert FilterParams.from_yaml(f) == FilterParams(controller="cbf-qp", sectors=8)
@@ -162,7 +162,8 @@ def test_parameters_round_trip_through_a_ros_parameter_file(tmp_path):
 def test_a_bad_parameter_is_refused_by_name(tmp_path, text, name):
     f = tmp_path / "p.yaml"
     f.write_text(f"fscbf_filter:\n  ros__parameters:\n    {text}\n")
-    with pytest.raises(ParameterError, match=f"'{name}'"):
+    # the file, then the parameter (an element of an array as `'input_lo[0]'`)
+    with pytest.raises(ParameterError, match=rf"p\.yaml: parameter '{name}['\[]"):
         FilterParams.from_yaml(f)
 
 
@@ -602,8 +603,9 @@ def test_filter_node_publishes_the_library_controller_and_survives_faults(ros):
         spin(lambda: False, 0.02)
         return (
             node.core._odom is not None
-            and node.core._scan is not None
-            and (node.core._humans is not None and node.core._human_vel is not None)
+            and node.core.obstacles.latest is not None
+            and node.core.people.latest is not None
+            and node.core.people.latest_velocities is not None
         )
 
     assert spin(connected, timeout=10.0)

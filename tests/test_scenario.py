@@ -8,13 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from fscbf.studies._scenario import (
-    CrowdScenario,
-    ScenarioError,
-    ThreeCirclesScenario,
-    load,
-    parse,
-)
+from fscbf.schema import SchemaError, load, parse
+from fscbf.studies._scenario import CrowdScenario, ScenarioError, ThreeCirclesScenario
 
 CROWD = CrowdScenario.DEFAULT.read_text()
 CIRCLES = ThreeCirclesScenario.DEFAULT.read_text()
@@ -92,6 +87,7 @@ def test_crowd_builtin_values() -> None:
     }
     paper = sc.table1.scenes[0].paper
     assert paper is not None and (paper.T1, paper.T2) == (1.67, (4.07, 4.37, 3.53))
+    assert sc.kv_sweep.k_v == (1.0, 1.5, 2.5)  # Fig. 5 a-b
 
 
 def test_three_circles_builtin_values() -> None:
@@ -126,6 +122,14 @@ def test_frozen_and_checked_on_replace() -> None:
         dataclasses.replace(sc, dt=0.0)
     with pytest.raises(ScenarioError, match=r"did you mean 'ellipsoid'"):
         dataclasses.replace(sc.fs, method="elipsoid")
+    # `replace` with overrides: sections take a table, and the result is checked whole
+    other = sc.replace(dt=0.03, fs={"method": "exact"}, nominal={"k_v": 1.5})
+    assert (other.dt, other.fs.method, other.nominal.k_v) == (0.03, "exact", 1.5)
+    assert other.fs.alpha_v == sc.fs.alpha_v and other.nominal.k_x == sc.nominal.k_x
+    assert sc.dt == 0.01  # the original is left as it was
+    over = r"^<overrides>: dt: expected a time step of at most the horizon, 7 s, got 8\.0$"
+    with pytest.raises(ScenarioError, match=over):
+        sc.replace(dt=8.0)  # over the horizon (7 s)
 
 
 def test_optional_field_defaults_to_none(tmp_path: Path) -> None:
@@ -250,6 +254,20 @@ BROKEN = {
     ),
     "bad value dt": (CROWD, "dt = 0.01", "dt = -0.01", "dt", ["> 0", "got -0.01"]),
     "bad value horizon": (CROWD, "horizon = 7.0", "horizon = nan", "horizon", ["> 0"]),
+    "dt over horizon": (
+        CROWD,
+        "dt = 0.01",
+        "dt = 7.5",
+        "dt",
+        ["a time step of at most the horizon, 7 s", "got 7.5"],
+    ),
+    "bad value kv sweep": (
+        CROWD,
+        "k_v = [1.0, 1.5, 2.5]",
+        "k_v = [1.0, -1.5]",
+        "kv_sweep.k_v[1]",
+        ["> 0", "got -1.5"],
+    ),
     "bad value steps": (CIRCLES, "steps = 500", "steps = 0", "steps", [">= 1", "got 0"]),
     "bad value input box": (
         CROWD,
@@ -368,17 +386,17 @@ def test_parse_generic_types() -> None:
     got = parse({"x": 2, "pair": [1, 2], "table": {"a b": [1, 2.5]}, "inner": {}}, Tiny)
     assert got == Tiny(x=2.0, pair=(1.0, 2), table={"a b": (1.0, 2.5)}, inner=Inner())
     assert got.tag is None
-    with pytest.raises(ScenarioError, match=r'^<data>: table\."a b"\[1\]: expected a number'):
+    with pytest.raises(SchemaError, match=r'^<data>: table\."a b"\[1\]: expected a number'):
         parse({"x": 2, "pair": [1, 2], "table": {"a b": [1, "2"]}}, Tiny)
-    with pytest.raises(ScenarioError, match=r"^mem: pair\[1\]: expected an integer, got a float"):
+    with pytest.raises(SchemaError, match=r"^mem: pair\[1\]: expected an integer, got a float"):
         parse({"x": 2, "pair": [1, 2.0], "table": {}}, Tiny, source="mem")
-    with pytest.raises(ScenarioError, match=r"^<data>: inner\.flag: expected a boolean"):
+    with pytest.raises(SchemaError, match=r"^<data>: inner\.flag: expected a boolean"):
         parse({"x": 2, "pair": [1, 2], "table": {}, "inner": {"flag": 1}}, Tiny)
     got = parse({"x": 2, "pair": [1, 2], "table": {}, "items": [{}, {"flag": True}]}, Tiny)
     assert got.items == (Inner(), Inner(flag=True))
-    with pytest.raises(ScenarioError, match=r"^<data>: items: expected an array of tables, got a"):
+    with pytest.raises(SchemaError, match=r"^<data>: items: expected an array of tables, got a"):
         parse({"x": 2, "pair": [1, 2], "table": {}, "items": {"flag": True}}, Tiny)
-    with pytest.raises(ScenarioError, match=r"^<data>: items\[1\]: expected a table, got an"):
+    with pytest.raises(SchemaError, match=r"^<data>: items\[1\]: expected a table, got an"):
         parse({"x": 2, "pair": [1, 2], "table": {}, "items": [{}, 3]}, Tiny)
 
 
@@ -387,7 +405,7 @@ def test_schema_bugs_are_type_errors() -> None:
     class Bad:
         xs: list[float]
 
-    with pytest.raises(TypeError, match="unsupported scenario field type"):
+    with pytest.raises(TypeError, match="unsupported schema field type"):
         parse({"xs": [1.0]}, Bad)
     with pytest.raises(TypeError, match="must be a dataclass type"):
         parse({}, dict)

@@ -15,7 +15,7 @@ from fscbf.studies import ThreeCirclesScenario, three_circles
 
 def test_demo_scenario_is_safe_and_reaches_goal():
     sc = ThreeCirclesScenario.load()
-    traj = three_circles.simulate(sc)
+    traj = three_circles.one_run(three_circles.batch(three_circles.build(sc)))
     assert np.all(np.asarray(traj.status) == StepStatus.SOLVED)
     assert np.all(np.asarray(traj.applied) == Applied.FILTER)
     assert float(jnp.min(traj.h)) >= 0.0  # every barrier, every step

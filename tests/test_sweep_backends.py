@@ -150,10 +150,10 @@ def test_the_crowd_fingerprint_is_the_same_in_another_process_and_after_pickling
         "import jax; jax.config.update('jax_enable_x64', True)\n"
         "from fscbf.studies import crowd\n"
         "from fscbf.sim import fingerprint\n"
-        "s = crowd.build(dt=0.1)\n"
-        "m = crowd._batch(s, crowd.controller(s, 'fs-cbf-qp', alpha_v=0.8), 0.1)\n"
+        "s = crowd.build(crowd.CrowdScenario.load().replace(dt=0.1))\n"
+        "m = crowd.batch(s, crowd.controller(s, 'fs-cbf-qp', alpha_v=0.8))\n"
         "t = crowd.table1_draws(s.sc.table1.scenes[0], 3, 0)\n"
-        "print(fingerprint(crowd._one_run, m, t, chunk=2, measure=crowd.measure)"
+        "print(fingerprint(crowd.one_run, m, t, chunk=2, measure=crowd.measure)"
         "['fingerprint'])\n"
     )
     other = subprocess.run(
@@ -161,16 +161,16 @@ def test_the_crowd_fingerprint_is_the_same_in_another_process_and_after_pickling
     ).stdout.split()[-1]
     from fscbf.studies import crowd
 
-    s = crowd.build(dt=0.1)
-    m = crowd._batch(s, crowd.controller(s, "fs-cbf-qp", alpha_v=0.8), 0.1)
+    s = crowd.build(crowd.CrowdScenario.load().replace(dt=0.1))
+    m = crowd.batch(s, crowd.controller(s, "fs-cbf-qp", alpha_v=0.8))
     t = crowd.table1_draws(s.sc.table1.scenes[0], 3, 0)
-    fp = fingerprint(crowd._one_run, m, t, chunk=2, measure=crowd.measure)
+    fp = fingerprint(crowd.one_run, m, t, chunk=2, measure=crowd.measure)
     assert fp["fingerprint"] == other
     cloudpickle = requires("ray", "ray").cloudpickle  # as the Ray backend ships it
     shipped = cloudpickle.loads(cloudpickle.dumps(m))  # what a Ray task receives
-    assert fingerprint(crowd._one_run, shipped, t, chunk=2, measure=crowd.measure) == fp
-    m2 = crowd._batch(s, crowd.controller(s, "fs-cbf-qp", alpha_v=1.0), 0.1)
-    assert fingerprint(crowd._one_run, m2, t, chunk=2, measure=crowd.measure) != fp
+    assert fingerprint(crowd.one_run, shipped, t, chunk=2, measure=crowd.measure) == fp
+    m2 = crowd.batch(s, crowd.controller(s, "fs-cbf-qp", alpha_v=1.0))
+    assert fingerprint(crowd.one_run, m2, t, chunk=2, measure=crowd.measure) != fp
 
 
 @pytest.mark.slow

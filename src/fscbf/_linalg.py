@@ -1,4 +1,5 @@
-"""Small dense linear algebra shared by the solvers: an unrolled Cholesky solve.
+"""Small dense linear algebra shared across the package: an unrolled Cholesky solve and
+inverse for the solvers, and a zero-safe unit vector for the pedestrian models.
 
 The QP's active-set step (`m x m`) and the ellipsoid's Newton steps (up to
 `m (m + 1) / 2 + m` unknowns) solve tiny SPD systems inside `while_loop`s. Unrolled
@@ -85,3 +86,13 @@ def small_inverse(M: Sequence[Sequence[Array]]) -> list[list[Array]]:
                 f = R[i][j]
                 R[i] = [vi - f * vj for vi, vj in zip(R[i], R[j], strict=True)]
     return [row[n:] for row in R]
+
+
+def unit_and_norm(v: Array) -> tuple[Array, Array]:
+    """`v / |v|` (0 where `v = 0`) and `|v|`, along the last axis: `v: (..., k)` ->
+    `((..., k), (...))`. No `sqrt(0)`, so its derivative stays finite at `v = 0` (a
+    standing pedestrian)."""
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    pos = n2 > 0
+    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
+    return jnp.where(pos, v / n, 0.0), jnp.where(pos, n, 0.0)[..., 0]

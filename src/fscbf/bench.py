@@ -503,16 +503,16 @@ def bench_table1(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
     ~49 ms per step."""
     import tempfile
 
-    from fscbf.studies import crowd
+    from fscbf.studies import CrowdScenario, crowd, table1
 
     samples, dt = (2, 0.1) if quick else (100, 0.01)
+    sc = CrowdScenario.load().replace(dt=dt)
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        res = crowd.table1(out, samples=samples, seed=seed, dt=dt)
+        res = table1.table1(sc, out, samples=samples, seed=seed)
         wall = time.perf_counter() - t0
-    sc = crowd.CrowdScenario.load(None)
     controllers = 1 + len(sc.table1.alpha_v)
-    steps = len(res["scenes"]) * samples * controllers * crowd._steps(sc, dt)
+    steps = len(res.scenes) * samples * controllers * crowd.steps(sc)
     return [
         _entry(
             "table1",
@@ -524,7 +524,7 @@ def bench_table1(quick: bool, dtype: Any, precision: str, seed: int) -> list[dic
             robot_steps=steps,
             samples=samples,
             dt=dt,
-            note=f"{len(res['scenes'])} scenes x {samples} samples x {controllers} controllers, "
+            note=f"{len(res.scenes)} scenes x {samples} samples x {controllers} controllers, "
             "end to end, compilation included",
         )
     ]
@@ -544,8 +544,10 @@ def bench_hj_refine(quick: bool, dtype: Any, precision: str, seed: int) -> list[
     from fscbf.reachability import refine
     from fscbf.studies import dubins
 
-    sc = dubins.DubinsScenario.load(None)
-    grid = dubins.build_grid(sc, (41, 41, 32) if quick else None)
+    sc = dubins.DubinsScenario.load()
+    if quick:
+        sc = sc.replace(grid={"shape": [41, 41, 32]})
+    grid = dubins.build_grid(sc)
     disc = sc.obstacles[0]
     p = np.asarray(grid.states(dtype))[..., :2]
     l = jnp.asarray(np.sum((p - np.asarray(disc.center)) ** 2, axis=-1) - disc.radius**2, dtype)

@@ -24,8 +24,9 @@ studies, the CLI and the figures.
 
 from __future__ import annotations
 
+import abc
 import enum
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import equinox as eqx
@@ -34,8 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .barriers import HOCBF, AbstractBarrier, barrier_mask, barrier_values
-from .barriers._hocbf import _as_barrier
+from .barriers import HOCBF, AbstractBarrier, Barrier, barrier_mask, barrier_values
 from .constraints import feasible_polytope
 from .dynamics import AbstractDynamics
 from .geometry import (
@@ -44,7 +44,6 @@ from .geometry import (
     GeometryStatus,
     VolumeResult,
     chebyshev_ball,
-    ellipsoid_volume,
     estimator,
     volume_result,
 )
@@ -57,9 +56,12 @@ __all__ = [
     "FSCBFQP",
     "NOT_COMPUTED",
     "AbstractFilter",
+    "AbstractVolumeSource",
+    "EstimatedVolume",
     "FSInfo",
     "FilterResult",
     "FilterState",
+    "GivenVolume",
     "StepStatus",
     "controller_class",
 ]
@@ -340,6 +342,140 @@ def _tree_dot(grads: Any, rate: Any) -> Array:
     return sum(jax.tree_util.tree_leaves(terms), jnp.asarray(0.0))
 
 
+class AbstractVolumeSource(eqx.Module):
+    r"""Where the FS-CBF-QP's $V(t, x, \mathrm{env})$ comes from: one call
+    `source(dynamics, t, x, env, P, ball=None) -> VolumeResult`, which the filter
+    differentiates in `t`, `x` and `env` (`P = U_c(t, x)` is itself a function of them).
+
+    - `name`: its spelling in results and messages (the estimator's `method`, or
+      `"fs_cbf"`);
+    - `differentiable`: whether its gradient is informative (the FS row needs one);
+    - `takes_ball`: whether it uses `ball`, a warm-start :class:`~fscbf.ChebyshevBall` of
+      `P` (the filter's margin LP, when it solves one), in place of its own start;
+    - `signed`: whether its row acts at any sign of its value (a valid FS-CBF: then
+      `barrier="linear"` only); an estimated volume's row needs `V > 0`;
+    - `check(dynamics)`: eager checks against the robot, before anything is traced.
+
+    Implementations: :class:`EstimatedVolume` (an estimator of the registry
+    :func:`fscbf.estimator`) and :class:`GivenVolume` (a given $\mathcal V_c$).
+    """
+
+    name: eqx.AbstractVar[str]
+    differentiable: eqx.AbstractVar[bool]
+    takes_ball: eqx.AbstractVar[bool]
+    signed: eqx.AbstractVar[bool]
+
+    @abc.abstractmethod
+    def check(self, dynamics: AbstractDynamics) -> None:
+        """Raise `ValueError` where the source cannot serve `dynamics`."""
+
+    @abc.abstractmethod
+    def __call__(
+        self,
+        dynamics: AbstractDynamics,
+        t: Array,
+        x: Array,
+        env: Any,
+        P: Polytope,
+        ball: ChebyshevBall | None = None,
+    ) -> VolumeResult:
+        """`V` and its int32 :class:`~fscbf.GeometryStatus` at `(t, x: (n,), env)`, where
+        `P = U_c(t, x)` has `A: (N, m)`."""
+
+
+class EstimatedVolume(AbstractVolumeSource):
+    r"""$V = \mathrm{vol}\,U_c$ by the registry's estimator `method` (see
+    :func:`fscbf.volume`), with its keyword `options` (kept static: hashable values). An
+    estimator that `takes_ball` (the ellipsoid) starts from a given ball in place of its
+    phase I."""
+
+    method: str = eqx.field(static=True)
+    options: tuple[tuple[str, Any], ...] = eqx.field(static=True)
+    differentiable: bool = eqx.field(static=True)
+    takes_ball: bool = eqx.field(static=True)
+    signed: ClassVar[bool] = False
+
+    def __init__(self, method: str = "ellipsoid", options: Mapping[str, Any] | None = None):
+        est = estimator(method)  # an unknown name raises, listing the estimators
+        self.method = method
+        self.options = tuple(sorted((options or {}).items()))
+        self.differentiable, self.takes_ball = est.differentiable, est.takes_ball
+
+    @property
+    def name(self) -> str:
+        return self.method
+
+    def check(self, dynamics: AbstractDynamics) -> None:
+        estimator(self.method).check(dict(self.options), m=dynamics.m)
+
+    def __call__(
+        self,
+        dynamics: AbstractDynamics,
+        t: Array,
+        x: Array,
+        env: Any,
+        P: Polytope,
+        ball: ChebyshevBall | None = None,
+    ) -> VolumeResult:
+        if ball is not None and self.takes_ball:  # unjitted: inlined in the caller's trace
+            return estimator(self.method)(P.padded(1), ball=ball, **dict(self.options))
+        return volume_result(P, self.method, **dict(self.options))
+
+
+class GivenVolume(AbstractVolumeSource):
+    r"""A given valid FS-CBF $\mathcal V_c(t, x, \mathrm{env})$ in place of an estimated
+    volume (paper Theorem 1): a one-member :class:`~fscbf.barriers.AbstractBarrier` (e.g.
+    a :class:`~fscbf.reachability.TableBarrier`) or a callable `V_c(t, x, env) -> ()`.
+    Its status is `OK` where $\mathcal V_c$ is finite, else `BAD_INPUT`; it ignores `P`
+    and `ball`."""
+
+    barrier: AbstractBarrier
+    name: ClassVar[str] = "fs_cbf"
+    differentiable: ClassVar[bool] = True
+    takes_ball: ClassVar[bool] = False
+    signed: ClassVar[bool] = True
+
+    def __init__(self, barrier: AbstractBarrier | Callable[[Array, Array, Any], Array]):
+        if not isinstance(barrier, AbstractBarrier):
+            if not callable(barrier):
+                raise TypeError(
+                    "`fs_cbf` must be a barrier or a callable V_c(t, x, env) -> (); "
+                    f"got {type(barrier).__name__}."
+                )
+            barrier = Barrier(barrier)
+        self.barrier = barrier
+
+    def check(self, dynamics: AbstractDynamics) -> None:
+        try:  # a family whose members come from the scene is checked at its first step
+            size = self.barrier.size(None)
+        except (TypeError, KeyError, AttributeError, IndexError):
+            size = 1
+        if size != 1:
+            raise ValueError(
+                f"`fs_cbf` must be one barrier (one member); {type(self.barrier).__name__} "
+                f"has {size}."
+            )
+
+    def __call__(
+        self,
+        dynamics: AbstractDynamics,
+        t: Array,
+        x: Array,
+        env: Any,
+        P: Polytope,
+        ball: ChebyshevBall | None = None,
+    ) -> VolumeResult:
+        vals = self.barrier.values(dynamics, t, x, env)
+        if vals.shape != (1,):
+            raise ValueError(
+                f"`fs_cbf` must be one barrier (one member); "
+                f"{type(self.barrier).__name__} has {vals.shape[0]}."
+            )
+        Vc = vals[0]
+        status = jnp.where(jnp.isfinite(Vc), GeometryStatus.OK, GeometryStatus.BAD_INPUT)
+        return VolumeResult(Vc, status.astype(jnp.int32))
+
+
 class FSCBFQP(AbstractFilter):
     r"""The FS-CBF-QP (paper eq. (12)) with $\mathcal V_c = \mathcal V$ (paper IV-B):
 
@@ -388,8 +524,13 @@ class FSCBFQP(AbstractFilter):
       :func:`fscbf.reachability.refine` as a :class:`~fscbf.reachability.TableBarrier`: a
       one-member barrier, or a callable `V_c(t, x, env) -> ()`. Its row is
       $\dot{\mathcal V}_c \ge -\alpha_V (\mathcal V_c - \epsilon) + \delta$ (`barrier` must be
-      `"linear"`), enforced whatever the sign of $\mathcal V_c$; `method` is then unused and
-      `FSInfo.volume` holds $\mathcal V_c$. Default None: the estimator's volume.
+      `"linear"`), enforced whatever the sign of $\mathcal V_c$; the arguments `method` and
+      `volume_options` are then unused and `FSInfo.volume` holds $\mathcal V_c$. Default
+      None: the estimator's volume.
+
+      Either way `V` comes from one :class:`AbstractVolumeSource`, `volume_source`
+      (:class:`EstimatedVolume` or :class:`GivenVolume`); `method`, `volume_options` and
+      `fs_cbf` read it back (`method` is `"fs_cbf"` for a given one).
     - `warm_start` (default True): start each step's QP on the previous step's active
       rows (+ the FS row) and, with `compute_radius`, the LP on its previous basis, and let
       that LP's ball replace the ellipsoid's phase I (one LP for both). `False` is the cold
@@ -404,12 +545,10 @@ class FSCBFQP(AbstractFilter):
     epsilon: float | Array
     penalty: float | Array
     env_rate: EnvRate | None
-    method: str = eqx.field(static=True)
     barrier: str = eqx.field(static=True)
-    volume_options: tuple[tuple[str, Any], ...] = eqx.field(static=True)
     compute_radius: bool = eqx.field(static=True)
     warm_start: bool = eqx.field(static=True)
-    fs_cbf: AbstractBarrier | None = None
+    volume_source: AbstractVolumeSource
     name: ClassVar[str] = "fs-cbf-qp"
     label: ClassVar[str] = "FS-CBF-QP"
 
@@ -430,30 +569,19 @@ class FSCBFQP(AbstractFilter):
         fs_cbf: AbstractBarrier | Callable[[Array, Array, Any], Array] | None = None,
     ):
         self.dynamics, self.cbfs = _checked(dynamics, cbfs)
-        if fs_cbf is not None:
-            fs_cbf = _as_barrier(fs_cbf)
-            if barrier != "linear":
-                raise ValueError(
-                    f"`fs_cbf` takes barrier='linear' (its values may be <= 0); got {barrier!r}."
-                )
-            try:  # a family whose members come from the scene is checked at its first step
-                size = fs_cbf.size(None)
-            except (TypeError, KeyError, AttributeError, IndexError):
-                size = 1
-            if size != 1:
-                raise ValueError(
-                    f"`fs_cbf` must be one barrier (one member); {type(fs_cbf).__name__} has "
-                    f"{size}."
-                )
-        self.fs_cbf = fs_cbf
-        est = estimator(method)  # an unknown name raises, listing the estimators
-        if not est.differentiable:
+        source = EstimatedVolume(method, volume_options) if fs_cbf is None else GivenVolume(fs_cbf)
+        if not source.differentiable:
             usable = [n for n in METHODS if estimator(n).differentiable]
             raise ValueError(
-                f"`method={method!r}` has a zero gradient, so the FS row would be blind; "
+                f"`method={source.name!r}` has a zero gradient, so the FS row would be blind; "
                 f"use one of {usable}."
             )
-        est.check(volume_options or {}, m=self.dynamics.m)
+        if source.signed and barrier != "linear":
+            raise ValueError(
+                f"`{source.name}` takes barrier='linear' (its values may be <= 0); got {barrier!r}."
+            )
+        source.check(self.dynamics)
+        self.volume_source = source
         if barrier not in ("linear", "log"):
             raise ValueError(f"`barrier` must be 'linear' or 'log'; got {barrier!r}.")
         for name, val in (("alpha_v", alpha_v), ("penalty", penalty)):
@@ -466,15 +594,30 @@ class FSCBFQP(AbstractFilter):
                 raise ValueError(f"`epsilon` must be {bound}; got {epsilon}.")
         if env_rate is not None and not callable(env_rate):
             raise TypeError(f"`env_rate` must be callable; got {type(env_rate).__name__}.")
-        self.method = method
         self.alpha_v = alpha_v
         self.epsilon = epsilon
         self.penalty = penalty
         self.barrier = barrier
         self.env_rate = env_rate
-        self.volume_options = tuple(sorted((volume_options or {}).items()))
         self.compute_radius = compute_radius
         self.warm_start = bool(warm_start)
+
+    @property
+    def method(self) -> str:
+        """The volume estimator's name (`"fs_cbf"` for a given FS-CBF)."""
+        return self.volume_source.name
+
+    @property
+    def volume_options(self) -> tuple[tuple[str, Any], ...]:
+        """The estimator's options as sorted `(name, value)` pairs (none for `fs_cbf`)."""
+        src = self.volume_source
+        return src.options if isinstance(src, EstimatedVolume) else ()
+
+    @property
+    def fs_cbf(self) -> AbstractBarrier | None:
+        """The given FS-CBF, or None where the volume is estimated."""
+        src = self.volume_source
+        return src.barrier if isinstance(src, GivenVolume) else None
 
     def _volume(
         self, t: Array, x: Array, env: Any, basis: Array | None = None
@@ -482,23 +625,10 @@ class FSCBFQP(AbstractFilter):
         P = self.constraints(t, x, env)
         ball = None
         if basis is not None:  # one LP (warm-started on `basis`): the margin, and the
-            # ellipsoid's start in place of its phase I (which takes it without gradient;
-            # the reported radius keeps its own)
+            # start of a source that takes it (the ellipsoid, in place of its phase I,
+            # without gradient; the reported radius keeps its own)
             ball = chebyshev_ball(P, basis=basis)
-        if self.fs_cbf is not None:
-            vals = self.fs_cbf.values(self.dynamics, t, x, env)
-            if vals.shape != (1,):
-                raise ValueError(
-                    f"`fs_cbf` must be one barrier (one member); "
-                    f"{type(self.fs_cbf).__name__} has {vals.shape[0]}."
-                )
-            Vc = vals[0]
-            status = jnp.where(jnp.isfinite(Vc), GeometryStatus.OK, GeometryStatus.BAD_INPUT)
-            return Vc, (status.astype(jnp.int32), P, ball)
-        if ball is not None and self.method == "ellipsoid":
-            r = VolumeResult(*ellipsoid_volume(P.padded(1), ball=ball))
-        else:
-            r = volume_result(P, self.method, **dict(self.volume_options))
+        r = self.volume_source(self.dynamics, t, x, env, P, ball)
         return r.volume, (r.status, P, ball)
 
     def volume(self, t: Array, x: Array, env: Any = None) -> tuple[Array, Array]:
@@ -538,8 +668,8 @@ class FSCBFQP(AbstractFilter):
         dtype = P.A.dtype
         N, m = P.A.shape
         eps = jnp.asarray(self.epsilon, dtype=dtype)
-        # a given FS-CBF's row acts at any sign of V_c; an estimated volume's needs V > 0
-        positive = True if self.fs_cbf is not None else V > 0
+        # a signed source's row (a given FS-CBF) acts at any sign; a volume's needs V > 0
+        positive = True if self.volume_source.signed else V > 0
         ok = (vstatus == GeometryStatus.OK) & positive & jnp.isfinite(drift)
         ok = ok & jnp.all(jnp.isfinite(lgv))
         V_safe = jnp.where(ok, V, 1.0)

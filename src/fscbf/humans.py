@@ -34,18 +34,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._linalg import unit_and_norm
 from .dynamics import AbstractDynamics
 from .scene import Env, Group
 
 __all__ = ["Crowd", "SocialForce"]
-
-
-def _unit(v: Array) -> tuple[Array, Array]:
-    """`v / |v|` (0 where `v = 0`) and `|v|`, along the last axis."""
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    pos = n2 > 0
-    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
-    return jnp.where(pos, v / n, 0.0), jnp.where(pos, n, 0.0)[..., 0]
 
 
 class SocialForce(eqx.Module):
@@ -94,7 +87,7 @@ class SocialForce(eqx.Module):
         r"""Pairwise forces $w_{ab} f_{ab}$: `pos, vel, e: (K, 2)` -> `(K, K, 2)`
         (force on `a` from `b`; zero on the diagonal)."""
         k = pos.shape[0]
-        _, speed = _unit(vel)  # no sqrt(0): a standing agent keeps forward mode finite
+        _, speed = unit_and_norm(vel)  # no sqrt(0): a standing agent keeps forward mode finite
         r = pos[:, None, :] - pos[None, :, :]
         off = ~jnp.eye(k, dtype=bool)
         # a safe dummy on the diagonal keeps the gradient finite (and unused)
@@ -111,7 +104,7 @@ class SocialForce(eqx.Module):
     def forces(self, pos: Array, vel: Array, goals: Array, desired_speed: Array) -> Array:
         """The social force on every agent: `pos, vel, goals: (K, 2)`,
         `desired_speed: (K,)` -> `(K, 2)` (m/s^2)."""
-        e, _ = _unit(goals - pos)
+        e, _ = unit_and_norm(goals - pos)
         drive = (desired_speed[:, None] * e - vel) / self.tau
         return drive + jnp.sum(self.repulsion(pos, vel, e), axis=1)
 
@@ -121,7 +114,7 @@ class SocialForce(eqx.Module):
         """One semi-implicit Euler step of every agent: returns `(pos+, vel+)`, `(K, 2)`."""
         w = vel + dt * self.forces(pos, vel, goals, desired_speed)
         cap = self.max_speed_factor * desired_speed
-        _, speed = _unit(w)
+        _, speed = unit_and_norm(w)
         w = w * jnp.minimum(1.0, cap / jnp.maximum(speed, 1e-300))[:, None]
         arrived = jnp.sqrt(jnp.sum((goals - pos) ** 2, axis=-1)) < self.goal_radius
         v = jnp.where(arrived[:, None], 0.0, w)
@@ -189,7 +182,7 @@ class Crowd(eqx.Module):
                 f"`positions` must have shape {self.goals.shape} like `goals`; got "
                 f"{positions.shape}."
             )
-        e, _ = _unit(self.goals - positions)
+        e, _ = unit_and_norm(self.goals - positions)
         v = self.desired_speed if speed is None else jnp.full_like(self.desired_speed, speed)
         return Env(t0, **{self.group: Group(positions, v[:, None] * e)})
 

@@ -6,13 +6,55 @@ The feasible control space of many CBFs plus input bounds (paper eq. (10)) is a
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-__all__ = ["Box", "Polytope", "concatenate", "input_polytope"]
+__all__ = [
+    "INPUT",
+    "Box",
+    "Polytope",
+    "RowLabel",
+    "concatenate",
+    "input_polytope",
+    "input_row_labels",
+]
+
+#: the family name of the input set's rows in a :class:`RowLabel`
+INPUT = "input"
+
+
+@dataclasses.dataclass(frozen=True)
+class RowLabel:
+    """Which part of a problem produced one row of the feasible polytope `U_c`.
+
+    - `family`: the name of the barrier family (:attr:`fscbf.HOCBF.label`, e.g. `"hits"`,
+      `"humans"`, `"speed"`), or :data:`INPUT` for a row of the input set;
+    - `member`: the member of the family (`0..K-1`), or the row's index in the input set;
+    - `kind`: what the row bounds, where the family says (e.g. `"<= max"` of a speed
+      limit, `"a <= max"` of the input box), else `""`.
+
+    `str(label)` is the row's name: `"humans 3"`, `"speed <= max"`, and for an input row
+    its `kind` alone (`"a <= max"`).
+    """
+
+    family: str
+    member: int
+    kind: str = ""
+
+    @property
+    def is_input(self) -> bool:
+        """Whether the row is one of the input set's."""
+        return self.family == INPUT
+
+    def __str__(self) -> str:
+        if self.is_input:
+            return self.kind or f"{INPUT} {self.member}"
+        return f"{self.family} {self.kind or self.member}"
 
 
 def _is_concrete(*xs: object) -> bool:
@@ -117,6 +159,10 @@ class Polytope(eqx.Module):
         return Polytope(A, b, self.mask)
 
 
+#: the sides of a box in its row order: upper bounds (`u_j <= hi_j`) first, then lower
+_BOX_SIDES = ("max", "min")
+
+
 class Box(eqx.Module):
     """The box `lo <= u <= hi` (asymmetric bounds allowed).
 
@@ -124,12 +170,15 @@ class Box(eqx.Module):
 
     - `lo`: `(m,)` lower bounds.
     - `hi`: `(m,)` upper bounds, `hi > lo` elementwise.
+    - `names`: the inputs' names for the rows' labels (static), e.g. `("a", "omega")`;
+      default `("u[0]", ..., "u[m-1]")`.
     """
 
     lo: Array
     hi: Array
+    names: tuple[str, ...] | None = eqx.field(static=True)
 
-    def __init__(self, lo: Array, hi: Array):
+    def __init__(self, lo: Array, hi: Array, names: tuple[str, ...] | None = None):
         lo = jnp.asarray(lo, dtype=jnp.result_type(float))
         hi = jnp.asarray(hi, dtype=jnp.result_type(float))
         if lo.ndim != 1 or lo.shape != hi.shape:
@@ -146,17 +195,39 @@ class Box(eqx.Module):
                     f"Box bounds are inverted or empty: need `lo < hi` elementwise; "
                     f"got lo={lo_np}, hi={hi_np}."
                 )
+        if names is not None:
+            names = tuple(names)
+            if len(names) != lo.shape[0] or not all(isinstance(n, str) for n in names):
+                raise ValueError(
+                    f"`names` must be {lo.shape[0]} strings, one per input; got {names!r}."
+                )
         self.lo = lo
         self.hi = hi
+        self.names = names
 
     @property
     def dim(self) -> int:
         return self.lo.shape[0]
 
-    def as_polytope(self) -> Polytope:
-        """Rows `[I; -I] u <= [hi; -lo]`: `2m` rows, upper bounds first."""
+    def _sides(self) -> dict[str, tuple[Array, Array]]:
         eye = jnp.eye(self.dim, dtype=self.lo.dtype)
-        return Polytope(jnp.concatenate([eye, -eye]), jnp.concatenate([self.hi, -self.lo]))
+        return {"max": (eye, self.hi), "min": (-eye, -self.lo)}
+
+    def as_polytope(self) -> Polytope:
+        """Rows `[I; -I] u <= [hi; -lo]`: `2m` rows, upper bounds first (the order of
+        :meth:`row_labels`)."""
+        sides = self._sides()
+        A = jnp.concatenate([sides[s][0] for s in _BOX_SIDES])
+        b = jnp.concatenate([sides[s][1] for s in _BOX_SIDES])
+        return Polytope(A, b)
+
+    def row_labels(self) -> tuple[RowLabel, ...]:
+        """The labels of :meth:`as_polytope`'s `2m` rows, in its order:
+        `RowLabel("input", i, "a <= max")`, ..., then the `">= min"` rows."""
+        names = self.names or tuple(f"u[{j}]" for j in range(self.dim))
+        signs = {"max": "<=", "min": ">="}
+        kinds = [f"{n} {signs[s]} {s}" for s in _BOX_SIDES for n in names]
+        return tuple(RowLabel(INPUT, i, k) for i, k in enumerate(kinds))
 
     def contains(self, u: Array, tol: float = 0.0) -> Array:
         return jnp.all((u >= self.lo - tol) & (u <= self.hi + tol))
@@ -177,6 +248,14 @@ def input_polytope(input_set: Box | Polytope) -> Polytope:
     raise TypeError(
         f"`input_set` must be a fscbf.Box or fscbf.Polytope; got {type(input_set).__name__}."
     )
+
+
+def input_row_labels(input_set: Box | Polytope) -> tuple[RowLabel, ...]:
+    """The labels of :func:`input_polytope`'s rows, in its order: a box's own
+    (:meth:`Box.row_labels`), or `RowLabel("input", i)` per row of a polytope."""
+    if isinstance(input_set, Box):
+        return input_set.row_labels()
+    return tuple(RowLabel(INPUT, i) for i in range(input_polytope(input_set).num_rows))
 
 
 def concatenate(*polytopes: Polytope) -> Polytope:

@@ -68,12 +68,19 @@ __all__ = [
     "interpolate",
     "interval",
     "load_tables",
+    "min_nodes",
     "refine",
     "save_tables",
 ]
 
 #: hj-reachability's accuracy presets (upwind scheme and Runge-Kutta order)
 ACCURACIES = ("low", "medium", "high", "very_high")
+
+
+def min_nodes(periodic: bool) -> int:
+    """The fewest nodes a grid axis may have: 2 (a periodic axis 3, so that its ends are
+    not neighbours of each other only)."""
+    return 3 if periodic else 2
 
 
 # ---------------------------------------------------------------- grids and tables
@@ -119,7 +126,7 @@ class Grid(eqx.Module):
                     f"Grid: axis {i} needs finite `lo` < `hi`; got lo={lo_f[i]}, hi={hi_f[i]}."
                 )
             k = shape[i]
-            least = 3 if periodic[i] else 2
+            least = min_nodes(periodic[i])
             if isinstance(k, bool) or int(k) != k or k < least:
                 raise ValueError(f"Grid: `shape[{i}]` must be an integer >= {least}; got {k!r}.")
         self.lo, self.hi = lo_f, hi_f

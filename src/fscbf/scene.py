@@ -130,8 +130,3 @@ def group_of(env: object, name: str) -> Group:
             f"{type(env).__name__}; pass `env=fscbf.Env(t, {name}=fscbf.Group(...))`."
         )
     return env[name]
-
-
-def extrapolate(group: Group, t: Array, t_env: Array) -> Array:
-    """Positions at time `t` at constant velocity: `(K, 2)`."""
-    return group.positions + group.velocities * (t - t_env)

@@ -13,6 +13,9 @@ position from the dynamics (`dynamics.position(x)`).
   :class:`StateBounds` (`_shapes.py`);
 - HOCBF rows of any relative degree: :class:`HOCBF`, :func:`hocbf_rows`,
   :func:`relative_degree` (`_hocbf.py`).
+
+Each family labels its own rows (:meth:`HOCBF.row_labels`); the labels of all rows of
+`U_c` are :func:`fscbf.constraints.feasible_row_labels`.
 """
 
 from ._base import AbstractBarrier as AbstractBarrier

@@ -35,6 +35,13 @@ class AbstractBarrier(eqx.Module):
     - `value(theta_k, t, x, env, dynamics) -> ()`: member `k`'s `h` at time `t: ()`, state
       `x: (n,)` (read the robot's position as `dynamics.position(x)`);
     - `active(env) -> (K,)` bool: which members' rows take part (default all).
+
+    and may give, for the rows' labels (:func:`fscbf.constraints.feasible_row_labels`):
+
+    - `label() -> str`: the family's name (default the class name in lower case; a scene
+      group's shape names itself after the group);
+    - `member_kind(k) -> str`: what member `k`'s row bounds (default `""`: the member is
+      named by its index).
     """
 
     @abc.abstractmethod
@@ -48,6 +55,14 @@ class AbstractBarrier(eqx.Module):
     def active(self, env: Any) -> Array:
         """Which members take part: `(K,)` bool; default all."""
         return jnp.ones(self.size(env), dtype=bool)
+
+    def label(self) -> str:
+        """The family's name in row labels; default the class name in lower case."""
+        return type(self).__name__.lower()
+
+    def member_kind(self, k: int) -> str:
+        """What member `k`'s row bounds, for its label; default `""` (named by `k`)."""
+        return ""
 
     def size(self, env: Any) -> int:
         """`K`, the number of members (static: it is an array shape)."""
@@ -75,3 +90,8 @@ class Barrier(AbstractBarrier):
 
     def value(self, theta: Any, t: Array, x: Array, env: Any, dynamics: AbstractDynamics) -> Array:
         return self.fn(t, x, env)
+
+    def label(self) -> str:
+        """The wrapped function's name (`"barrier"` for a lambda)."""
+        name = getattr(self.fn, "__name__", "")
+        return name if name.isidentifier() else "barrier"

@@ -27,7 +27,7 @@ import numpy as np
 from jax import Array
 
 from ..dynamics import AbstractDynamics
-from ..polytope import Polytope
+from ..polytope import Polytope, RowLabel
 from ._base import AbstractBarrier, Barrier
 from ._class_k import AbstractClassK, Linear, as_class_k
 
@@ -111,6 +111,9 @@ class HOCBF(eqx.Module):
       degree, shared by every member. A number means the linear function `gain * h`; a
       callable is used as is. `HOCBF(h, (2.0, 6.0))` is the paper's $\alpha_1(h) = 2h$,
       $\alpha_2(h) = 6h$.
+    - `name`: the family's name in the rows' labels (static; :meth:`row_labels`, the
+      conflicts a filter names); default the barrier's own (:meth:`AbstractBarrier.label`:
+      a scene group's name, e.g. `"humans"`).
 
     Use :meth:`HOCBF.detect` to take `r` from the dynamics, and :meth:`check` to verify a
     given `r` before a rollout.
@@ -118,20 +121,41 @@ class HOCBF(eqx.Module):
 
     barrier: AbstractBarrier
     alphas: tuple[AbstractClassK, ...]
+    name: str | None = eqx.field(default=None, static=True)
 
-    def __init__(self, barrier: AbstractBarrier | Callable, alphas: Sequence[Any] | float):
+    def __init__(
+        self,
+        barrier: AbstractBarrier | Callable,
+        alphas: Sequence[Any] | float,
+        name: str | None = None,
+    ):
         barrier = _as_barrier(barrier)
         if not isinstance(alphas, Sequence):
             alphas = (alphas,)
         if len(alphas) < 1:
             raise ValueError("`alphas` must hold at least one class-K function (degree >= 1).")
+        if name is not None and not (isinstance(name, str) and name):
+            raise ValueError(f"`name` must be a non-empty string or None; got {name!r}.")
         self.barrier = barrier
         self.alphas = tuple(as_class_k(a, k) for k, a in enumerate(alphas))
+        self.name = name
 
     @property
     def degree(self) -> int:
         """The relative degree `r` this HOCBF is built for."""
         return len(self.alphas)
+
+    @property
+    def label(self) -> str:
+        """The family's name in row labels: `name`, else the barrier's `label()`."""
+        return self.name if self.name is not None else self.barrier.label()
+
+    def row_labels(self, env: Any) -> tuple[RowLabel, ...]:
+        """The labels of :meth:`rows`' `K` rows, member by member (`K` as `rows` takes
+        it, the barrier's `size(env)`): `RowLabel(self.label, k, barrier.member_kind(k))`.
+        A subclass that writes its rows another way writes its labels beside them."""
+        bar = self.barrier
+        return tuple(RowLabel(self.label, k, bar.member_kind(k)) for k in range(bar.size(env)))
 
     @classmethod
     def detect(

@@ -114,6 +114,10 @@ class GroupCircle(AbstractBarrier):
     def active(self, env: Any) -> Array:
         return group_of(env, self.group).active
 
+    def label(self) -> str:
+        """The group's name (e.g. `"humans"`)."""
+        return self.group
+
 
 class Halfspace(AbstractBarrier):
     r"""Walls: $h_k = n_k \cdot p - o_k$, safe on the side `n_k . p >= o_k`.
@@ -173,3 +177,11 @@ class StateBounds(AbstractBarrier):
     def value(self, theta: Any, t: Array, x: Array, env: Any, dynamics: AbstractDynamics) -> Array:
         sign, bound = theta
         return sign * (x[self.index] - bound)
+
+    def label(self) -> str:
+        """`"x[i]"`, the bounded coordinate (name the HOCBF, e.g. `"speed"`, for more)."""
+        return f"x[{self.index}]"
+
+    def member_kind(self, k: int) -> str:
+        """`">= min"` (member 0, the lower bound) or `"<= max"` (member 1)."""
+        return (">= min", "<= max")[k]

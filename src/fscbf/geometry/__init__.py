@@ -4,7 +4,8 @@ and compatibility diagnostics (paper section IV-C/D). One method per file.
 `volume(P, method, **options)` and `volume_result` dispatch through a registry of
 :class:`Estimator` objects: `estimator(name)` returns one, with its `name`, whether it is
 `differentiable` (Monte Carlo is not), the dimensions `dims` it supports (exact: m = 1,
-2, 3), its accepted `options` and the `required` ones; `METHODS` lists the names.
+2, 3), its accepted `options`, the `required` ones and whether it `takes_ball` (a
+warm-start Chebyshev ball: the ellipsoid); `METHODS` lists the names.
 """
 
 from ._chebyshev import ChebyshevBall as ChebyshevBall

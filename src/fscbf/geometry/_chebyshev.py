@@ -13,6 +13,7 @@ active set is chosen without gradient; the solve on it is differentiated.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -165,3 +166,42 @@ def sampling_box(P: Polytope, rows: Rows, box: Box | None) -> tuple[Array, Array
         raise ValueError(f"`box` must be {m}-dimensional to match `P.A` {P.A.shape}.")
     status = status_of(rows.bad, rows.empty_zero_row)
     return box.lo.astype(rows.a.dtype), box.hi.astype(rows.a.dtype), status
+
+
+class SamplingRegion(NamedTuple):
+    """What Monte Carlo and the smooth quadrature share before they integrate: the
+    rescaled polytope's clean `rows` and scale `s` (:func:`~._status.rescaled`), the box
+    `lo, hi` of the rescaled space with its `status`, whether it can be integrated (`ok`),
+    whether the Chebyshev ball found it flat (`flat`, a `DEGENERATE` verdict), and whether
+    the box was `given`."""
+
+    rows: Rows
+    s: Array
+    lo: Array
+    hi: Array
+    status: Array
+    ok: Array
+    flat: Array
+    given: bool
+
+    def verdict(self, nothing_inside: Array) -> Array:
+        """The status once integrated: thin (flat, or `nothing_inside` an open box) is
+        `EMPTY` with a given box (all there is to go on), else `DEGENERATE`."""
+        thin = self.flat | (self.ok & nothing_inside)
+        empty = GeometryStatus.EMPTY if self.given else GeometryStatus.DEGENERATE
+        return jnp.where(thin, empty, self.status)
+
+
+def sampling_region(P: Polytope, box: Box | None) -> SamplingRegion:
+    """The :class:`SamplingRegion` of `P` in `box` (default the bounding box of `P`; a
+    given box is rescaled with `P`)."""
+    P, s = rescaled(P)
+    rows = clean_rows(P)
+    given = box is not None
+    if box is not None:
+        box = Box(box.lo / s, box.hi / s)
+    lo, hi, status = sampling_box(P, rows, box)
+    ok = status == GeometryStatus.OK
+    flat = status == GeometryStatus.DEGENERATE  # the Chebyshev ball's verdict
+    ok = ok & ~flat
+    return SamplingRegion(rows, s, lo, hi, status, ok, flat, given)

@@ -18,8 +18,8 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Box, Polytope
-from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows, finish, rescaled
+from ._chebyshev import sampling_region
+from ._status import finish
 
 MESSAGE = (
     'volume(..., method="monte_carlo") was differentiated: its estimate is piecewise '
@@ -51,17 +51,10 @@ def monte_carlo_volume(
     With the default box, the Chebyshev ball decides `EMPTY` and `DEGENERATE` (a radius
     within `flat_tol`), and no sample inside also gives `DEGENERATE` (volume 0: nonempty,
     no interior the samples resolve). With a given `box`, no sample inside gives `EMPTY`."""
-    P, s = rescaled(P)
-    rows = clean_rows(P)
-    m = P.A.shape[1]
-    given = box is not None
-    if box is not None:
-        box = Box(box.lo / s, box.hi / s)
-    lo, hi, status = sampling_box(P, rows, box)
-    ok = status == GeometryStatus.OK
-    flat = status == GeometryStatus.DEGENERATE  # the Chebyshev ball's verdict
-    ok = ok & ~flat
-    lo_s, hi_s = jnp.where(ok, lo, 0.0), jnp.where(ok, hi, 1.0)
+    region = sampling_region(P, box)
+    rows, s, ok = region.rows, region.s, region.ok
+    m = rows.a.shape[1]
+    lo_s, hi_s = jnp.where(ok, region.lo, 0.0), jnp.where(ok, region.hi, 1.0)
     u = jax.random.uniform(key, (samples, m), dtype=rows.a.dtype)
     pts = lo_s[None, :] + (hi_s - lo_s)[None, :] * u
     inside = jnp.all((pts @ rows.a.T <= rows.b[None, :]) | ~rows.live[None, :], axis=1)
@@ -69,8 +62,6 @@ def monte_carlo_volume(
     box_vol = jnp.prod(hi_s - lo_s) * s**m
     v = box_vol * q
     se = box_vol * jnp.sqrt(q * (1 - q) / samples)
-    thin = flat | (ok & (q == 0))
-    status = jnp.where(thin, GeometryStatus.EMPTY if given else GeometryStatus.DEGENERATE, status)
-    v, status = finish(v, status, keep=ok)
+    v, status = finish(v, region.verdict(q == 0), keep=ok)
     v = _refuse_derivative(rows.a, rows.b, jax.lax.stop_gradient(v))
     return v, jax.lax.stop_gradient(jnp.where(ok, se, 0.0)), status

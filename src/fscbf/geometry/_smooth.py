@@ -23,8 +23,8 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..polytope import Box, Polytope
-from ._chebyshev import sampling_box
-from ._status import GeometryStatus, clean_rows, finish, rescaled
+from ._chebyshev import sampling_region
+from ._status import finish
 
 DEFAULT_RESOLUTION = {1: 512, 2: 96, 3: 32}
 
@@ -52,19 +52,12 @@ def smooth_volume(
     `DEGENERATE` (a radius within `flat_tol`), and `V_s = 0` (no node inside) also gives
     `DEGENERATE`: nonempty, no interior at this resolution. With a given `box`, `V_s = 0`
     is all there is to go on, and gives `EMPTY`."""
-    P, s = rescaled(P)
-    rows = clean_rows(P)
-    m = P.A.shape[1]
+    region = sampling_region(P, box)
+    rows, s, ok = region.rows, region.s, region.ok
+    m = rows.a.shape[1]
     G = resolution or DEFAULT_RESOLUTION.get(m, 8)
-    given = box is not None
-    if box is not None:
-        box = Box(box.lo / s, box.hi / s)
-    lo, hi, status = sampling_box(P, rows, box)
-    ok = status == GeometryStatus.OK
-    flat = status == GeometryStatus.DEGENERATE  # the Chebyshev ball's verdict
-    ok = ok & ~flat
-    lo = jax.lax.stop_gradient(jnp.where(ok, lo, 0.0))
-    hi = jax.lax.stop_gradient(jnp.where(ok, hi, 1.0))
+    lo = jax.lax.stop_gradient(jnp.where(ok, region.lo, 0.0))
+    hi = jax.lax.stop_gradient(jnp.where(ok, region.hi, 1.0))
     k = 50.0 / jnp.max(hi - lo) if sharpness is None else s * jnp.asarray(sharpness, rows.a.dtype)
     # midpoint nodes, one axis at a time
     frac = (jnp.arange(G, dtype=rows.a.dtype) + 0.5) / G
@@ -74,6 +67,4 @@ def smooth_volume(
     Hs = jnp.where(rows.live[None, :], _step(y, k, step), 1.0)
     cell = jnp.prod(hi - lo) / G**m
     v = cell * jnp.sum(jnp.prod(Hs, axis=1)) * s**m
-    thin = flat | (ok & (v <= 0))
-    status = jnp.where(thin, GeometryStatus.EMPTY if given else GeometryStatus.DEGENERATE, status)
-    return finish(v, status, keep=ok)
+    return finish(v, region.verdict(v <= 0), keep=ok)

@@ -1,7 +1,8 @@
 """`volume(P, method)`: one entry point for the five estimators, and their registry.
 
 Each estimator is an :class:`Estimator` that knows its name, whether its gradient is
-informative, the control dimensions it supports and the options it accepts;
+informative, the control dimensions it supports, the options it accepts and whether it
+takes a warm-start Chebyshev ball;
 :func:`estimator` looks one up by name. :func:`volume_result` checks the method and
 its options there, before anything is traced or computed.
 """
@@ -19,7 +20,7 @@ import equinox as eqx
 from jax import Array
 
 from ..polytope import Polytope
-from ._chebyshev import chebyshev_volume
+from ._chebyshev import ChebyshevBall, chebyshev_volume
 from ._ellipsoid import ellipsoid_volume
 from ._exact import DIMS as EXACT_DIMS
 from ._exact import exact_volume
@@ -46,8 +47,12 @@ class Estimator:
     - `dims`: the control dimensions `m` it supports, `None` for any;
     - `options`: the keyword options it accepts;
     - `required`: those of `options` that must be given, and not as `None`;
-    - `fn`: `fn(P, **options) -> VolumeResult`, unchecked (use the estimator itself,
-      `estimator(P, **options)`, or :func:`volume_result`).
+    - `takes_ball`: whether it also accepts `ball=`, a :class:`~fscbf.ChebyshevBall` of
+      `P`, as its start in place of its own phase I (the ellipsoid; the FS-CBF-QP passes
+      the ball of its margin LP). Not one of `options`: :func:`volume` refuses it;
+    - `fn`: `fn(P, **options) -> VolumeResult` (and `ball=` where `takes_ball`),
+      unchecked (use the estimator itself, `estimator(P, **options)`, or
+      :func:`volume_result`).
     """
 
     name: str
@@ -55,6 +60,7 @@ class Estimator:
     dims: tuple[int, ...] | None
     options: frozenset[str]
     required: tuple[str, ...]
+    takes_ball: bool
     fn: Callable[..., VolumeResult] = dataclasses.field(repr=False, compare=False)
 
     def supports(self, m: int) -> bool:
@@ -84,10 +90,19 @@ class Estimator:
                 f"{call} supports m = {ms} controls; got m = {m}. Use method={use} for m = {m}."
             )
 
-    def __call__(self, P: Polytope, **options: Any) -> VolumeResult:
-        """The checked estimate of `P`'s volume (unjitted; :func:`volume_result` jits)."""
+    def __call__(
+        self, P: Polytope, *, ball: ChebyshevBall | None = None, **options: Any
+    ) -> VolumeResult:
+        """The checked estimate of `P`'s volume (unjitted; :func:`volume_result` jits).
+
+        `ball`: a warm start for an estimator that `takes_ball` (`TypeError` for others).
+        """
         self.check(options, P.A.shape[1])
-        return self.fn(P, **options)
+        if ball is None:
+            return self.fn(P, **options)
+        if not self.takes_ball:
+            raise TypeError(f'volume(..., method="{self.name}") takes no warm-start `ball`.')
+        return self.fn(P, ball=ball, **options)
 
 
 def _register(
@@ -100,8 +115,9 @@ def _register(
 ) -> Estimator:
     """An :class:`Estimator` around `raw(P, **options)`, which returns `(volume, status)`
     or, with a standard error, `(volume, stderr, status)`; its options are `raw`'s
-    keyword parameters."""
-    options = frozenset(inspect.signature(raw).parameters) - {"P"}
+    keyword parameters but `ball`, whose presence says that it `takes_ball`."""
+    params = frozenset(inspect.signature(raw).parameters)
+    options = params - {"P", "ball"}
 
     @functools.wraps(raw)
     def fn(P: Polytope, **opts: Any) -> VolumeResult:
@@ -111,12 +127,7 @@ def _register(
             return VolumeResult(v, st, se)
         return VolumeResult(*out)
 
-    return Estimator(name, differentiable, dims, options, required, fn)
-
-
-def _ellipsoid(P: Polytope) -> tuple[Array, Array]:
-    # the registry's ellipsoid takes no options (`ball` is the FS filter's own seam)
-    return ellipsoid_volume(P)
+    return Estimator(name, differentiable, dims, options, required, "ball" in params, fn)
 
 
 #: the estimators by name (read-only), in the order of :data:`METHODS`
@@ -127,7 +138,7 @@ ESTIMATORS: Mapping[str, Estimator] = types.MappingProxyType(
             _register("exact", exact_volume, dims=EXACT_DIMS),
             _register("monte_carlo", monte_carlo_volume, differentiable=False, required=("key",)),
             _register("chebyshev", chebyshev_volume),
-            _register("ellipsoid", _ellipsoid),
+            _register("ellipsoid", ellipsoid_volume),
             _register("smooth", smooth_volume),
         )
     }

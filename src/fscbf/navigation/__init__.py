@@ -16,6 +16,10 @@ simplified waypoints, raising :class:`PlanningError` for an unusable start or go
 :class:`WallField` wall repulsion (:func:`wall_field`); both advance along routes by one
 rule (:func:`advance`; :class:`Route` is one follower's route, progress in the scene).
 :func:`clearance` measures the exact distance from points to occupied cells (metrics).
+:class:`SafetyFilterSpec` is the robot's safety filter as data (the dynamic unicycle, the
+walls', humans' and speed limits' barrier families, the registered filter, the
+:class:`Fallback` policy), from which the hospital study and the ROS 2 node both build
+theirs; :func:`safety_filter` makes a registered filter from its options.
 """
 
 from ._clearance import clearance as clearance
@@ -34,15 +38,25 @@ from ._raycast import RayHits as RayHits
 from ._raycast import cast_rays as cast_rays
 from ._route import Route as Route
 from ._route import advance as advance
+from ._safety_filter import FILTER_OPTIONS as FILTER_OPTIONS
+from ._safety_filter import HITS as HITS
+from ._safety_filter import HUMANS as HUMANS
+from ._safety_filter import Fallback as Fallback
+from ._safety_filter import SafetyFilterSpec as SafetyFilterSpec
+from ._safety_filter import safety_filter as safety_filter
 from ._sensor import RangeSensor as RangeSensor
 from ._walkers import Walkers as Walkers
 from ._walkers import WallField as WallField
 from ._walkers import wall_field as wall_field
 
 __all__ = [
+    "FILTER_OPTIONS",
     "FLOOR_PLAN_POINTS",
+    "HITS",
+    "HUMANS",
     "ROS_UNKNOWN_GREY",
     "Costmap",
+    "Fallback",
     "MapError",
     "OccupancyMap",
     "Path",
@@ -50,6 +64,7 @@ __all__ = [
     "RangeSensor",
     "RayHits",
     "Route",
+    "SafetyFilterSpec",
     "Walkers",
     "WallField",
     "advance",
@@ -59,5 +74,6 @@ __all__ = [
     "floor_plan",
     "load_map",
     "plan",
+    "safety_filter",
     "wall_field",
 ]

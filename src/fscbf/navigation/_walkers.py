@@ -32,10 +32,8 @@ from jax import Array
 from scipy import ndimage
 
 from .._interrupt import checkpoint
-from ..humans import (
-    SocialForce,
-    _unit,  # the social force model's safe unit vector, shared
-)
+from .._linalg import unit_and_norm
+from ..humans import SocialForce
 from ..scene import Env, Group
 from ._map import OccupancyMap
 from ._planner import PlanningError, costmap, plan
@@ -106,7 +104,7 @@ class WallField(eqx.Module):
         """`(K,)` distance (m) from `pos: (K, 2)` to the obstacle point of its cell (see
         :meth:`repulsion`); 0 outside free cells."""
         v, valid = self.offset(pos)
-        return jnp.where(valid, _unit(v)[1], 0.0)
+        return jnp.where(valid, unit_and_norm(v)[1], 0.0)
 
     def repulsion(self, pos: Array) -> Array:
         r"""The wall force $-\nabla U$ (m/s^2, per unit mass) on points `pos: (K, 2)` (m):
@@ -119,7 +117,7 @@ class WallField(eqx.Module):
         there; see :class:`Walkers`). Pure JAX: jit/vmap/grad-compatible.
         """
         v, valid = self.offset(pos)
-        e, d = _unit(v)
+        e, d = unit_and_norm(v)
         mag = (self.u0 / self.r) * jnp.exp(-d / self.r)
         return jnp.where((valid & (d > 0))[:, None], mag[:, None] * e, 0.0)
 
@@ -304,7 +302,7 @@ class Walkers(eqx.Module):
             raise ValueError(f"`positions` must have shape ({self.size}, 2); got {pos.shape}.")
         index, walking = self._advance(pos, jnp.zeros(self.size, dtype=jnp.int32))
         target = self._targets(index)
-        e, _ = _unit(target - pos)
+        e, _ = unit_and_norm(target - pos)
         s = self.desired_speed if speed is None else jnp.full_like(self.desired_speed, speed)
         v = jnp.where(walking[:, None], s[:, None] * e, 0.0)
         return Env(
@@ -335,7 +333,7 @@ class Walkers(eqx.Module):
         force = self.model.forces(pos, vel, target, self.desired_speed)
         w = vel + dt * (force + self.walls.repulsion(pos))
         cap = self.model.max_speed_factor * self.desired_speed
-        _, speed = _unit(w)
+        _, speed = unit_and_norm(w)
         w = w * jnp.minimum(1.0, cap / jnp.maximum(speed, 1e-300))[:, None]
         v = jnp.where(walking[:, None], w, 0.0)
         new = {

@@ -11,6 +11,7 @@ The nodes need the `[ros2]` extra (ROS 2's PyPI wheels: `pip install 'fscbf[ros2
 :class:`FilterParams`, :class:`CommandFilter` and :class:`World` do not.
 """
 
+from collections.abc import Sequence
 from typing import Any
 
 from ._core import OCCUPIED_THRESHOLD as OCCUPIED_THRESHOLD
@@ -38,6 +39,8 @@ __all__ = [
     "World",
     "polygon_vertices",
     "require",
+    "run_filter_node",
+    "run_sim_node",
     "scan_sectors",
 ]
 
@@ -53,6 +56,27 @@ def require() -> None:
             "fscbf.ros2's nodes need ROS 2's Python wheels: pip install 'fscbf[ros2]' "
             f"(no Debian ROS install needed); importing rclpy failed: {e}"
         ) from None
+
+
+def run_filter_node(args: list[str] | None = None, autostart: bool = True) -> None:
+    """Run the filter node until Ctrl-C or SIGTERM (what `fscbf ros2 filter` runs; ROS
+    arguments in `args`)."""
+    require()
+    from ._filter_node import main
+
+    main(args, autostart=autostart)
+
+
+def run_sim_node(
+    args: list[str] | None = None,
+    start: Sequence[float] | None = None,
+    goal: Sequence[float] | None = None,
+) -> None:
+    """Run the simulator node until Ctrl-C or SIGTERM (what `fscbf ros2 sim` runs)."""
+    require()
+    from ._sim_node import main
+
+    main(args, start=start, goal=goal)
 
 
 def __getattr__(name: str) -> Any:

@@ -15,7 +15,14 @@ and the acceleration bounds (what the motors can do) would be lost. The nominal
 `dt` the nominal commands' period, at most `1 / rate` (commands arriving faster never make
 the acceleration exceed its bounds). `v` is the last published speed
 (`velocity_feedback: open_loop`, as nav2's velocity_smoother; the default, since
-odometry's speed lags the command) or odometry's (`closed_loop`).
+odometry's speed lags the command) or odometry's (`closed_loop`). The robot, its barrier
+families and the filter are those of the hospital study, from one
+:class:`~fscbf.navigation.SafetyFilterSpec` (:func:`filter_spec`); every row of `U_c` is
+labelled by the family that produced it (`CommandFilter.row_labels`), so a conflict is
+named without a hand-kept list.
+
+The scene's inputs are source classes (:mod:`fscbf.ros2._sources`, as nav2's
+collision_monitor has its sources), each filling one scene group:
 
 **Obstacles** (group `"hits"`, one HOCBF row per sector, masked where nothing was seen):
 
@@ -42,10 +49,12 @@ range) is rejected (the method returns why) and the previous one stays in use. W
 odometry, the scan or the humans are older than `source_timeout`, or the nominal command
 older than `cmd_timeout`, the command is zero velocity with the reason (ages are taken on
 the receiving clock, `now`, not from header stamps). An infeasible step publishes the
-`on_infeasible` fallback: `brake` (full deceleration, `a = -v / dt` clipped to the input
-bounds, no turning) or `hold` (the last solved command's speed, reached within the input
-bounds, and turn rate, for at most `cmd_timeout` after it was solved; then `brake`). A stop
-forgets the commands so far (:meth:`CommandFilter.reset`).
+`on_infeasible` fallback, the rollout's policies (:class:`fscbf.navigation.Fallback` with
+`hold_timeout = cmd_timeout`): `brake` (full deceleration, `a = -v / dt` clipped to the
+input bounds, no turning: the dynamic unicycle's `brake`) or `hold` (the last solved
+command's speed, reached within the input bounds, and turn rate, for at most `cmd_timeout`
+after it was solved; then `brake`). A stop forgets the commands so far
+(:meth:`CommandFilter.reset`).
 """
 
 from __future__ import annotations
@@ -60,28 +69,34 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..barriers import HOCBF, GroupCircle, StateBounds
 from ..compiled import compile_step
-from ..controllers import CBFQP, FSCBFQP, StepStatus
-from ..dynamics import DynamicUnicycle
+from ..constraints import named_rows
+from ..controllers import StepStatus
 from ..geometry import GeometryStatus, chebyshev_ball, volume_result
-from ..navigation import OccupancyMap, cast_rays
-from ..polytope import Box, Polytope
+from ..navigation import SafetyFilterSpec
+from ..polytope import Polytope, RowLabel
 from ..scene import Env, Group
+from ..sim import Applied
 from ._params import FilterParams, ParameterError
+from ._sources import (
+    OCCUPIED_THRESHOLD,
+    HumansSource,
+    MapSource,
+    NoObstacles,
+    Reading,
+    ScanSource,
+    scan_sectors,
+)
 
 __all__ = [
     "OCCUPIED_THRESHOLD",
     "Command",
     "CommandFilter",
     "Level",
+    "filter_spec",
     "polygon_vertices",
     "scan_sectors",
 ]
-
-#: `OccupancyGrid` cells at or above this value are walls (map_server's 0.65)
-OCCUPIED_THRESHOLD = 65
-HITS, HUMANS = "hits", "humans"
 
 
 class Level(enum.IntEnum):
@@ -142,53 +157,6 @@ class Command:
     margin_status: str = ""
 
 
-def scan_sectors(
-    ranges: np.ndarray,
-    angle_min: float,
-    angle_increment: float,
-    range_min: float,
-    range_max: float,
-    sectors: int,
-    offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-) -> tuple[np.ndarray, np.ndarray]:
-    """The nearest return per sector of a `LaserScan`, in the robot's frame.
-
-    Beam `i` points at `angle_min + i angle_increment` in the scan's frame, which sits at
-    `offset = (x, y, yaw)` in the robot's frame (the laser's mounting). Each return is
-    moved into the robot's frame; sector `k` holds the returns whose bearing from the
-    robot's origin lies in `[2 pi k / S - pi / S, 2 pi k / S + pi / S)` (`S = sectors`),
-    and its nearest one (to the origin) is the sector's point. REP 117: `-inf` (too close
-    to measure) is a return at `range_min`; NaN, `+inf` and finite ranges outside
-    `[range_min, range_max]` are no return.
-
-    **Returns:** `points: (sectors, 2)` (m; zeros where none) and `seen: (sectors,)` bool.
-    """
-    r = np.asarray(ranges, dtype=float)
-    theta = angle_min + angle_increment * np.arange(r.size)
-    r = np.where(r == -np.inf, range_min, r)
-    valid = np.isfinite(r) & (r >= range_min) & (r <= range_max)
-    ox, oy, oyaw = offset
-    rv = np.where(valid, r, 0.0)
-    beam = np.stack([ox + rv * np.cos(theta + oyaw), oy + rv * np.sin(theta + oyaw)], axis=1)
-    dist = np.hypot(beam[:, 0], beam[:, 1])
-    width = 2 * math.pi / sectors
-    # sector k: bearings in [2 pi k / S - pi / S, 2 pi k / S + pi / S)
-    bearing = np.arctan2(beam[:, 1], beam[:, 0])
-    k = np.floor((bearing + width / 2) / width).astype(np.int64) % sectors
-    idx = np.flatnonzero(valid)
-    # by sector, then distance, then beam: the first of each sector is its nearest return
-    sel = idx[np.lexsort((idx, dist[idx], k[idx]))]
-    ks = k[sel]
-    first = np.ones(len(sel), bool)
-    first[1:] = ks[1:] != ks[:-1]
-    sel, ks = sel[first], ks[first]
-    pts = np.zeros((sectors, 2))
-    pts[ks] = beam[sel]
-    seen = np.zeros(sectors, bool)
-    seen[ks] = True
-    return pts, seen
-
-
 def yaw_of_quaternion(x: float, y: float, z: float, w: float) -> float | None:
     """The yaw (rad) of the rotation `(x, y, z, w)`, or None when it is not a unit
     quaternion (norm off 1 by more than 1e-3, or not finite)."""
@@ -227,20 +195,51 @@ def polygon_vertices(
     return V if len(V) >= 3 else np.zeros((0, 2))
 
 
+def filter_spec(params: FilterParams) -> SafetyFilterSpec:
+    """The robot's safety filter of the node's parameters: the one
+    :class:`~fscbf.navigation.SafetyFilterSpec` the hospital study builds its filter from
+    too (walls `obstacle_margin`, `obstacle_alphas`; humans `human_radius`,
+    `human_margin`, `human_alphas`; speed limits `[min_speed, max_speed]`; the filter
+    `controller` with the FS settings; `on_infeasible`)."""
+    p = params
+    return SafetyFilterSpec(
+        robot_radius=p.robot_radius,
+        input_lo=tuple(p.input_lo),
+        input_hi=tuple(p.input_hi),
+        max_speed=p.max_speed,
+        min_speed=p.min_speed,
+        speed_alpha=p.speed_alpha,
+        wall_margin=p.obstacle_margin,
+        wall_alphas=tuple(p.obstacle_alphas),
+        human_radius=p.human_radius,
+        human_margin=p.human_margin,
+        human_alphas=tuple(p.human_alphas),
+        controller=p.controller,
+        method=p.method,
+        alpha_v=p.alpha_v,
+        epsilon=p.epsilon,
+        penalty=p.penalty,
+        barrier=p.barrier,
+        on_infeasible=p.on_infeasible,
+    )
+
+
 class CommandFilter:
     """The filter node's logic for parameters `params` (see the module docstring).
 
-    Builds the robot (:class:`~fscbf.dynamics.DynamicUnicycle` with the input box), the
-    barriers (walls `HOCBF(GroupCircle("hits", robot_radius + obstacle_margin))`, humans
-    `HOCBF(GroupCircle("humans", robot_radius + human_radius + human_margin))`, the speed
-    limits `HOCBF(StateBounds(3, min_speed, max_speed))`), the filter
-    (:class:`~fscbf.CBFQP` or :class:`~fscbf.FSCBFQP`) and compiles its warm-started step
-    and the report's geometry once, here, so that no message waits for a compilation.
+    Builds the robot, the barriers and the filter from :func:`filter_spec` (the dynamic
+    unicycle in the input box; walls `HOCBF(GroupCircle("hits", robot_radius +
+    obstacle_margin))`, humans `HOCBF(GroupCircle("humans", robot_radius + human_radius +
+    human_margin))`, the speed limits `HOCBF(StateBounds(3, min_speed, max_speed))`; the
+    registered `controller`), the scene's sources (:mod:`fscbf.ros2._sources`: the walls'
+    `obstacles`, the `people`) and compiles the filter's warm-started step and the
+    report's geometry once, here, so that no message waits for a compilation.
 
     Inputs take `now` (s, the receiving clock) and return `None` when accepted, else the
     reason for rejecting the message. :meth:`command` is one filter step with the latest
     inputs; :meth:`watchdog` the stop when an input went stale; :meth:`measure` the
-    report's volume and margin.
+    report's volume and margin. `row_labels` names every row of `U_c` by the family that
+    produced it (:meth:`SafetyFilterSpec.row_labels`), `row_names` as reports print them.
     """
 
     def __init__(self, params: FilterParams):
@@ -248,71 +247,60 @@ class CommandFilter:
         self.dtype = jnp.float64 if p.precision == "float64" else jnp.float32
         if self.dtype == jnp.float64 and not jax.config.read("jax_enable_x64"):
             raise ParameterError(
-                "parameter 'precision' is float64, but JAX's x64 mode is off in this process: "
-                "`fscbf ros2 filter` turns it on; elsewhere call "
-                "jax.config.update('jax_enable_x64', True) first, or set precision: float32."
+                "FilterParams",
+                "precision",
+                "float64, but JAX's x64 mode is off in this process: `fscbf ros2 filter` "
+                "turns it on; elsewhere call jax.config.update('jax_enable_x64', True) first, "
+                "or set precision: float32.",
             )
         self.dt = 1.0 / p.rate
         dt_ = self.dtype
-        self.dynamics = DynamicUnicycle(
-            input_set=Box(jnp.asarray(p.input_lo, dt_), jnp.asarray(p.input_hi, dt_))
-        )
-        r = p.robot_radius
-        self.cbfs = (
-            HOCBF(GroupCircle(HITS, r + p.obstacle_margin), tuple(p.obstacle_alphas)),
-            HOCBF(GroupCircle(HUMANS, r + p.human_radius + p.human_margin), tuple(p.human_alphas)),
-            HOCBF(StateBounds(3, p.min_speed, p.max_speed), (p.speed_alpha,)),
-        )
-        if p.controller == "cbf-qp":
-            self.filter: CBFQP | FSCBFQP = CBFQP(self.dynamics, self.cbfs)
+        self.spec = spec = filter_spec(p)
+        self.dynamics = spec.dynamics(dt_)
+        self.cbfs = spec.barriers()
+        self.filter = spec.filter(self.dynamics, self.cbfs)  # the scene's own time dependence
+        # hold a solved command as long as a nominal command would be followed, then brake
+        self.fallback = spec.fallback(hold_timeout=p.cmd_timeout)
+        # the scene's sources, by the group each fills (the Env's groups)
+        if p.obstacle_source == "scan":
+            self.obstacles: ScanSource | MapSource | NoObstacles = ScanSource(p)
+        elif p.obstacle_source == "map":
+            self.obstacles = MapSource(p, dt_)
         else:
-            self.filter = FSCBFQP(
-                self.dynamics,
-                self.cbfs,
-                method=p.method,
-                alpha_v=p.alpha_v,
-                epsilon=p.epsilon,
-                penalty=p.penalty,
-                barrier=p.barrier,
-                env_rate=None,  # the scene's own time dependence: constant-velocity humans
-            )
-        self.row_names = (
-            # a scan's sectors are bearings in the robot's frame, the map's rays the world's
-            [f"wall {360.0 * k / p.sectors:g}deg" + (" world" if p.obstacle_source == "map" else "")
-             for k in range(p.sectors)]
-            + [f"human slot {j}" for j in range(p.max_humans)]
-            + ["speed >= min", "speed <= max", "a <= max", "omega <= max", "a >= min",
-               "omega >= min"]
-        )  # fmt: skip
-        x0 = np.zeros(4)
-        S, K = p.sectors, p.max_humans
+            self.obstacles = NoObstacles(p)
+        self.people = HumansSource(p)
+        self.sources = {src.group: src for src in (self.obstacles, self.people)}
         env0 = Env(
             jnp.asarray(0.0, dt_),
             **{
-                HITS: Group(jnp.zeros((S, 2), dt_), None, jnp.zeros(S, bool)),
-                HUMANS: Group(jnp.zeros((K, 2), dt_), None, jnp.zeros(K, bool)),
+                g: Group(jnp.zeros((src.size, 2), dt_), None, jnp.zeros(src.size, bool))
+                for g, src in self.sources.items()
             },
         )
+        self.row_labels: tuple[RowLabel, ...] = spec.row_labels(env0)
+        self.row_names = [self._row_name(label) for label in self.row_labels]
+        x0 = np.zeros(4)
         self.step = compile_step(self.filter, 0.0, jnp.asarray(x0, dt_), env0, jnp.zeros(2, dt_))
         self.state = self.step.init
         # each step passes numpy leaves straight to the compiled program (building an Env
-        # of JAX arrays cost 1.6 ms a step, the step itself 0.7 ms): where each goes
-        paths, self._env_def = jax.tree_util.tree_flatten_with_path(env0)
-        self._env_keys = [jax.tree_util.keystr(k) for k, _ in paths]
+        # of JAX arrays cost 1.6 ms a step, the step itself 0.7 ms): what each leaf is, the
+        # time or (group, field), is read off the Env itself, unflattened with its leaves'
+        # indices as leaves
+        leaves, self._env_def = jax.tree_util.tree_flatten(env0)
+        at = jax.tree_util.tree_unflatten(self._env_def, range(len(leaves)))
+        self._env_slots: list[tuple[str, str] | None] = [None] * len(leaves)
+        for g in self.sources:
+            for field in ("positions", "velocities", "active"):
+                self._env_slots[getattr(at[g], field)] = (g, field)
+        assert self._env_slots.count(None) == 1 and self._env_slots[at.time] is None
         self._np_dtype = np.dtype(dt_)
-        blank = self._arrays(np.zeros((S, 2)), np.zeros(S, bool), np.zeros((K, 2)),
-                             np.zeros((K, 2)), np.zeros(K, bool))  # fmt: skip
-        assert sorted(blank) == sorted(self._env_keys), (blank.keys(), self._env_keys)
+        blank = {g: src.reading(x0, 0.0) for g, src in self.sources.items()}
         self.step.call_flat(self._leaves(x0, np.zeros(2), blank))  # warm up the numpy path
-        N = len(self.row_names)
+        N = len(self.row_labels)
         P0 = Polytope(jnp.zeros((N, 2), dt_), jnp.ones(N, dt_))
         self._measure = jax.jit(_measure).lower(P0).compile()
-        # the latest inputs: (receive time, payload)
+        # the latest inputs of the robot itself: (receive time, payload)
         self._odom: tuple[float, np.ndarray] | None = None
-        self._scan: tuple[float, np.ndarray, np.ndarray] | None = None
-        self._grid: tuple[float, OccupancyMap, Any] | None = None
-        self._humans: tuple[float, np.ndarray] | None = None
-        self._human_vel: tuple[float, np.ndarray] | None = None
         self._nominal: tuple[float, float, float] | None = None
         self._v: float | None = None  # the last published speed (open loop)
         self._now = 0.0  # the time of the step being computed
@@ -337,105 +325,29 @@ class CommandFilter:
         self._odom = (now, vals)
         return None
 
-    def scan(
-        self,
-        now: float,
-        frame: str,
-        ranges: Any,
-        angle_min: float,
-        angle_increment: float,
-        range_min: float,
-        range_max: float,
-    ) -> str | None:
-        """A `LaserScan` in `scan_frame` (default `base_frame`), mounted at `scan_offset`
-        in the robot's frame (no tf is looked up)."""
-        p = self.params
-        if p.obstacle_source != "scan":
-            return f"a scan arrived, but obstacle_source is {p.obstacle_source!r}"
-        want = p.scan_frame or p.base_frame
-        if frame != want:
-            return (
-                f"scan in frame {frame!r}, expected {want!r} (set scan_frame, and scan_offset "
-                "to its pose in base_frame)"
-            )
-        r = np.asarray(ranges, dtype=float)
-        if r.size == 0:
-            return "empty scan (no ranges)"
-        finite = r[np.isfinite(r)]
-        if np.any(finite < 0):
-            return f"scan has negative ranges (min {finite.min():g} m)"
-        if np.all(np.isnan(r)):
-            return "scan has no valid beam (all NaN: the sensor reports errors)"
-        head = (angle_min, angle_increment, range_min, range_max)
-        if not all(math.isfinite(v) for v in head[:3]) or angle_increment == 0:
-            return f"scan angles or range_min not finite / zero increment: {head}"
-        if not range_max > range_min:
-            return f"scan range_max {range_max} <= range_min {range_min}"
-        hi = min(range_max, p.max_range)
-        off = tuple(p.scan_offset)
-        pts, seen = scan_sectors(r, angle_min, angle_increment, range_min, hi, p.sectors, off)
-        self._scan = (now, pts, seen)
-        return None
+    def scan(self, now: float, *message: Any) -> str | None:
+        """A `LaserScan` (`frame, ranges, angle_min, angle_increment, range_min,
+        range_max`, as :meth:`ScanSource.accept` takes them) in `scan_frame` (default
+        `base_frame`), mounted at `scan_offset` in the robot's frame (no tf is looked up)."""
+        if not isinstance(self.obstacles, ScanSource):
+            return f"a scan arrived, but obstacle_source is {self.params.obstacle_source!r}"
+        return self.obstacles.accept(now, *message)
 
-    def occupancy(
-        self,
-        now: float,
-        frame: str,
-        data: Any,
-        width: int,
-        height: int,
-        resolution: float,
-        origin: tuple[float, float, float],
-    ) -> str | None:
-        """An `OccupancyGrid` (`data` row-major from the bottom row, -1 unknown)."""
-        p = self.params
-        if p.obstacle_source != "map":
-            return f"a map arrived, but obstacle_source is {p.obstacle_source!r}"
-        if frame != p.world_frame:
-            return f"map in frame {frame!r}, expected world_frame {p.world_frame!r}"
-        d = np.asarray(data, dtype=np.int16)
-        if width <= 0 or height <= 0 or d.size != width * height:
-            return f"map data has {d.size} cells, expected width {width} x height {height}"
-        if not (math.isfinite(resolution) and resolution > 0):
-            return f"map resolution must be > 0 m/cell; got {resolution}"
-        if not all(math.isfinite(v) for v in origin):
-            return f"map origin is not finite: {origin}"
-        if origin[2] != 0:
-            return f"map origin yaw must be 0 for ray casting; got {origin[2]}"
-        grid = d.reshape(height, width)
-        occ = grid >= OCCUPIED_THRESHOLD
-        m = OccupancyMap(occ, (grid >= 0) & ~occ, resolution, origin)
-        occ_j = jnp.asarray(m.occupied)
-        org = jnp.asarray(origin[:2], self.dtype)
-        angles = jnp.asarray(2 * np.pi * np.arange(p.sectors) / p.sectors, self.dtype)
-        rng = jnp.asarray(p.max_range, self.dtype)
-        res = jnp.asarray(resolution, self.dtype)
-
-        def cast(q: Any) -> Any:  # the grid is an argument: a map of a known size compiles nothing
-            return cast_rays(occ_j, res, org, q, angles, rng)
-
-        jax.block_until_ready(cast(jnp.zeros(2, self.dtype)))  # a new size compiles here
-        self._grid = (now, m, cast)
-        return None
+    def occupancy(self, now: float, *message: Any) -> str | None:
+        """An `OccupancyGrid` (`frame, data, width, height, resolution, origin`, as
+        :meth:`MapSource.accept` takes them; `data` row-major from the bottom row, -1
+        unknown)."""
+        if not isinstance(self.obstacles, MapSource):
+            return f"a map arrived, but obstacle_source is {self.params.obstacle_source!r}"
+        return self.obstacles.accept(now, *message)
 
     def humans(self, now: float, frame: str, positions: Any) -> str | None:
         """A `PoseArray` of the humans' positions `(M, 2)` in the world frame."""
-        p = self.params
-        if frame != p.world_frame:
-            return f"humans in frame {frame!r}, expected world_frame {p.world_frame!r}"
-        pos = np.asarray(positions, dtype=float).reshape(-1, 2)
-        if not np.all(np.isfinite(pos)):
-            return "humans' positions are not finite"
-        self._humans = (now, pos)
-        return None
+        return self.people.accept(now, frame, positions)
 
     def human_velocities(self, now: float, values: Any) -> str | None:
         """The humans' `(vx, vy)` as a flat array, in the order of the latest poses."""
-        v = np.asarray(values, dtype=float)
-        if v.size % 2 or not np.all(np.isfinite(v)):
-            return f"humans' velocities must be finite (vx, vy) pairs; got {v.size} numbers"
-        self._human_vel = (now, v.reshape(-1, 2))
-        return None
+        return self.people.accept_velocities(now, values)
 
     def nominal(self, now: float, v: float, omega: float) -> str | None:
         """The nominal `Twist`: `v` (m/s), `omega` (rad/s)."""
@@ -459,13 +371,9 @@ class CommandFilter:
             return ""
 
         checks = [old(self._odom, "odometry", p.source_timeout, "source_timeout")]
-        if p.obstacle_source == "scan":
-            checks.append(old(self._scan, "scan", p.source_timeout, "source_timeout"))
-        elif p.obstacle_source == "map" and self._grid is None:
-            checks.append("no map received yet")
-        if p.use_humans:
-            checks.append(old(self._humans, "humans", p.source_timeout, "source_timeout"))
-        # (stale humans' velocities do not stop the robot: they count as missing, see scene)
+        # the scene's sources (stale humans' velocities do not stop the robot: they count
+        # as missing, see the humans' reading)
+        checks += [src.stale(now) for src in (self.obstacles, self.people)]
         checks.append(old(self._nominal, "nominal command", p.cmd_timeout, "cmd_timeout"))
         return "; ".join(c for c in checks if c)
 
@@ -487,79 +395,43 @@ class CommandFilter:
         """The scene seen from pose `x: (4,)` with the latest inputs: the `Env`, the live
         obstacle and human centres `(P, 2)`, notes, and the message index of each human
         slot (-1: empty)."""
-        groups, points, notes, slots = self._scene(x)
-        arrays = self._arrays(*groups)
-        leaves = [jnp.asarray(arrays[k]) for k in self._env_keys]
-        return jax.tree_util.tree_unflatten(self._env_def, leaves), points, notes, slots
+        readings = self._readings(x)
+        leaves = [jnp.asarray(v) for v in self._env_leaves(readings)]
+        env = jax.tree_util.tree_unflatten(self._env_def, leaves)
+        return env, self._points(readings), self._notes(readings), self._slots(readings)
 
-    def _scene(
-        self, x: np.ndarray
-    ) -> tuple[tuple[np.ndarray, ...], np.ndarray, list[str], list[int]]:
-        p = self.params
-        notes: list[str] = []
-        S, K = p.sectors, p.max_humans
-        if p.obstacle_source == "scan" and self._scan is not None:
-            _, body, seen = self._scan
-            c, s = math.cos(x[2]), math.sin(x[2])
-            hits = x[None, :2] + body @ np.array([[c, s], [-s, c]])
-        elif p.obstacle_source == "map" and self._grid is not None:
-            rays = self._grid[2](jnp.asarray(x[:2], self.dtype))
-            hits, seen = np.asarray(rays.points, float), np.asarray(rays.hit)
-        else:
-            hits, seen = np.zeros((S, 2)), np.zeros(S, bool)
-        pos, vel = np.zeros((K, 2)), np.zeros((K, 2))
-        active, slots = np.zeros(K, bool), [-1] * K
-        if p.use_humans and self._humans is not None:
-            all_pos = self._humans[1]
-            all_vel = np.zeros_like(all_pos)
-            if len(all_pos):
-                hv = self._human_vel
-                fresh = hv is not None and self._now - hv[0] <= p.source_timeout
-                if fresh and hv[1].shape == all_pos.shape:
-                    all_vel = hv[1]
-                else:
-                    got = "none" if hv is None else f"{hv[1].shape[0]}"
-                    got = got if hv is None or fresh else f"{got} stale"
-                    notes.append(
-                        f"humans' velocities missing ({got} for {len(all_pos)} humans): "
-                        "taken as standing still"
-                    )
-            dist = np.linalg.norm(all_pos - x[None, :2], axis=1)
-            order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= p.sensing_range]
-            if len(order) > K:
-                notes.append(f"{len(order)} humans in range, rows for the nearest {K}")
-            for j, i in enumerate(order[:K]):
-                pos[j], vel[j], active[j], slots[j] = all_pos[i], all_vel[i], True, int(i)
-        points = np.concatenate([hits[seen], pos[active]])
-        return (hits, seen, pos, vel, active), points, notes, slots
+    def _readings(self, x: np.ndarray) -> dict[str, Reading]:
+        return {g: src.reading(x, self._now) for g, src in self.sources.items()}
 
-    def _arrays(
-        self,
-        hits: np.ndarray,
-        seen: np.ndarray,
-        pos: np.ndarray,
-        vel: np.ndarray,
-        active: np.ndarray,
-    ) -> dict[str, np.ndarray]:
-        """The scene's leaves by key path (as the step's `Env` holds them), numpy."""
+    @staticmethod
+    def _points(readings: dict[str, Reading]) -> np.ndarray:
+        return np.concatenate([r.positions[r.active] for r in readings.values()])
+
+    @staticmethod
+    def _notes(readings: dict[str, Reading]) -> list[str]:
+        return [n for r in readings.values() for n in r.notes]
+
+    def _slots(self, readings: dict[str, Reading]) -> list[int]:
+        return list(readings[self.people.group].members or ())
+
+    def _env_leaves(self, readings: dict[str, Reading]) -> list[np.ndarray]:
+        """The scene's leaves (numpy), in the step's `Env`'s order: each group's arrays go
+        where the Env's own flattening puts that group's fields."""
         d = self._np_dtype
-        return {
-            ".time": np.zeros((), d),
-            f".groups['{HITS}'].positions": np.asarray(hits, d),
-            f".groups['{HITS}'].velocities": np.zeros(hits.shape, d),
-            f".groups['{HITS}'].active": np.asarray(seen, bool),
-            f".groups['{HUMANS}'].positions": np.asarray(pos, d),
-            f".groups['{HUMANS}'].velocities": np.asarray(vel, d),
-            f".groups['{HUMANS}'].active": np.asarray(active, bool),
-        }
+        return [
+            np.zeros((), d)  # the time
+            if slot is None
+            else np.asarray(getattr(readings[slot[0]], slot[1]), bool if slot[1] == "active" else d)
+            for slot in self._env_slots
+        ]
 
-    def _leaves(self, x: np.ndarray, u_ref: np.ndarray, env: dict[str, np.ndarray]) -> list[Any]:
+    def _leaves(self, x: np.ndarray, u_ref: np.ndarray, readings: dict[str, Reading]) -> list[Any]:
         d = self._np_dtype
         return [
             *jax.tree_util.tree_leaves(self.state),
             np.zeros((), d),
             np.asarray(x, d),
-            *(env[k] for k in self._env_keys),
+            *self._env_leaves(readings),
             np.asarray(u_ref, d),
         ]
 
@@ -585,11 +457,12 @@ class CommandFilter:
         self._t_step = now
         self._now = now
         x = self.state_now()
-        groups, points, notes, slots = self._scene(x)
+        readings = self._readings(x)
+        notes = self._notes(readings)
         v_ref, omega_ref = self._nominal[1], self._nominal[2]
         u_ref = np.array([p.nominal_gain * (v_ref - x[3]), omega_ref])
         t0 = time.perf_counter()
-        res, state = self.step.call_flat(self._leaves(x, u_ref, self._arrays(*groups)))
+        res, state = self.step.call_flat(self._leaves(x, u_ref, readings))
         u = np.asarray(res.u, dtype=float)  # blocks until the step is done
         step_s = time.perf_counter() - t0
         self.state = state
@@ -597,7 +470,7 @@ class CommandFilter:
         qp = res.qp
         cmd = Command(
             v=0.0, omega=0.0, applied="filter", status=status.name, u_ref=u_ref, x=x,
-            step_s=step_s, warnings=notes, points=points,
+            step_s=step_s, warnings=notes, points=self._points(readings),
             A=np.asarray(res.polytope.A, float), b=np.asarray(res.polytope.b, float),
             mask=np.asarray(res.polytope.mask),
             fs_slack=float(res.fs.slack), fs_volume=float(res.fs.volume),
@@ -605,39 +478,49 @@ class CommandFilter:
         )  # fmt: skip
         if notes:
             cmd.level = Level.WARN
-        a_lo, a_hi = p.input_lo[0], p.input_hi[0]
         if status == StepStatus.SOLVED:
             a, omega = float(u[0]), float(u[1])
             v = float(np.clip(x[3] + a * dt, p.min_speed, p.max_speed))
             self._last = (now, v, omega)
         else:
             cmd.level = Level.ERROR
-            cmd.conflicts = self._names(np.asarray(qp.conflict), slots)
-            if p.on_infeasible == "hold" and self._last and now - self._last[0] <= p.cmd_timeout:
-                # the last solved command, for at most cmd_timeout, reached within the bounds
-                _, v_hold, omega = self._last
-                a = float(np.clip((v_hold - x[3]) / dt, a_lo, a_hi))
-                v, cmd.applied = x[3] + a * dt, "hold"
-            else:
-                a = float(np.clip(-x[3] / dt, a_lo, a_hi))
-                v, omega = x[3] + a * dt, 0.0
-                cmd.applied = "brake"
+            cmd.conflicts = [
+                self._row_name(label, readings)
+                for label in named_rows(self.row_labels, np.asarray(qp.conflict))
+            ]
+            a, omega, how = self._fallback(now, x, dt)
+            v = x[3] + a * dt
+            cmd.applied = how.name.lower()
             conflict = ", ".join(cmd.conflicts) or "none named"
             cmd.reason = f"step {status.name} (conflicting rows: {conflict}): {cmd.applied}"
         cmd.v, cmd.omega, cmd.a = v, omega, a
         self._v = v
         return cmd
 
-    def _names(self, rows: np.ndarray, slots: list[int]) -> list[str]:
-        K = self.params.max_humans
-        S = self.params.sectors
-        out = []
-        for i in np.flatnonzero(rows):
-            if S <= i < S + K:
-                out.append(f"human {slots[i - S]}")
-            else:
-                out.append(self.row_names[i])
-        return out
+    def _fallback(self, now: float, x: np.ndarray, dt: float) -> tuple[float, float, Applied]:
+        """The `on_infeasible` command `(a, omega)` at state `x` (:class:`~fscbf.sim.Fallback`,
+        its hold limited to `cmd_timeout`), in float64 on the host: `brake` is the dynamic
+        unicycle's (`DynamicUnicycle.brake`: `a = -v / dt` within the input bounds, no
+        turning); `hold` re-applies the last solved command, a Twist: its turn rate, and
+        its speed reached within the input bounds."""
+        a_lo, a_hi = self.params.input_lo[0], self.params.input_hi[0]
+        brake = np.array([np.clip(-x[3] / dt, a_lo, a_hi), 0.0])
+        has_last = self._last is not None
+        held, age = brake, math.inf
+        if self._last is not None:
+            t_last, v_hold, omega_hold = self._last
+            held = np.array([np.clip((v_hold - x[3]) / dt, a_lo, a_hi), omega_hold])
+            age = now - t_last
+        u, how = self.fallback.command(False, brake, brake, held, has_last, age, xp=np)
+        return float(u[0]), float(u[1]), Applied(int(how))
+
+    def _row_name(self, label: RowLabel, readings: dict[str, Reading] | None = None) -> str:
+        """A row's name in reports: a scene group's member as its source names it (a
+        wall's direction, a human's index in the message), any other row by its label."""
+        src = self.sources.get(label.family)
+        if src is None or label.is_input:
+            return str(label)
+        return src.row_name(label.member, None if readings is None else readings[src.group])
 
     def measure(self, cmd: Command) -> Command:
         """`cmd` with the exact area of its `U_c` and the signed Chebyshev radius (one

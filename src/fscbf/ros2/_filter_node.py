@@ -178,13 +178,20 @@ class FilterNode(LifecycleNode):
             self.last_rejection = why
             self.get_logger().warning(f"rejected: {why}", throttle_duration_sec=1.0)
 
+    def _yaw(self, q: Any, what: str) -> float | None:
+        """The yaw of orientation `q`, or None (and the message rejected) when `q` is not
+        a unit quaternion."""
+        yaw = yaw_of_quaternion(q.x, q.y, q.z, q.w)
+        if yaw is None:
+            self._reject(f"{what} orientation is not a unit quaternion: {q}")
+        return yaw
+
     def _on_odom(self, msg: Odometry) -> None:
         if self.core is None:
             return
-        q, pos = msg.pose.pose.orientation, msg.pose.pose.position
-        yaw = yaw_of_quaternion(q.x, q.y, q.z, q.w)
+        pos = msg.pose.pose.position
+        yaw = self._yaw(msg.pose.pose.orientation, "odometry")
         if yaw is None:
-            self._reject(f"odometry orientation is not a unit quaternion: {q}")
             return
         why = self.core.odometry(
             time.monotonic(),
@@ -215,10 +222,8 @@ class FilterNode(LifecycleNode):
         if self.core is None:
             return
         info, o = msg.info, msg.info.origin
-        q = o.orientation
-        yaw = yaw_of_quaternion(q.x, q.y, q.z, q.w)
+        yaw = self._yaw(o.orientation, "map origin")
         if yaw is None:
-            self._reject(f"map origin orientation is not a unit quaternion: {q}")
             return
         why = self.core.occupancy(
             time.monotonic(),

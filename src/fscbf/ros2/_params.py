@@ -15,25 +15,30 @@ the wrong type and a value out of range, naming the parameter, the file and what
 must be.
 """
 
-from __future__ import annotations
-
 import dataclasses
-import math
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any, ClassVar, get_type_hints
+from typing import Any, ClassVar, Self
 
 import yaml
 
+from .. import schema
 from ..controllers import CONTROLLERS
 from ..geometry import METHODS, estimator
+from ..schema import Problem, finite, in_range, one_of, positive, problem
 
 __all__ = ["FilterParams", "ParameterError", "SimParams"]
 
 
-class ParameterError(ValueError):
-    """A node parameter (or parameter file) is unusable; the message names it."""
+class ParameterError(schema.SchemaError):
+    """A node parameter (or parameter file) is unusable: `source` (the file, or
+    ``node '<name>'``), `key` (the parameter; empty for a problem of the whole file) and
+    `problem` as :class:`fscbf.schema.SchemaError`'s."""
+
+    def __str__(self) -> str:
+        where = f"{self.source}: parameter '{self.key}'" if self.key else self.source
+        return f"{where}: {self.problem}"
 
 
 def _field(default: Any, doc: str, unit: str = "") -> Any:
@@ -42,12 +47,29 @@ def _field(default: Any, doc: str, unit: str = "") -> Any:
 
 #: parameters every ROS 2 node has (nav2's parameter files set them in each section):
 #: accepted in a file and left to ROS
-ROS_BUILTINS = ("use_sim_time", "qos_overrides", "start_type_description_service")
+_ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
 
 
-class _Params:
-    """Shared machinery: typed coercion, validation, YAML files, ROS declaration."""
+def _names(section: Any, *names: str) -> Iterator[Problem]:
+    """Each named field a non-empty ROS name (topic or frame) without spaces."""
+    for n in names:
+        v = getattr(section, n)
+        if not v or any(c.isspace() for c in v):
+            yield problem(n, "a non-empty name without spaces", v)
 
+
+def _listed(value: Any) -> Any:
+    """ROS arrays (lists, `array.array`, ...) as lists, which the schema takes for tuples."""
+    if isinstance(value, str | bytes | Mapping) or not hasattr(value, "__iter__"):
+        return value
+    return list(value)
+
+
+class _Params(schema.Section):
+    """Shared machinery: the schema's typed, validated sections; YAML files; ROS
+    declaration (:meth:`fields`, :meth:`describe`)."""
+
+    ERROR: ClassVar[type[schema.SchemaError]] = ParameterError
     NODE: ClassVar[str]
 
     @classmethod
@@ -62,39 +84,30 @@ class _Params:
         return f.metadata["doc"] + (f" ({unit})" if unit else "")
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> Any:
-        """Parameters from `values` (names as the fields; absent ones take the defaults).
-        Raises :class:`ParameterError` naming the first unknown, mistyped or invalid one."""
-        hints = get_type_hints(cls)
-        names = {f.name for f in cls.fields()}
-        values = {k: v for k, v in values.items() if k not in ROS_BUILTINS}
-        for key in values:
-            if key not in names:
-                raise ParameterError(
-                    f"{source}: unknown parameter {key!r} for {cls.NODE}; the parameters are "
-                    f"{sorted(names)}."
-                )
-        kwargs = {k: _coerce(k, hints[k], v, source) for k, v in values.items()}
-        params = cls(**kwargs)
-        for name, message in params.problems():  # type: ignore[attr-defined]
-            value = getattr(params, name)
-            raise ParameterError(f"{source}: parameter {name!r} {message}; got {value!r}.")
-        return params
+    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> Self:
+        """Parameters from `values` (names as the fields; absent ones take the defaults;
+        ROS's own, such as `use_sim_time`, are left to ROS). Raises
+        :class:`ParameterError` naming `source` and the first unknown, mistyped or invalid
+        parameter."""
+        data = {k: _listed(v) for k, v in values.items() if k not in _ROS_OWN}
+        return schema.parse(data, cls, source)
 
     @classmethod
-    def from_yaml(cls, path: str | os.PathLike, node: str | None = None) -> Any:
+    def from_yaml(cls, path: str | os.PathLike[str], node: str | None = None) -> Self:
         """The parameters of node `node` (default :attr:`NODE`) in the ROS 2 parameter file
-        `path` (its `<node>:` and `/**:` sections, the node's own winning)."""
-        path = Path(path)
-        node = node or cls.NODE
+        `path` (its `/**:`, `<node>:` and `/<node>:` sections merged, in that order, so
+        the node's own win)."""
+        source, node = os.fspath(path), node or cls.NODE
         try:
-            doc = yaml.safe_load(path.read_text())
+            doc = yaml.safe_load(Path(path).read_text())
         except OSError as e:
-            raise ParameterError(f"cannot read the parameter file {path}: {e}") from None
+            raise ParameterError(source, "", f"cannot read the file: {e.strerror or e}") from None
         except yaml.YAMLError as e:
-            raise ParameterError(f"{path} is not valid YAML: {e}") from None
+            raise ParameterError(source, "", f"invalid YAML: {e}") from None
         if not isinstance(doc, dict):
-            raise ParameterError(f"{path}: want a mapping of node names to sections.")
+            raise ParameterError(
+                source, "", f"expected a mapping of node names to sections, got {doc!r:.60}"
+            )
         merged: dict[str, Any] = {}
         for key in ("/**", node, "/" + node):
             section = doc.get(key)
@@ -103,78 +116,21 @@ class _Params:
             if not isinstance(section, dict) or not isinstance(
                 section.get("ros__parameters", {}), dict
             ):
-                raise ParameterError(f"{path}: section {key!r} needs a `ros__parameters` mapping.")
+                raise ParameterError(
+                    source, "", f"section {key!r} needs a `ros__parameters` mapping"
+                )
             merged.update(section.get("ros__parameters") or {})
-        return cls.from_mapping(merged, source=str(path))
+        return cls.from_mapping(merged, source=source)
 
     def to_mapping(self) -> dict[str, Any]:
         """The values by name, tuples as lists (as ROS and YAML take them)."""
-        return {
-            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-            for f in self.fields()
-        }
+        return schema.as_data(self)
 
     def to_yaml(self, node: str | None = None) -> str:
         """The parameters as a ROS 2 parameter file (every value, for editing)."""
         return yaml.safe_dump(
             {node or self.NODE: {"ros__parameters": self.to_mapping()}}, sort_keys=False
         )
-
-
-def _coerce(name: str, hint: Any, value: Any, source: str) -> Any:
-    def bad(want: str) -> ParameterError:
-        return ParameterError(f"{source}: parameter {name!r} must be {want}; got {value!r}.")
-
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise bad("true or false")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad("an integer")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad("a number")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise bad("a string")
-        return value
-    # tuple[float, ...]
-    if isinstance(value, str | bytes) or not hasattr(value, "__iter__"):
-        raise bad("a list of numbers")
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise bad("a list of numbers")
-        out.append(float(v))
-    return tuple(out)
-
-
-def _positive(p: Any, *names: str) -> Iterator[tuple[str, str]]:
-    for n in names:
-        v = getattr(p, n)
-        if not (math.isfinite(v) and v > 0):
-            yield n, "must be a positive finite number"
-
-
-def _one_of(p: Any, name: str, choices: tuple[str, ...]) -> Iterator[tuple[str, str]]:
-    if getattr(p, name) not in choices:
-        yield name, f"must be one of {list(choices)}"
-
-
-def _gains(p: Any, name: str, count: int) -> Iterator[tuple[str, str]]:
-    v = getattr(p, name)
-    if len(v) != count or not all(math.isfinite(a) and a > 0 for a in v):
-        yield name, f"must be {count} positive class-K gains (one per HOCBF order)"
-
-
-def _topic(p: Any, *names: str) -> Iterator[tuple[str, str]]:
-    for n in names:
-        v = getattr(p, n)
-        if not v or any(c.isspace() for c in v):
-            yield n, "must be a non-empty topic name without spaces"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -193,6 +149,7 @@ class FilterParams(_Params):
     FEEDBACK: ClassVar[tuple[str, ...]] = ("open_loop", "closed_loop")
     POLICIES: ClassVar[tuple[str, ...]] = ("brake", "hold")
     PRECISIONS: ClassVar[tuple[str, ...]] = ("float32", "float64")
+    BARRIERS: ClassVar[tuple[str, ...]] = ("linear", "log")
 
     controller: str = _field("fs-cbf-qp", "safety filter: cbf-qp or fs-cbf-qp")
     method: str = _field(
@@ -234,10 +191,10 @@ class FilterParams(_Params):
         "m/s",
     )
     speed_alpha: float = _field(2.0, "the speed CBFs' gain", "1/s")
-    input_lo: tuple[float, ...] = _field(
+    input_lo: tuple[float, float] = _field(
         (-3.0, -3.0), "lower input bounds (a, omega)", "m/s^2, rad/s"
     )
-    input_hi: tuple[float, ...] = _field(
+    input_hi: tuple[float, float] = _field(
         (3.0, 3.0), "upper input bounds (a, omega)", "m/s^2, rad/s"
     )
     obstacle_source: str = _field(
@@ -250,7 +207,7 @@ class FilterParams(_Params):
     obstacle_margin: float = _field(
         0.07, "safe distance to a wall point = robot_radius + this", "m"
     )
-    obstacle_alphas: tuple[float, ...] = _field(
+    obstacle_alphas: tuple[float, float] = _field(
         (2.0, 6.0), "the wall HOCBFs' gains (alpha_1, alpha_2)"
     )
     use_humans: bool = _field(
@@ -259,14 +216,14 @@ class FilterParams(_Params):
     max_humans: int = _field(10, "the nearest this many humans get a CBF row each")
     human_radius: float = _field(0.25, "a human's disc", "m")
     human_margin: float = _field(0.1, "safe distance = robot_radius + human_radius + this", "m")
-    human_alphas: tuple[float, ...] = _field(
+    human_alphas: tuple[float, float] = _field(
         (2.0, 6.0), "the human HOCBFs' gains (alpha_1, alpha_2)"
     )
     sensing_range: float = _field(4.0, "humans nearer than this get a CBF row", "m")
     world_frame: str = _field("odom", "the frame of odometry, humans and the map")
     base_frame: str = _field("base_link", "the robot's frame (odometry's child frame)")
     scan_frame: str = _field("", "the LaserScan's frame; empty: base_frame")
-    scan_offset: tuple[float, ...] = _field(
+    scan_offset: tuple[float, float, float] = _field(
         (0.0, 0.0, 0.0),
         "the pose (x, y, yaw) of scan_frame in base_frame: the laser's mounting, as a "
         "static tf would give it (no tf is looked up)",
@@ -289,52 +246,52 @@ class FilterParams(_Params):
         0.1, "the feasible polygon's marker: metres per unit of a and of omega", "m"
     )
 
-    def problems(self) -> Iterator[tuple[str, str]]:
-        yield from _one_of(self, "controller", tuple(CONTROLLERS))
+    def validate(self) -> Iterator[Problem]:
+        yield from one_of(self, "controller", tuple(CONTROLLERS))
         if self.controller == "fs-cbf-qp":
-            yield from _one_of(self, "method", tuple(n for n in METHODS if n != "monte_carlo"))
             if self.method in METHODS and not estimator(self.method).differentiable:
-                yield "method", "must have a gradient (monte_carlo has none)"
-        yield from _one_of(self, "barrier", ("linear", "log"))
+                yield problem(
+                    "method", "an estimator with a gradient (the FS-CBF-QP differentiates V)",
+                    self.method,
+                )  # fmt: skip
+            else:
+                smooth = tuple(n for n in METHODS if estimator(n).differentiable)
+                yield from one_of(self, "method", smooth)
+        yield from one_of(self, "barrier", self.BARRIERS)
         if self.barrier == "log" and not self.epsilon > 0:
-            yield "epsilon", "must be > 0 for barrier log"
-        yield from _one_of(self, "precision", self.PRECISIONS)
-        if not (math.isfinite(self.min_speed) and self.min_speed <= 0):
-            yield "min_speed", "must be a finite number <= 0 (m/s)"
-        if len(self.scan_offset) != 3 or not all(math.isfinite(v) for v in self.scan_offset):
-            yield "scan_offset", "must be three finite numbers (x m, y m, yaw rad)"
-        yield from _positive(
+            yield problem(
+                "epsilon", "a number > 0 with barrier 'log' (log V / epsilon)", self.epsilon
+            )
+        yield from one_of(self, "precision", self.PRECISIONS)
+        yield from in_range(self, "min_speed", hi=0)
+        yield from finite(self, "scan_offset")
+        yield from positive(
             self, "alpha_v", "penalty", "rate", "source_timeout", "cmd_timeout",
             "nominal_gain", "robot_radius", "max_speed", "speed_alpha", "max_range",
             "human_radius", "sensing_range", "marker_scale",
         )  # fmt: skip
-        for n in ("epsilon", "obstacle_margin", "human_margin"):
-            v = getattr(self, n)
-            if not (math.isfinite(v) and v >= 0):
-                yield n, "must be a finite number >= 0"
-        yield from _one_of(self, "on_infeasible", self.POLICIES)
-        yield from _one_of(self, "velocity_feedback", self.FEEDBACK)
-        yield from _one_of(self, "obstacle_source", self.OBSTACLE_SOURCES)
-        for n in ("input_lo", "input_hi"):
-            v = getattr(self, n)
-            if len(v) != 2 or not all(math.isfinite(a) for a in v):
-                yield n, "must be two finite numbers (a in m/s^2, omega in rad/s)"
-        if len(self.input_lo) == 2 and len(self.input_hi) == 2:
-            if not all(lo < 0 < hi for lo, hi in zip(self.input_lo, self.input_hi, strict=True)):
-                yield "input_lo", "must be < 0 < input_hi in each input (braking needs a < 0)"
-        if not 1 <= self.sectors <= 360:
-            yield "sectors", "must be an integer in [1, 360]"
-        if not 1 <= self.max_humans <= 200:
-            yield "max_humans", "must be an integer in [1, 200]"
-        yield from _gains(self, "obstacle_alphas", 2)
-        yield from _gains(self, "human_alphas", 2)
-        yield from _topic(
+        yield from positive(self, "epsilon", "obstacle_margin", "human_margin", allow_zero=True)
+        yield from one_of(self, "on_infeasible", self.POLICIES)
+        yield from one_of(self, "velocity_feedback", self.FEEDBACK)
+        yield from one_of(self, "obstacle_source", self.OBSTACLE_SOURCES)
+        # lo < 0 < hi in each input (braking needs a < 0)
+        yield from in_range(self, "input_lo", hi=0, strict=True)
+        yield from positive(self, "input_hi")
+        yield from in_range(self, "sectors", lo=1, hi=360)
+        yield from in_range(self, "max_humans", lo=1, hi=200)
+        # the class-K gains of the second-order (HOCBF) walls and humans
+        yield from positive(self, "obstacle_alphas", "human_alphas")
+        yield from _names(
             self, "world_frame", "base_frame", "odom_topic", "cmd_vel_in_topic",
             "cmd_vel_out_topic", "scan_topic", "map_topic", "humans_topic",
             "humans_velocity_topic", "state_topic", "markers_topic",
         )  # fmt: skip
         if self.cmd_vel_in_topic == self.cmd_vel_out_topic:
-            yield "cmd_vel_out_topic", "must differ from cmd_vel_in_topic"
+            yield problem(
+                "cmd_vel_out_topic",
+                f"a topic other than cmd_vel_in_topic {self.cmd_vel_in_topic!r}",
+                self.cmd_vel_out_topic,
+            )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -369,16 +326,13 @@ class SimParams(_Params):
         "humans/velocities", "std_msgs/Float64MultiArray out: (vx, vy) per human"
     )
 
-    def problems(self) -> Iterator[tuple[str, str]]:
-        yield from _one_of(self, "scene", self.SCENES)
-        yield from _positive(self, "rate", "scan_range")
-        if not 1 <= self.humans <= 200:
-            yield "humans", "must be an integer in [1, 200]"
-        if self.seed < 0:
-            yield "seed", "must be an integer >= 0"
-        if not 4 <= self.beams <= 4096:
-            yield "beams", "must be an integer in [4, 4096]"
-        yield from _topic(
+    def validate(self) -> Iterator[Problem]:
+        yield from one_of(self, "scene", self.SCENES)
+        yield from positive(self, "rate", "scan_range")
+        yield from in_range(self, "humans", lo=1, hi=200)
+        yield from in_range(self, "seed", lo=0)
+        yield from in_range(self, "beams", lo=4, hi=4096)
+        yield from _names(
             self, "world_frame", "base_frame", "odom_topic", "cmd_vel_topic",
             "cmd_vel_nominal_topic", "scan_topic", "map_topic", "humans_topic",
             "humans_velocity_topic",

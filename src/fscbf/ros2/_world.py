@@ -18,7 +18,6 @@ One compiled function does a whole step, compiled when the world is built.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -29,8 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..navigation import cast_rays, clearance
-from ..studies import hospital
-from ..studies._scenario import HospitalScenario
+from ..studies import HospitalScenario, hospital
 from ._params import ParameterError, SimParams
 
 __all__ = ["World"]
@@ -48,19 +46,22 @@ class World:
         goal: Sequence[float] | None = None,
     ):
         if params.scene != "hospital":
-            raise ParameterError(f"parameter 'scene' {params.scene!r} is not simulated")
+            raise ParameterError("<World>", "scene", f"{params.scene!r} is not simulated")
         self.params = params
-        sc = HospitalScenario.load()
         self.dt = 1.0 / params.rate
-        sc = _with_dt(sc, self.dt)
-        self.setup = setup = hospital.build(
-            sc,
-            map_path=params.map_path or None,
-            start=start,
-            goal=goal,
-            humans=params.humans,
-            seed=params.seed,
+        # the node's parameters as overrides of the hospital scenario (one way to set it)
+        base = HospitalScenario.load()
+        sc = base.replace(
+            "the fscbf_sim parameters",
+            dt=base.dt if math.isclose(base.dt, self.dt) else self.dt,
+            map={
+                "path": params.map_path or base.map.path,
+                "start": list(base.map.start if start is None else start),
+                "goal": list(base.map.goal if goal is None else goal),
+            },
+            humans={"count": params.humans},
         )
+        self.setup = setup = hospital.build(sc, seed=params.seed)
         self.map = setup.map
         self.robot_radius = sc.robot.radius
         self.human_radius = sc.humans.radius
@@ -141,9 +142,3 @@ class World:
     def occupancy_grid(self) -> np.ndarray:
         """The map as `OccupancyGrid` data: `(H, W)` int8, row 0 at the bottom."""
         return np.asarray(self.map.values, np.int8)
-
-
-def _with_dt(sc: HospitalScenario, dt: float) -> HospitalScenario:
-    if math.isclose(sc.dt, dt):
-        return sc
-    return dataclasses.replace(sc, dt=dt)

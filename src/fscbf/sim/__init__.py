@@ -4,6 +4,7 @@ rollouts -> typed results; local or Ray backends, checkpointed chunks and resume
 
 from ._rollout import POLICIES as POLICIES
 from ._rollout import Applied as Applied
+from ._rollout import Fallback as Fallback
 from ._rollout import Trajectory as Trajectory
 from ._rollout import rollout as rollout
 from ._sweep import BACKENDS as BACKENDS
@@ -19,6 +20,7 @@ __all__ = [
     "CHUNK_FAILED",
     "POLICIES",
     "Applied",
+    "Fallback",
     "ParameterTable",
     "SweepResult",
     "Trajectory",

@@ -9,14 +9,16 @@ Each step at time $t_k = t_0 + k\,\Delta t$:
 4. explicit Euler: $x_{k+1} = x_k + \Delta t\,(f(x_k) + g(x_k) u_k)$;
 5. `env_{k+1} = env_step(t_k, env_k, x_k, u_k, dt)` (humans move; default: unchanged).
 
-Infeasible-step policies (a step whose filter does not return `SOLVED`):
+Infeasible-step policies (a step whose filter does not return `SOLVED`), defined once by
+:class:`Fallback` (the ROS filter node applies the same one):
 
 - `"stop"` (default): freeze at the first failed step: its status is recorded, the state
   and scene are held, later steps read `StepStatus.NOT_RUN`;
 - `"brake"`: apply `dynamics.brake(x, dt)` (rest for velocity inputs, full deceleration
   for acceleration inputs) and go on;
 - `"hold"`: re-apply the last command the filter solved for (the authors' prototype);
-  before the filter has solved once, brake.
+  before the filter has solved once, brake. A rollout holds for as long as it takes
+  (`Fallback.hold_timeout = inf`).
 
 A non-finite robot state always stops the rollout (status `BAD_INPUT`); a `BAD_INPUT` step
 from the scene or the nominal controller follows the policy like any failed step. What was
@@ -26,7 +28,9 @@ time at which the filter first fails, is :attr:`Trajectory.run_time`.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
+import math
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -39,7 +43,7 @@ from jax import Array
 
 from ..controllers import NOT_COMPUTED, FSInfo, StepStatus
 
-__all__ = ["POLICIES", "Applied", "Trajectory", "rollout"]
+__all__ = ["POLICIES", "Applied", "Fallback", "Trajectory", "rollout"]
 
 #: the infeasible-step policies of :func:`rollout`
 POLICIES = ("stop", "brake", "hold")
@@ -59,6 +63,79 @@ class Applied(enum.IntEnum):
     HOLD = 2
     #: nothing: the rollout was stopped (policy `"stop"`, or a non-finite state)
     NONE = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class Fallback:
+    """What a step whose filter did not solve applies: the `on_infeasible` policies, the
+    one definition for :func:`rollout` and the ROS 2 filter node
+    (:class:`fscbf.ros2.CommandFilter`).
+
+    - `"stop"`: nothing (:attr:`Applied.NONE`; the host stops the robot);
+    - `"brake"`: the brake command (:attr:`Applied.BRAKE`), the dynamics'
+      `brake(x, dt)` (:meth:`fscbf.dynamics.AbstractDynamics.brake`; the dynamic
+      unicycle's is `a = -v / dt` within the input bounds, no turning);
+    - `"hold"`: the last command the filter solved (:attr:`Applied.HOLD`) while it is at
+      most `hold_timeout` seconds old; before the filter has solved once, and after
+      `hold_timeout`, the brake command.
+
+    **Arguments:**
+
+    - `policy`: one of :data:`POLICIES`.
+    - `hold_timeout`: how long (s) `"hold"` may re-apply a solved command (default `inf`:
+      a rollout holds for ever; the ROS node holds for `cmd_timeout`, as long as it would
+      follow a nominal command, then brakes).
+
+    The methods take arrays or Python scalars, traced (under `jit`) or not; `xp` is the
+    array namespace of the selection (`jax.numpy`, or `numpy` for a host's own float64
+    arithmetic).
+    """
+
+    policy: str = "stop"
+    hold_timeout: float = math.inf
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICIES:
+            raise ValueError(f"`on_infeasible` must be one of {POLICIES}; got {self.policy!r}.")
+        if not self.hold_timeout > 0:
+            raise ValueError(f"`hold_timeout` must be > 0 (s); got {self.hold_timeout!r}.")
+
+    def _can_hold(self, has_held: Any, age: Any, xp: Any) -> Any:
+        if self.policy != "hold":
+            return False
+        if math.isinf(self.hold_timeout):
+            return has_held
+        return xp.logical_and(has_held, xp.asarray(age) <= self.hold_timeout)
+
+    def choose(self, ok: Any, has_held: Any, age: Any = 0.0, *, xp: Any = jnp) -> Any:
+        """Which command a step applies, an :class:`Applied` code: `FILTER` where `ok`
+        (the step solved), else by the policy. `has_held`: whether a solved command is
+        remembered; `age`: how long ago it was solved (s)."""
+        if self.policy == "stop":
+            return xp.where(ok, Applied.FILTER, Applied.NONE)
+        why = xp.where(self._can_hold(has_held, age, xp), Applied.HOLD, Applied.BRAKE)
+        return xp.where(ok, Applied.FILTER, why)
+
+    def command(
+        self,
+        ok: Any,
+        u: Any,
+        brake: Any,
+        held: Any,
+        has_held: Any,
+        age: Any = 0.0,
+        *,
+        xp: Any = jnp,
+    ) -> tuple[Any, Any]:
+        """`(u_cmd, applied)`: the filter's `u: (m,)` where `ok`, else the policy's
+        command, `brake: (m,)` or the `held: (m,)` solved command (see :meth:`choose`);
+        under `"stop"` the command is `u` (the host applies nothing)."""
+        how = self.choose(ok, has_held, age, xp=xp)
+        if self.policy == "stop":
+            return u, how
+        can_hold = self._can_hold(has_held, age, xp)
+        fallback = brake if can_hold is False else xp.where(can_hold, held, brake)
+        return xp.where(ok, u, fallback), how
 
 
 class Trajectory(eqx.Module):
@@ -296,6 +373,7 @@ def _rollout(
     dt = jnp.asarray(dt, dtype=dtype)
     t0 = jnp.asarray(t0, dtype=dtype)
     stop = on_infeasible == "stop"
+    fallback = Fallback(on_infeasible)
 
     def step(carry: tuple, k: Array) -> tuple[tuple, dict]:
         x, env_k, state, u_last, has_last, running = carry
@@ -309,12 +387,8 @@ def _rollout(
             move, u_cmd, how = running & ok, res.u, jnp.asarray(Applied.FILTER)
         else:
             brake = dyn.brake(x, dt).astype(dtype)
-            hold = on_infeasible == "hold"
-            fallback = jnp.where(has_last, u_last, brake) if hold else brake
-            why = jnp.where(has_last, Applied.HOLD, Applied.BRAKE) if hold else Applied.BRAKE
             move = running & finite
-            u_cmd = jnp.where(ok, res.u, fallback)
-            how = jnp.where(ok, Applied.FILTER, why)
+            u_cmd, how = fallback.command(ok, res.u, brake, u_last, has_last)
         u_cmd = u_cmd.astype(dtype)
         x_next = jnp.where(move, x + dt * dyn(x, u_cmd), x).astype(dtype)
         env_next = env_k if env_step is None else env_step(t, env_k, x, u_cmd, dt)

@@ -1,4 +1,5 @@
-"""The filters of a study: a registry name and the scenario's `[fs]` section -> a filter."""
+"""The filters of a study: a registry name and the scenario's `[fs]` section -> a filter;
+the hospital scenario -> its robot's :class:`~fscbf.navigation.SafetyFilterSpec`."""
 
 from __future__ import annotations
 
@@ -8,9 +9,10 @@ from typing import Any
 import jax.numpy as jnp
 
 from ..barriers import HOCBF
-from ..controllers import CBFQP, FSCBFQP, controller_class
+from ..controllers import AbstractFilter
 from ..dynamics import AbstractDynamics
-from ._scenario import FSParams
+from ..navigation import SafetyFilterSpec, safety_filter
+from ._scenario import FSParams, HospitalScenario
 
 
 def make_filter(
@@ -24,16 +26,16 @@ def make_filter(
     alpha_v: float | None = None,
     compute_radius: bool = True,
     warm_start: bool = True,
-) -> CBFQP | FSCBFQP:
-    """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`); the FS-CBF-QP with the
-    `fs` settings (`method`, `alpha_v` override them) and the scene's `env_rate`. The
-    gains are stored as arrays so that one compiled rollout serves every value;
-    `warm_start` as for the filters."""
-    if controller_class(name) is CBFQP:
-        return CBFQP(dynamics, tuple(cbfs), warm_start=warm_start)
-    return FSCBFQP(
+) -> AbstractFilter:
+    """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`;
+    :func:`fscbf.navigation.safety_filter`); the FS-CBF-QP with the `fs` settings
+    (`method`, `alpha_v` override them) and the scene's `env_rate`. The gains are stored
+    as arrays so that one compiled rollout serves every value; `warm_start` as for the
+    filters."""
+    return safety_filter(
+        name,
         dynamics,
-        tuple(cbfs),
+        cbfs,
         method=method or fs.method,
         alpha_v=jnp.asarray(fs.alpha_v if alpha_v is None else alpha_v, dtype=float),
         epsilon=jnp.asarray(fs.epsilon, dtype=float),
@@ -42,4 +44,37 @@ def make_filter(
         env_rate=env_rate,
         compute_radius=compute_radius,
         warm_start=warm_start,
+    )
+
+
+def hospital_spec(
+    sc: HospitalScenario,
+    controller: str = "fs-cbf-qp",
+    *,
+    method: str | None = None,
+    alpha_v: float | None = None,
+) -> SafetyFilterSpec:
+    """The hospital robot's safety filter (paper V-C): the scenario's `[robot]` (speed
+    limits `-max_speed <= v <= max_speed`), `[walls]` and `[humans]` barriers, its `[fs]`
+    settings (`method`, `alpha_v` override them) and `on_infeasible` policy."""
+    r, w, h, fs = sc.robot, sc.walls, sc.humans, sc.fs
+    return SafetyFilterSpec(
+        robot_radius=r.radius,
+        input_lo=tuple(r.input_lo),
+        input_hi=tuple(r.input_hi),
+        max_speed=r.max_speed,
+        min_speed=-r.max_speed,
+        speed_alpha=r.speed_alpha,
+        wall_margin=w.margin,
+        wall_alphas=tuple(w.alphas),
+        human_radius=h.radius,
+        human_margin=h.margin,
+        human_alphas=tuple(h.alphas),
+        controller=controller,
+        method=method or fs.method,
+        alpha_v=fs.alpha_v if alpha_v is None else alpha_v,
+        epsilon=fs.epsilon,
+        penalty=fs.penalty,
+        barrier=fs.barrier,
+        on_infeasible=sc.on_infeasible,
     )

@@ -1,23 +1,11 @@
-"""Typed, validated scenario files: one loader for every study.
+"""The studies' scenario files: typed, validated schemas (the language is
+:mod:`fscbf.schema`'s, shared with the ROS 2 nodes' parameter files).
 
-A scenario schema is a frozen dataclass whose type hints say what the TOML must hold:
-nested sections are nested dataclasses, ``[[arrays of tables]]`` are tuples of dataclasses,
-arrays are tuples. :func:`load` reads a file and :func:`parse` an in-memory table into such a
-schema; anything that does not fit (a missing or unknown key, a wrong type or length, a bad
-value) is a :class:`ScenarioError` naming the file, the full key path (``fs.alpha_v``,
-``table1.scenes[1].ranges.k_v``; array indices count from 0) and what was expected vs what
-came.
-
-Supported field types: ``float`` (an integer is accepted and converted; a boolean never is),
-``int``, ``str``, ``bool``, ``tuple[X, ...]``, fixed-length tuples such as
-``tuple[float, float]``, ``dict[str, X]``, nested dataclasses and ``X | None``. A field with
-a default is optional.
-
-Value checks beyond the type live in a :class:`Section`'s :meth:`~Section.validate`, which
-yields ``(key relative to the section, message)`` problems; the section runs it on
-construction (so ``dataclasses.replace`` is checked too) and the loader prefixes the
-section's path. :func:`positive`, :func:`increasing` and :func:`one_of` cover the common
-cases.
+A scenario is read once (``Schema.load(path)``), checked once (every rule about its values
+lives in its sections' ``validate``) and changed only by
+``scenario.replace(**overrides)`` (the CLI turns its options into overrides), so that a bad
+value names the file (or ``<overrides>``) and the full key path (``fs.alpha_v``,
+``table1.scenes[1].ranges.k_v``; array indices count from 0).
 
 The schemas of the studies: :class:`CrowdScenario` (``scenarios/crowd.toml``) and
 :class:`ThreeCirclesScenario` (``scenarios/three_circles.toml``) and :class:`HospitalScenario`
@@ -27,18 +15,16 @@ The schemas of the studies: :class:`CrowdScenario` (``scenarios/crowd.toml``) an
 
 import dataclasses
 import difflib
-import functools
 import math
 import os
-import re
-import tomllib
-import types
-import typing
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, ClassVar, Self, TypeVar
+from typing import ClassVar, Self
 
-from ..reachability import ACCURACIES
+from .. import schema
+from ..geometry import METHODS, estimator
+from ..reachability import ACCURACIES, min_nodes
+from ..schema import Problem, increasing, load, nonempty, one_of, positive, problem, toml_key
 
 __all__ = [
     "CircleObstacle",
@@ -48,12 +34,12 @@ __all__ = [
     "FollowerGains",
     "HospitalScenario",
     "Humans",
+    "KvSweepParams",
     "MapSpec",
     "NominalGains",
     "Obstacles",
     "PaperTimes",
     "PlannerParams",
-    "Problem",
     "Robot",
     "Scenario",
     "ScenarioError",
@@ -64,291 +50,20 @@ __all__ = [
     "ThreeCirclesScenario",
     "WalkerParams",
     "Walls",
-    "increasing",
-    "load",
-    "one_of",
-    "parse",
-    "positive",
-    "problem",
 ]
-
-T = TypeVar("T")
-
-#: ``(key relative to its section, what was expected vs what came)``
-Problem = tuple[str, str]
 
 _SCENARIOS = Path(__file__).parent / "scenarios"
 
 
-class ScenarioError(ValueError):
-    """A scenario that cannot be read or does not fit its schema.
-
-    `source` is the file (or ``<...>`` for in-memory data), `key` the full key path (empty
-    for a file-level problem such as a TOML syntax error) and `problem` what is wrong."""
-
-    def __init__(self, source: str, key: str, problem: str) -> None:
-        # all three as args, so the exception pickles and compares like the builtins
-        super().__init__(source, key, problem)
-        self.source, self.key, self.problem = source, key, problem
-
-    def __str__(self) -> str:
-        where = f"{self.source}: {self.key}" if self.key else self.source
-        return f"{where}: {self.problem}"
+class ScenarioError(schema.SchemaError):
+    """A scenario that cannot be read or does not fit its schema (`source`, `key`,
+    `problem` as :class:`fscbf.schema.SchemaError`'s)."""
 
 
-# ---------------------------------------------------------------- loading
+class Section(schema.Section):
+    """A section of a scenario: its problems are :class:`ScenarioError` s."""
 
-
-def load(path: str | os.PathLike[str], schema: type[T]) -> T:
-    """Read the TOML file `path` into the dataclass `schema`; raise :class:`ScenarioError`
-    (naming the file and the key) if it cannot be read or does not fit."""
-    source = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except OSError as e:
-        raise ScenarioError(source, "", f"cannot read the file: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(source, "", f"invalid TOML: {e}") from None
-    except UnicodeDecodeError as e:
-        raise ScenarioError(source, "", f"invalid TOML: not UTF-8 ({e.reason})") from None
-    return parse(data, schema, source)
-
-
-def parse(data: Mapping[str, Any], schema: type[T], source: str = "<data>") -> T:
-    """Convert the table `data` (as from :func:`tomllib.load`) into the dataclass `schema`;
-    `source` names the data in error messages."""
-    if not (isinstance(schema, type) and dataclasses.is_dataclass(schema)):
-        raise TypeError(f"`schema` must be a dataclass type; got {schema!r}.")
-    return typing.cast(T, _convert(data, schema, "", source))
-
-
-def _convert(value: Any, tp: Any, path: str, source: str) -> Any:
-    """`value` as the type hint `tp`, or a ScenarioError at `path`."""
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin in (types.UnionType, typing.Union):
-        return _convert(value, _optional(tp), path, source) if value is not None else None
-    if tp is bool or tp is str:
-        if not isinstance(value, tp):
-            _mismatch(value, tp, path, source)
-        return value
-    if tp is int:
-        # bool is an int subclass, but `true` is never a count
-        if not isinstance(value, int) or isinstance(value, bool):
-            _mismatch(value, tp, path, source)
-        return value
-    if tp is float:
-        if not isinstance(value, int | float) or isinstance(value, bool):
-            _mismatch(value, tp, path, source)
-        return float(value)
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        if not isinstance(value, Mapping):
-            _mismatch(value, tp, path, source)
-        return _table(value, tp, path, source)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            _mismatch(value, tp, path, source)
-        if len(args) == 2 and args[1] is Ellipsis:
-            items = (args[0],) * len(value)
-        elif len(value) != len(args):
-            _mismatch(value, tp, path, source)
-        else:
-            items = args
-        return tuple(
-            _convert(v, t, f"{path}[{i}]", source)
-            for i, (v, t) in enumerate(zip(value, items, strict=True))
-        )
-    if origin is dict and args and args[0] is str:
-        if not isinstance(value, Mapping):
-            _mismatch(value, tp, path, source)
-        return {k: _convert(v, args[1], _join(path, _key(k)), source) for k, v in value.items()}
-    # a schema bug, not a scenario one
-    raise TypeError(f"unsupported scenario field type {tp!r} (at `{path or '<root>'}`).")
-
-
-def _table(value: Mapping[str, Any], schema: type, path: str, source: str) -> Any:
-    fields = {f.name: f for f in dataclasses.fields(schema) if f.init}
-    hints = _hints(schema)
-    # unknown keys first: a typo'd key would otherwise surface as a "missing" one
-    for key in value:
-        if key not in fields:
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f"did you mean '{close[0]}'? " if close else ""
-            raise ScenarioError(
-                source,
-                _join(path, _key(key)),
-                f"unknown key; {hint}expected one of: {', '.join(sorted(fields))}",
-            )
-    kwargs: dict[str, Any] = {}
-    for name, f in fields.items():
-        key = _join(path, name)
-        if name in value:
-            kwargs[name] = _convert(value[name], hints[name], key, source)
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise ScenarioError(
-                source, key, f"missing required key; expected {_expect(hints[name])}"
-            )
-    try:
-        return schema(**kwargs)
-    except ScenarioError as e:
-        # raised by this section's own checks, with a key relative to it
-        raise ScenarioError(source, _join(path, e.key), e.problem) from None
-
-
-@functools.cache
-def _hints(schema: type) -> dict[str, Any]:
-    return typing.get_type_hints(schema)
-
-
-def _optional(tp: Any) -> Any:
-    """`X` of `X | None`; other unions are not supported."""
-    args = typing.get_args(tp)
-    inner = [a for a in args if a is not type(None)]
-    if len(args) != 2 or len(inner) != 1:
-        raise TypeError(f"unsupported scenario field type {tp!r}: only `X | None` unions.")
-    return inner[0]
-
-
-def _mismatch(value: Any, tp: Any, path: str, source: str) -> typing.NoReturn:
-    raise ScenarioError(source, path, f"expected {_expect(tp)}, got {_kind(value)} {_show(value)}")
-
-
-_NAMES: dict[Any, tuple[str, str]] = {
-    bool: ("a boolean", "booleans"),
-    int: ("an integer", "integers"),
-    float: ("a number", "numbers"),
-    str: ("a string", "strings"),
-}
-
-
-def _expect(tp: Any, plural: bool = False) -> str:
-    """What a TOML value of type `tp` looks like, in words."""
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin in (types.UnionType, typing.Union):
-        return _expect(_optional(tp), plural)
-    if tp in _NAMES:
-        return _NAMES[tp][plural]
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        return "tables" if plural else "a table"
-    if origin is dict:
-        inner = f"of {_expect(args[1], True)}"
-        return f"tables {inner}" if plural else f"a table {inner}"
-    if origin is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            inner = _expect(args[0], True)
-        elif len(args) >= 2 and len(set(args)) == 1:
-            inner = f"{len(args)} {_expect(args[0], True)}"
-        else:
-            inner = f"{len(args)} items ({', '.join(_expect(a) for a in args)})"
-        return f"arrays of {inner}" if plural else f"an array of {inner}"
-    return repr(tp)
-
-
-def _kind(value: Any) -> str:
-    """The TOML kind of `value`, with its article."""
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, int):
-        return "an integer"
-    if isinstance(value, float):
-        return "a float"
-    if isinstance(value, str):
-        return "a string"
-    if isinstance(value, list | tuple):
-        return f"an array of length {len(value)}"
-    if isinstance(value, Mapping):
-        return "a table"
-    return f"a {type(value).__name__}"  # dates and times
-
-
-def _show(value: Any, limit: int = 60) -> str:
-    """`value` as TOML would write it, shortened."""
-    if isinstance(value, bool):
-        text = "true" if value else "false"
-    elif isinstance(value, list | tuple):
-        text = "[" + ", ".join(_show(v, limit) for v in value) + "]"
-    elif isinstance(value, Mapping):
-        text = "{" + ", ".join(f"{_key(k)} = {_show(v, limit)}" for k, v in value.items()) + "}"
-    else:
-        text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _key(name: str) -> str:
-    """A TOML key as written in a dotted path (quoted unless bare)."""
-    return name if re.fullmatch(r"[A-Za-z0-9_-]+", name) else '"' + name.replace('"', '\\"') + '"'
-
-
-def _join(path: str, key: str) -> str:
-    if not path or not key:
-        return path or key
-    return path + key if key.startswith("[") else f"{path}.{key}"
-
-
-# ---------------------------------------------------------------- value checks
-
-
-class Section:
-    """Base of a schema section: runs :meth:`validate` on construction and raises the first
-    problem as a :class:`ScenarioError` (the loader prefixes the file and the section's
-    path; constructed in code, the source is ``<ClassName>``)."""
-
-    def __post_init__(self) -> None:
-        for key, message in self.validate():
-            raise ScenarioError(f"<{type(self).__name__}>", key, message)
-
-    def validate(self) -> Iterable[Problem]:
-        """Problems beyond the types: ``(key relative to this section, message)``."""
-        return ()
-
-
-def problem(key: str, expected: str, got: Any) -> Problem:
-    """The problem ``key: expected <expected>, got <got>``."""
-    return key, f"expected {expected}, got {_show(got)}"
-
-
-def _elements(section: Any, name: str) -> Iterator[tuple[str, Any]]:
-    """`(key, value)` of a scalar field, or of each element of a tuple field."""
-    value = getattr(section, name)
-    if isinstance(value, tuple):
-        yield from ((f"{name}[{i}]", v) for i, v in enumerate(value))
-    else:
-        yield name, value
-
-
-def positive(section: Any, *names: str, allow_zero: bool = False) -> Iterator[Problem]:
-    """Each named field (or each element of a tuple field) finite and > 0 (>= 0)."""
-    bound = ">= 0" if allow_zero else "> 0"
-    for name in names:
-        for key, v in _elements(section, name):
-            if not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
-                yield problem(key, f"a finite number {bound}", v)
-
-
-def increasing(section: Any, lo: str, hi: str, strict: bool = True) -> Iterator[Problem]:
-    """Field `hi` > (>=) field `lo`, elementwise for tuples; reported at `hi`."""
-    op = ">" if strict else ">="
-    for (lo_key, a), (hi_key, b) in zip(
-        _elements(section, lo), _elements(section, hi), strict=True
-    ):
-        if not (b > a if strict else b >= a):
-            yield problem(hi_key, f"{op} {lo_key} = {_show(a)}", b)
-
-
-def one_of(section: Any, name: str, choices: Sequence[str]) -> Iterator[Problem]:
-    """Field `name` one of `choices` (with the closest as a suggestion)."""
-    value = getattr(section, name)
-    if value not in choices:
-        close = difflib.get_close_matches(value, choices, n=1)
-        hint = f" (did you mean '{close[0]}'?)" if close else ""
-        key, message = problem(name, "one of " + ", ".join(map(repr, choices)), value)
-        yield key, message + hint
-
-
-def _nonempty(section: Any, *names: str) -> Iterator[Problem]:
-    for name in names:
-        if not getattr(section, name):
-            yield problem(name, "a non-empty array", getattr(section, name))
+    ERROR: ClassVar[type[schema.SchemaError]] = ScenarioError
 
 
 class Scenario(Section):
@@ -410,7 +125,7 @@ class Obstacles(Section):
     safe_distance: float
 
     def validate(self) -> Iterator[Problem]:
-        yield from _nonempty(self, "centers")
+        yield from nonempty(self, "centers")
         yield from positive(self, "safe_distance")
 
 
@@ -427,7 +142,7 @@ class Humans(Section):
     initial_speed: float
 
     def validate(self) -> Iterator[Problem]:
-        yield from _nonempty(self, "start")
+        yield from nonempty(self, "start")
         if len(self.goals) != len(self.start):
             yield (
                 "goals",
@@ -482,7 +197,8 @@ class FSParams(Section):
     class-K gain `alpha_v` (1/s), volume threshold `epsilon` (the volume's units: input
     units squared for two inputs), slack `penalty` and `barrier` shape."""
 
-    METHODS: ClassVar[tuple[str, ...]] = ("ellipsoid", "chebyshev", "exact", "smooth")
+    #: the registry's estimators with a gradient (the FS row needs one)
+    METHODS: ClassVar[tuple[str, ...]] = tuple(n for n in METHODS if estimator(n).differentiable)
     BARRIERS: ClassVar[tuple[str, ...]] = ("linear", "log")
 
     method: str
@@ -528,7 +244,7 @@ class Table1Scene(Section):
                 close = difflib.get_close_matches(key, self.PARAMS, n=1)
                 hint = f"did you mean '{close[0]}'? " if close else ""
                 yield (
-                    f"ranges.{_key(key)}",
+                    f"ranges.{toml_key(key)}",
                     f"unknown key; {hint}expected one of: {', '.join(self.PARAMS)}",
                 )
         for key in self.PARAMS:
@@ -551,7 +267,7 @@ class Table1(Section):
     scenes: tuple[Table1Scene, ...]
 
     def validate(self) -> Iterator[Problem]:
-        yield from _nonempty(self, "alpha_v", "scenes")
+        yield from nonempty(self, "alpha_v", "scenes")
         yield from positive(self, "alpha_v")
         seen: set[int] = set()
         for i, s in enumerate(self.scenes):
@@ -563,6 +279,17 @@ class Table1(Section):
                     f"scenes[{i}].paper.T2",
                     f"expected one time per alpha_v ({len(self.alpha_v)}), got {len(s.paper.T2)}",
                 )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class KvSweepParams(Section):
+    """Fig. 5 a-b: the nominal speed gains `k_v` (1/s) compared under both filters."""
+
+    k_v: tuple[float, ...]
+
+    def validate(self) -> Iterator[Problem]:
+        yield from nonempty(self, "k_v")
+        yield from positive(self, "k_v")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -590,11 +317,14 @@ class CrowdScenario(Scenario):
     social_force: SocialForceParams
     fs: FSParams
     table1: Table1
+    kv_sweep: KvSweepParams
 
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "dt", "horizon")
+        if self.dt > self.horizon:
+            yield problem("dt", f"a time step of at most the horizon, {self.horizon:g} s", self.dt)
         yield from increasing(self, "input_lo", "input_hi")
-        yield from _nonempty(self, "alphas")
+        yield from nonempty(self, "alphas")
         yield from positive(self, "alphas")
         yield from _times(self.snapshot_times, self.horizon)
 
@@ -645,7 +375,7 @@ class ThreeCirclesScenario(Scenario):
     def validate(self) -> Iterator[Problem]:
         if self.steps < 1:
             yield problem("steps", "an integer >= 1", self.steps)
-        yield from _nonempty(self, "obstacles")
+        yield from nonempty(self, "obstacles")
         yield from positive(self, "dt", "alpha", "nominal_gain", "nominal_max_speed")
         yield from increasing(self, "input_lo", "input_hi")
         yield from _times(self.snapshot_times, self.steps * self.dt)
@@ -736,7 +466,7 @@ class Walls(Section):
             yield problem("num_rays", "an integer >= 1", self.num_rays)
         yield from positive(self, "max_range", "alphas")
         yield from positive(self, "margin", allow_zero=True)
-        yield from _nonempty(self, "alphas")
+        yield from nonempty(self, "alphas")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -768,7 +498,7 @@ class WalkerParams(Section):
             yield problem("legs", "an integer >= 1", self.legs)
         yield from positive(self, "radius", "sensing_range", "alphas", "desired_speed")
         yield from positive(self, "margin", "clearance", "start_clearance", allow_zero=True)
-        yield from _nonempty(self, "alphas")
+        yield from nonempty(self, "alphas")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -803,6 +533,8 @@ class HospitalScenario(Scenario):
         yield from positive(self, "dt", "goal_tolerance", "time_factor")
         if self.horizon is not None:
             yield from positive(self, "horizon")
+            if self.dt > self.horizon:
+                yield problem("dt", f"at most the horizon, {self.horizon:g} s", self.dt)
         yield from one_of(self, "on_infeasible", self.POLICIES)
         for i, t in enumerate(self.snapshot_times):
             if not 0 <= t <= 1:
@@ -826,7 +558,7 @@ class ReachGrid(Section):
             if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
                 yield problem(key, "a range [lo, hi] with lo < hi", [lo, hi])
         for i, n in enumerate(self.shape):
-            least = 3 if i == 2 else 2
+            least = min_nodes(periodic=i == 2)
             if n < least:
                 yield problem(f"shape[{i}]", f"an integer >= {least}", n)
 
@@ -883,7 +615,7 @@ class ReachLoop(Section):
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "dt", "horizon", "goal_radius", "gain")
         yield from increasing(self, "dt", "horizon", strict=False)
-        yield from _nonempty(self, "starts")
+        yield from nonempty(self, "starts")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -906,7 +638,7 @@ class DubinsScenario(Scenario):
 
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "speed", "omega_max")
-        yield from _nonempty(self, "obstacles")
+        yield from nonempty(self, "obstacles")
         if not -180.0 <= self.heading_deg <= 180.0:
             yield problem("heading_deg", "an angle in [-180, 180] degrees", self.heading_deg)
         (x0, x1), (y0, y1) = self.grid.x, self.grid.y

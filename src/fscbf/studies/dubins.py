@@ -14,14 +14,16 @@ met together forever. Fractions count the obstacle-free nodes (every `c_i >= 0`)
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import math
 import os
 import time
 import warnings
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -42,10 +44,28 @@ from ..reachability import (
     refine,
     save_tables,
 )
-from ._results import check_out, result_set, write_text
+from ..sim import Trajectory
+from ._results import check_out
 from ._scenario import DubinsScenario
+from ._study import Result, optional
 
-__all__ = ["CASES", "build_grid", "closed_loop", "model", "run", "solve_case"]
+__all__ = [
+    "CASES",
+    "Batch",
+    "DubinsCase",
+    "DubinsResult",
+    "Setup",
+    "batch",
+    "build",
+    "build_grid",
+    "closed_loop",
+    "loop_filter",
+    "measure",
+    "model",
+    "one_run",
+    "run",
+    "solve_case",
+]
 
 #: the cases of Fig. 4 by number: how the CBFs are made
 CASES = {1: "valid", 2: "aggressive", 3: "conservative"}
@@ -60,13 +80,13 @@ def model(sc: DubinsScenario) -> DubinsCar:
     return DubinsCar(speed=sc.speed, input_set=Box(jnp.asarray([-w]), jnp.asarray([w])))
 
 
-def build_grid(sc: DubinsScenario, shape: tuple[int, int, int] | None = None) -> Grid:
-    """The scenario's grid (or `shape` in its place), heading periodic over [-pi, pi)."""
+def build_grid(sc: DubinsScenario) -> Grid:
+    """The scenario's grid, heading periodic over [-pi, pi)."""
     g = sc.grid
     return Grid(
         (g.x[0], g.y[0], -math.pi),
         (g.x[1], g.y[1], math.pi),
-        shape or g.shape,
+        g.shape,
         (False, False, True),
     )
 
@@ -158,47 +178,104 @@ def solve_case(
     return {"cbfs": cbfs, "tables": tables, "refinements": refinements, "summary": summary}
 
 
-def closed_loop(
-    sc: DubinsScenario, cbfs: list[HOCBF], fs_table: Table | None, start: Any
-) -> dict[str, Any]:
+class Setup(NamedTuple):
+    """The car, the state grid and the scenario."""
+
+    dynamics: DubinsCar
+    grid: Grid
+    sc: DubinsScenario
+
+
+def build(sc: DubinsScenario | None = None) -> Setup:
+    """The Dubins car and the grid of scenario `sc` (default the built-in one)."""
+    sc = DubinsScenario.load() if sc is None else sc
+    return Setup(model(sc), build_grid(sc), sc)
+
+
+def loop_filter(setup: Setup, cbfs: list[HOCBF], fs_table: Table | None) -> CBFQP | FSCBFQP:
     """The CBF-QP with `cbfs`, or, when `fs_table` is given, the FS-CBF-QP with the
-    refined FS-CBF as its `V_c` (paper eq. (12): the FS row with slack, gain `alpha_v`),
-    from `start` towards the goal. The run is judged up to its `outcome`: the first state
-    within `goal_radius` of the goal (`"goal"`), the step the filter failed at
-    (`"failed"`, with `failure_status`), the last state on the tables' grid
-    (`"left_grid"`) or the horizon: the feasible interval's length `V` of the `cbfs`
-    alone (`min_volume`), the FS-CBF's value and slack, and the clearance to every
-    disc (`min_clearance_m`, `collision`) along it."""
-    loop = sc.closed_loop
-    if not bool(build_grid(sc).contains(jnp.asarray(start, dtype=float))):
-        raise ValueError(f"`start` {list(start)} lies outside the scenario's grid.")
-    dyn = model(sc)
+    refined FS-CBF as its `V_c` (paper eq. (12): the FS row with slack, gain
+    `cases.alpha_v`)."""
     if fs_table is None:
-        filt: CBFQP | FSCBFQP = CBFQP(dyn, cbfs)
-    else:
-        filt = FSCBFQP(
-            dyn,
-            cbfs,
-            fs_cbf=TableBarrier.of([fs_table]),
-            alpha_v=sc.cases.alpha_v,
-            epsilon=0.0,
-            compute_radius=False,
-        )
-    nominal = HeadingToGoal(jnp.asarray(loop.goal, dtype=float), loop.gain, sc.omega_max)
-    steps = round(loop.horizon / loop.dt)
-    x0 = jnp.asarray(start, dtype=float)
+        return CBFQP(setup.dynamics, cbfs)
+    return FSCBFQP(
+        setup.dynamics,
+        cbfs,
+        fs_cbf=TableBarrier.of([fs_table]),
+        alpha_v=setup.sc.cases.alpha_v,
+        epsilon=0.0,
+        compute_radius=False,
+    )
+
+
+class Batch(eqx.Module):
+    """One closed loop: the filter, the turn-to-goal nominal controller, the start, the
+    grid (the tables' domain) and the discs."""
+
+    ctrl: CBFQP | FSCBFQP
+    nominal: HeadingToGoal
+    x0: jax.Array
+    goal: jax.Array
+    centers: jax.Array
+    radii: jax.Array
+    fs_table: Table | None
+    grid: Grid = eqx.field(static=True)
+    goal_radius: float = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
+
+
+def batch(setup: Setup, ctrl: CBFQP | FSCBFQP, start: Any, fs_table: Table | None = None) -> Batch:
+    """The closed loop of filter `ctrl` (with the refined FS-CBF `fs_table` it was built
+    with, if any) from `start` (`[p_x, p_y, theta]`, on the grid) towards the scenario's
+    goal."""
+    sc = setup.sc
+    loop = sc.closed_loop
+    if not bool(setup.grid.contains(jnp.asarray(start, dtype=float))):
+        raise ValueError(f"`start` {list(start)} lies outside the scenario's grid.")
+    goal = jnp.asarray(loop.goal, dtype=float)
+    return Batch(
+        ctrl,
+        HeadingToGoal(goal, loop.gain, sc.omega_max),
+        jnp.asarray(start, dtype=float),
+        goal,
+        jnp.asarray([o.center for o in sc.obstacles], dtype=float),
+        jnp.asarray([o.radius for o in sc.obstacles], dtype=float),
+        fs_table,
+        setup.grid,
+        loop.goal_radius,
+        loop.dt,
+        round(loop.horizon / loop.dt),
+    )
+
+
+def one_run(m: Batch, p: Mapping[str, jax.Array] | None = None) -> Trajectory:
+    """The closed loop from `m.x0` (`p["px"]`, `p["py"]`, `p["theta"]` in its place where
+    given)."""
+    x0 = m.x0
+    for i, name in enumerate(("px", "py", "theta")):
+        if p and name in p:
+            x0 = x0.at[i].set(p[name])
     with warnings.catch_warnings():
         # off the grid the FS-CBF is NaN and its row is dropped: past the judged window,
-        # and within it counted below (`fs_row_dropped_steps`)
+        # and within it counted by `measure` (`fs_row_dropped_steps`)
         warnings.filterwarnings("ignore", "FSCBFQP: .* without the feasible-space row")
-        traj = rollout(filt, nominal, x0, dt=loop.dt, steps=steps)
-    x, status = np.asarray(traj.x), np.asarray(traj.status)
+        return rollout(m.ctrl, m.nominal, x0, dt=m.dt, steps=m.steps)
+
+
+def measure(m: Batch, tr: Trajectory) -> dict[str, Any]:
+    """A closed loop judged up to its `outcome`: the first state within `goal_radius` of
+    the goal (`"goal"`), the step the filter failed at (`"failed"`, with
+    `failure_status`), the last state on the tables' grid (`"left_grid"`) or the horizon:
+    the feasible interval's length `V` of the CBFs alone (`min_volume`), the FS-CBF's
+    value and slack (FS-CBF-QP), and the clearance to every disc (`min_clearance_m`,
+    `collision`) along it; `path` the states judged. Eager (numpy): one loop at a time."""
+    steps = m.steps
+    x, status = np.asarray(tr.x), np.asarray(tr.status)
     # judged from state 0 to `last`: the goal reached, the step the filter failed at, the
     # last state on the tables' grid (their values are NaN off it), or the horizon
-    inside = np.asarray(jax.vmap(build_grid(sc).contains)(jnp.asarray(x)))
-    near = np.flatnonzero(
-        np.linalg.norm(x[:, :2] - np.asarray(loop.goal), axis=1) <= loop.goal_radius
-    )
+    inside = np.asarray(jax.vmap(m.grid.contains)(jnp.asarray(x)))
+    near = np.flatnonzero(np.linalg.norm(x[:, :2] - np.asarray(m.goal), axis=1) <= m.goal_radius)
     failed = np.flatnonzero(status != StepStatus.SOLVED)
     left = np.flatnonzero(~inside)
     ends = {
@@ -209,35 +286,47 @@ def closed_loop(
     last = min(steps, *ends.values())
     outcome = next((k for k, v in ends.items() if v == last), "horizon")
     xs = x[: last + 1]
-    t = np.asarray(traj.t)[: last + 1]
+    t = np.asarray(tr.t)[: last + 1]
+    dyn, cbfs = m.ctrl.dynamics, list(m.ctrl.cbfs)
 
     def length(ti: Any, xi: Any) -> Any:
         return interval(feasible_polytope(dyn, cbfs, ti, xi))[0]
 
     V = np.asarray(jax.vmap(length)(jnp.asarray(t), jnp.asarray(xs)))
-    centers = np.asarray([o.center for o in sc.obstacles])
-    radii = np.asarray([o.radius for o in sc.obstacles])
+    centers, radii = np.asarray(m.centers), np.asarray(m.radii)
     clearance = np.linalg.norm(xs[:, None, :2] - centers[None], axis=-1) - radii[None]
+    fs_row = m.fs_table is not None
     out = {
-        "start": [float(v) for v in start],
-        "fs_row": fs_table is not None,
+        "start": [float(v) for v in np.asarray(x[0])],
+        "fs_row": fs_row,
         "reached_goal": outcome == "goal",
         "outcome": outcome,
-        "time_s": float(last * loop.dt),
+        "time_s": float(last * m.dt),
         "failure_status": StepStatus(int(status[last])).name if outcome == "failed" else None,
         "min_volume": float(V.min()),
         "min_clearance_m": float(clearance.min()),
         "collision": bool(clearance.min() < 0),
         "path": xs,
     }
-    if fs_table is not None:
-        out["min_fs_cbf"] = float(np.min(np.asarray(jax.vmap(fs_table)(jnp.asarray(xs)))))
-        slack = np.asarray(traj.fs.slack)[:last]
+    if fs_row:
+        fs = m.fs_table
+        out["min_fs_cbf"] = float(np.min(np.asarray(jax.vmap(fs)(jnp.asarray(xs)))))
+        slack = np.asarray(tr.fs.slack)[:last]
         out["max_fs_slack"] = float(np.max(np.abs(slack))) if slack.size else 0.0
         # steps that solved as the plain CBF-QP (the QP with the FS row failed)
-        dropped = np.asarray(traj.solved & ~traj.fs.fs_row)[:last]
+        dropped = np.asarray(tr.solved & ~tr.fs.fs_row)[:last]
         out["fs_row_dropped_steps"] = int(dropped.sum())
     return out
+
+
+def closed_loop(
+    sc: DubinsScenario, cbfs: list[HOCBF], fs_table: Table | None, start: Any
+) -> dict[str, Any]:
+    """The CBF-QP with `cbfs` (or the FS-CBF-QP with the refined `fs_table`, see
+    :func:`loop_filter`) from `start` towards the goal, judged by :func:`measure`."""
+    setup = build(sc)
+    m = batch(setup, loop_filter(setup, cbfs, fs_table), start, fs_table)
+    return measure(m, one_run(m))
 
 
 def _panel(table: Table, level: Table, heading: float, title: str) -> dict[str, Any]:
@@ -273,24 +362,23 @@ def _panels(sc: DubinsScenario, case: int, res: dict[str, Any]) -> list[dict[str
 
 
 def run(
+    sc: DubinsScenario,
     out: str | os.PathLike,
+    *,
     case: int | str = "all",
-    scenario: str | os.PathLike | None = None,
-    shape: tuple[int, int, int] | None = None,
     progress: OnSlice | None = None,
     loop: bool = True,
-) -> dict[str, Any]:
-    """Run `case` (1, 2, 3 or `"all"`) of the scenario on its grid (or `shape`); write
-    `case<k>.png`, `case<k>_tables.npz`, `case<k>_paths.png` (with `loop`), `fig4.png` for
-    all, and `summary.json` under `out`; return the summary."""
+) -> DubinsResult:
+    """Run `case` (1, 2, 3 or `"all"`) of scenario `sc` on its grid; write `case<k>.png`,
+    `case<k>_tables.npz`, `case<k>_paths.png` (with `loop`), `fig4.png` for all, and
+    `summary.json` under `out` (all or none)."""
     from ..viz import plot_reach_panels, plot_reach_paths
 
-    sc = DubinsScenario.load(scenario)
     if case != "all" and str(case) not in {str(k) for k in CASES}:
         raise ValueError(f"`case` must be 1, 2, 3 or 'all'; got {case!r}.")
     cases = sorted(CASES) if case == "all" else [int(case)]
     out = check_out(out)
-    grid = build_grid(sc, shape)
+    grid = build_grid(sc)
     t0 = time.perf_counter()
     results = {k: solve_case(sc, k, grid, progress) for k in cases}
     for k, res in results.items():
@@ -314,29 +402,36 @@ def run(
     wall = time.perf_counter() - t0
     extent = (sc.grid.x[0], sc.grid.x[1], sc.grid.y[0], sc.grid.y[1])
     discs = [(o.center, o.radius) for o in sc.obstacles]
-    summary: dict[str, Any] = {
-        "scenario": sc.name,
-        "grid": {
+    entries: dict[str, DubinsCase] = {}
+    for k, res in results.items():
+        files = [f"case{k}.png", f"case{k}_tables.npz"] + ([f"case{k}_paths.png"] if loop else [])
+        runs = tuple({key: v for key, v in r.items() if key != "path"} for r in loops.get(k, ()))
+        entries[str(k)] = DubinsCase(
+            **res["summary"], closed_loop=runs if loop else None, files=tuple(files)
+        )
+    result = DubinsResult(
+        scenario=sc.name,
+        grid={
             "lo": list(grid.lo),
             "hi": list(grid.hi),
             "shape": list(grid.shape),
             "periodic": list(grid.periodic),
         },
-        "heading_deg": sc.heading_deg,
-        "refine": {
+        heading_deg=sc.heading_deg,
+        refine={
             "tolerance": sc.refine.tolerance,
             "slice_time": sc.refine.slice_time,
             "max_time": sc.refine.max_time,
             "accuracy": sc.refine.accuracy,
         },
-        "cases": {},
-        "solver_s": sum(r["summary"]["solver_s"] for r in results.values()),
-        "wall_s": wall,
-        "precision": str(jnp.result_type(float)),
-    }
-    with result_set(out) as stage:
+        cases=entries,
+        solver_s=sum(r["summary"]["solver_s"] for r in results.values()),
+        wall_s=wall,
+        precision=str(jnp.result_type(float)),
+    )
+
+    def figures(stage: Path) -> None:
         for k, res in results.items():
-            entry = dict(res["summary"])
             panels = _panels(sc, k, res)
             plot_reach_panels(
                 str(stage / f"case{k}.png"),
@@ -346,7 +441,6 @@ def run(
                 title=f"Dubins car, heading {sc.heading_deg:g} deg",
             )
             save_tables(stage / f"case{k}_tables.npz", res["tables"])
-            files = [f"case{k}.png", f"case{k}_tables.npz"]
             if loop:
                 runs = loops[k]
                 paths = {
@@ -364,12 +458,6 @@ def run(
                     sc.closed_loop.goal,
                     title=f"case {k}: closed loop (background: FS-CBF at {sc.heading_deg:g} deg)",
                 )
-                entry["closed_loop"] = [
-                    {key: v for key, v in r.items() if key != "path"} for r in runs
-                ]
-                files.append(f"case{k}_paths.png")
-            entry["files"] = files
-            summary["cases"][str(k)] = entry
         if len(cases) == 3:
             rows = [_panels(sc, k, results[k]) for k in cases]
             plot_reach_panels(
@@ -379,5 +467,62 @@ def run(
                 discs,
                 title=f"Fig. 4: compatible space vs refined FS-CBF, heading {sc.heading_deg:g} deg",
             )
-        write_text(stage / "summary.json", json.dumps(summary, indent=2))
-    return summary
+
+    result.write(out, figures)
+    return result
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DubinsCase:
+    """One case of a :class:`DubinsResult`: how its CBFs are made (`cbfs`, with their
+    gains `alphas`), the fractions of the obstacle-free states that are compatible, in the
+    refined FS-CBF's set, and compatible but not control invariant, the refinements'
+    summaries, the solver time (s), whether every refinement converged, the closed loops
+    (when run) and the files written."""
+
+    case: int
+    cbfs: str
+    alphas: tuple[float, ...]
+    obstacle_free_fraction: float
+    compatible_fraction: float
+    fs_safe_fraction: float
+    compatible_not_invariant_fraction: float
+    refinements: dict[str, Any]
+    solver_s: float
+    converged: bool
+    closed_loop: tuple[dict[str, Any], ...] | None = optional()
+    files: tuple[str, ...]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DubinsResult(Result):
+    """`fscbf reach dubins`: the grid, the panels' heading (degrees), the refinement's
+    settings, per case a :class:`DubinsCase`, the solver and wall times (s) and the float
+    precision."""
+
+    JSON = "summary.json"
+
+    scenario: str
+    grid: dict[str, Any]
+    heading_deg: float
+    refine: dict[str, Any]
+    cases: dict[str, DubinsCase]
+    solver_s: float
+    wall_s: float
+    precision: str
+
+    def to_markdown(self) -> str:
+        lines = [
+            f"# Dubins car (fscbf): grid {' x '.join(map(str, self.grid['shape']))}",
+            "",
+            "| case | compatible | in FS set | lost | converged | solve s |",
+            "|---|---|---|---|---|---|",
+        ]
+        for k, c in self.cases.items():
+            lines.append(
+                f"| {k} {c.cbfs} | {100 * c.compatible_fraction:.1f} % | "
+                f"{100 * c.fs_safe_fraction:.1f} % | "
+                f"{100 * c.compatible_not_invariant_fraction:.1f} % | "
+                f"{'yes' if c.converged else 'NO'} | {c.solver_s:.1f} |"
+            )
+        return "\n".join(lines) + "\n"

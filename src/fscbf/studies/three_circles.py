@@ -1,12 +1,19 @@
-"""Paper Fig. 3's setting: a single integrator crossing three circles under the CBF-QP."""
+"""Paper Fig. 3's setting: a single integrator crossing three circles under the CBF-QP.
+
+A :class:`~fscbf.studies.Study`: :func:`build` the filter and nominal controller,
+:func:`batch` / :func:`one_run` the rollout, :func:`measure` its summary numbers;
+:func:`run` writes the figure and :class:`ThreeCirclesRun`."""
 
 from __future__ import annotations
 
-import json
-import os
+import dataclasses
 import time
-from typing import Any
+from collections.abc import Mapping
+from pathlib import Path
+from typing import NamedTuple
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -15,14 +22,24 @@ from ..barriers import Circle
 from ..dynamics import SingleIntegrator2D
 from ..nominal import GoToGoal
 from ..sim import Trajectory
-from ._results import check_out, result_set, write_text
+from ._results import check_out
 from ._scenario import ThreeCirclesScenario
+from ._study import Result
 
-__all__ = ["build", "run", "simulate"]
+__all__ = ["Batch", "Setup", "ThreeCirclesRun", "batch", "build", "measure", "one_run", "run"]
 
 
-def build(sc: ThreeCirclesScenario) -> tuple[CBFQP, GoToGoal]:
-    """The CBF-QP filter and nominal controller of a scenario."""
+class Setup(NamedTuple):
+    """The CBF-QP filter and the nominal controller of a scenario."""
+
+    ctrl: CBFQP
+    nominal: GoToGoal
+    sc: ThreeCirclesScenario
+
+
+def build(sc: ThreeCirclesScenario | None = None) -> Setup:
+    """The CBF-QP filter and nominal controller of scenario `sc` (default the built-in)."""
+    sc = ThreeCirclesScenario.load() if sc is None else sc
     box = Box(jnp.asarray(sc.input_lo), jnp.asarray(sc.input_hi))
     dyn = SingleIntegrator2D(input_set=box)
     obstacles = sc.obstacles
@@ -30,28 +47,88 @@ def build(sc: ThreeCirclesScenario) -> tuple[CBFQP, GoToGoal]:
         jnp.asarray([o.center for o in obstacles]), jnp.asarray([o.radius for o in obstacles])
     )
     nominal = GoToGoal(jnp.asarray(sc.goal), sc.nominal_gain, sc.nominal_max_speed)
-    return CBFQP(dyn, [HOCBF(discs, (sc.alpha,))]), nominal
+    return Setup(CBFQP(dyn, [HOCBF(discs, (sc.alpha,))]), nominal, sc)
 
 
-def simulate(sc: ThreeCirclesScenario) -> Trajectory:
-    ctrl, nominal = build(sc)
-    x0 = jnp.asarray(sc.start, dtype=float)
-    return rollout(ctrl, nominal, x0, dt=sc.dt, steps=sc.steps, record_polytope=True)
+class Batch(eqx.Module):
+    """One run's pytree: the filter, the nominal controller, start, goal and step."""
+
+    ctrl: CBFQP
+    nominal: GoToGoal
+    x0: jax.Array
+    goal: jax.Array
+    dt: float = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
 
 
-def run(out: str | os.PathLike, scenario: str | os.PathLike | None = None) -> dict[str, Any]:
-    """Run the scenario (default the built-in one), write `trajectory.png` and
-    `summary.json` under `out`, return the summary."""
+def batch(setup: Setup, ctrl: CBFQP | None = None) -> Batch:
+    """The run of `setup` (with filter `ctrl` in place of its own, if given)."""
+    sc = setup.sc
+    return Batch(
+        setup.ctrl if ctrl is None else ctrl,
+        setup.nominal,
+        jnp.asarray(sc.start, dtype=float),
+        jnp.asarray(sc.goal, dtype=float),
+        sc.dt,
+        sc.steps,
+    )
+
+
+def one_run(m: Batch, p: Mapping[str, jax.Array] | None = None) -> Trajectory:
+    """The rollout from the scenario's start (`p["px"]`, `p["py"]` in its place where
+    given), recording the polytopes."""
+    x0 = m.x0
+    for i, name in enumerate(("px", "py")):
+        if p and name in p:
+            x0 = x0.at[i].set(p[name])
+    return rollout(m.ctrl, m.nominal, x0, dt=m.dt, steps=m.steps, record_polytope=True)
+
+
+def measure(m: Batch, tr: Trajectory) -> dict[str, jax.Array]:
+    """Steps solved, the final distance to the goal (m), the smallest barrier value and
+    the most active rows of a step."""
+    return {
+        "steps_solved": jnp.sum(tr.status == StepStatus.SOLVED),
+        "final_distance_to_goal": jnp.linalg.norm(tr.x[-1, :2] - m.goal),
+        "min_barrier_value": jnp.min(tr.h),
+        "max_active_rows": jnp.max(tr.num_active),
+    }
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ThreeCirclesRun(Result):
+    """`fscbf three-circles`: the rollout's `steps` of `dt` (s), how many solved, the run
+    time (s), the first failure's status (None when all solved), the final distance to the
+    goal (m), the smallest barrier value, the most active rows, the wall time with
+    compilation (s) and the figure's path."""
+
+    JSON = "summary.json"
+
+    scenario: str
+    steps: int
+    dt: float
+    steps_solved: int
+    run_time_s: float
+    first_failure_status: str | None
+    final_distance_to_goal: float
+    min_barrier_value: float
+    max_active_rows: int
+    rollout_wall_s_incl_compile: float
+    figure: str
+
+
+def run(sc: ThreeCirclesScenario, out: str | Path) -> ThreeCirclesRun:
+    """Run scenario `sc`, write `trajectory.png` and `summary.json` under `out`."""
     from ..viz import plot_trajectory_figure
 
-    sc = ThreeCirclesScenario.load(scenario)
     out = check_out(out)
+    setup = build(sc)
+    m = batch(setup)
     t_start = time.perf_counter()
-    traj = simulate(sc)
+    traj = one_run(m)
     traj.x.block_until_ready()
     wall = time.perf_counter() - t_start
     x, status = np.asarray(traj.x), np.asarray(traj.status)
-    h = np.asarray(traj.h)
     snaps = []
     for ts in sc.snapshot_times:
         k = min(round(ts / sc.dt), sc.steps - 1)
@@ -67,20 +144,21 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike | None = None) -> di
             }
         )
     solved = status == StepStatus.SOLVED
-    summary = {
-        "scenario": sc.name,
-        "steps": sc.steps,
-        "dt": sc.dt,
-        "steps_solved": int(solved.sum()),
-        "run_time_s": float(traj.run_time),
-        "first_failure_status": None if solved.all() else StepStatus(int(status[~solved][0])).name,
-        "final_distance_to_goal": float(np.linalg.norm(x[-1, :2] - np.asarray(sc.goal))),
-        "min_barrier_value": float(h.min()),
-        "max_active_rows": int(np.asarray(traj.num_active).max()),
-        "rollout_wall_s_incl_compile": wall,
-        "figure": str(out / "trajectory.png"),
-    }
-    with result_set(out) as stage:
+    result = ThreeCirclesRun(
+        scenario=sc.name,
+        steps=sc.steps,
+        dt=sc.dt,
+        steps_solved=int(solved.sum()),
+        run_time_s=float(traj.run_time),
+        first_failure_status=None if solved.all() else StepStatus(int(status[~solved][0])).name,
+        final_distance_to_goal=float(np.linalg.norm(x[-1, :2] - np.asarray(sc.goal))),
+        min_barrier_value=float(np.asarray(traj.h).min()),
+        max_active_rows=int(np.asarray(traj.num_active).max()),
+        rollout_wall_s_incl_compile=wall,
+        figure=str(out / "trajectory.png"),
+    )
+
+    def figure(stage: Path) -> None:
         plot_trajectory_figure(
             str(stage / "trajectory.png"),
             x,
@@ -89,5 +167,6 @@ def run(out: str | os.PathLike, scenario: str | os.PathLike | None = None) -> di
             snaps,
             title="CBF-QP: single integrator, three circles",
         )
-        write_text(stage / "summary.json", json.dumps(summary, indent=2))
-    return summary
+
+    result.write(out, figure)
+    return result

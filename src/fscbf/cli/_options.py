@@ -1,0 +1,76 @@
+"""The options several commands take: the output folder, the filter, the FS volume
+estimator (choices from the registries), batches and where they run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import typer
+
+from ..controllers import CONTROLLERS
+from ..studies import FSParams, check_out
+from ._common import fail
+
+
+def _out(value: Path) -> Path:
+    """`--out`: a folder that can be created and written, checked before any computing."""
+    try:
+        return check_out(value, create=False)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+
+
+def kinds(controller: str) -> tuple[str, ...]:
+    """The registry names `--controller` selects (`both`: every registered filter)."""
+    return tuple(CONTROLLERS) if controller == "both" else (controller,)
+
+
+Out = Annotated[Path, typer.Option(callback=_out, help="Output folder (created).")]
+
+Controllers = Annotated[
+    Literal[(*CONTROLLERS, "both")],  # type: ignore[valid-type]
+    typer.Option(help="Which filter: the CBF-QP, the FS-CBF-QP or both."),
+]
+FSMethod = Literal[FSParams.METHODS]  # type: ignore[valid-type]
+Method = Annotated[
+    FSMethod | None,
+    typer.Option(show_default="the scenario's", help="The FS-CBF-QP's volume estimator."),
+]
+Chunk = Annotated[
+    int, typer.Option(min=1, help="Samples per vmapped batch (Ctrl-C stops between batches).")
+]
+
+
+def _backend(value: str) -> str:
+    from ..sim import check_backend
+
+    try:
+        check_backend(value)
+    except (ValueError, ImportError) as err:
+        raise fail("--backend", str(err)) from None
+    return value
+
+
+Backend = Annotated[
+    Literal["local", "ray"],
+    typer.Option(
+        callback=_backend,
+        help="Where the batches run: `local` (this process) or `ray` (one Ray task per batch;"
+        " pip install 'fscbf\\[ray]').",
+    ),
+]
+Address = Annotated[
+    str | None,
+    typer.Option(
+        help="With --backend ray: the Ray cluster to join (ray.init(address=...)); default a"
+        " local Ray instance."
+    ),
+]
+Resume = Annotated[
+    bool,
+    typer.Option(
+        help="Take the batches an interrupted run left in OUT/.chunks/ (same settings) and run"
+        " only the missing ones."
+    ),
+]

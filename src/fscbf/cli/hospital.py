@@ -1,0 +1,198 @@
+"""`fscbf hospital ...`: paper case study 3 (a robot across a hospital floor)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.table import Table
+
+from ..controllers import CONTROLLERS
+from ..navigation import MapError, PlanningError
+from ..studies import HospitalScenario, hospital
+from ..studies.hospital_compare import compare
+from ._common import console, fail, guarded, scenario, x64
+from ._options import Address, Backend, Controllers, Method, Out, Resume, kinds
+
+app = typer.Typer(
+    help="Paper case study 3: a turtlebot-size robot across a hospital floor among humans.",
+    no_args_is_help=True,
+)
+
+#: the scenario keys the options set, for naming the option of a bad value
+OPTIONS = {
+    "dt": "--dt",
+    "horizon": "--horizon",
+    "map.path": "--map",
+    "map.start": "--start",
+    "map.goal": "--goal",
+    "humans.count": "--humans",
+    "fs.method": "--method",
+}
+
+MapPath = Annotated[
+    Path | None,
+    typer.Option(
+        "--map",
+        help="map_server YAML (e.g. the AWS hospital).",
+        show_default="the scenario's; built-in: the floor plan",
+    ),
+]
+Point = Annotated[
+    tuple[float, float] | None,
+    typer.Option(
+        metavar="X Y",
+        help="A point in m (map frame).",
+        show_default="the scenario's; built-in: the floor plan's wards",
+    ),
+]
+Humans = Annotated[
+    int | None, typer.Option(help="Number of walking humans.", show_default="the scenario's")
+]
+Dt = Annotated[float | None, typer.Option(help="Time step (s).", show_default="the scenario's")]
+Horizon = Annotated[
+    float | None,
+    typer.Option(help="Simulated time (s); default 2x the planned length / max speed."),
+]
+ScenarioFile = Annotated[
+    Path | None,
+    typer.Option(
+        "--scenario",
+        help="Scenario TOML file (default: the built-in hospital scenario; `fscbf scenarios"
+        " hospital` prints it).",
+    ),
+]
+
+
+def _scenario(
+    path: Path | None,
+    map_path: Path | None,
+    start: Any,
+    goal: Any,
+    humans: int | None,
+    method: str | None,
+    dt: float | None,
+    horizon: float | None,
+) -> HospitalScenario:
+    return scenario(
+        HospitalScenario,
+        path,
+        OPTIONS,
+        dt=dt,
+        horizon=horizon,
+        map={
+            "path": None if map_path is None else str(map_path),
+            "start": None if start is None else list(start),
+            "goal": None if goal is None else list(goal),
+        },
+        humans={"count": humans},
+        fs={"method": method},
+    )
+
+
+def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """A hospital study command; a bad map, start or goal is a usage error."""
+    try:
+        return fn(*args, **kwargs)
+    except MapError as err:
+        raise fail("--map", str(err)) from None
+    except PlanningError as err:
+        raise fail("--start/--goal", str(err)) from None
+
+
+@app.command("run")
+@guarded
+def hospital_run(
+    out: Out = Path("results/hospital"),
+    map_path: MapPath = None,
+    start: Point = None,
+    goal: Point = None,
+    humans: Humans = None,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the humans' routes.")] = 0,
+    controller: Controllers = "both",
+    method: Method = None,
+    dt: Dt = None,
+    horizon: Horizon = None,
+    animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
+    scenario_file: ScenarioFile = None,
+) -> None:
+    """One scene per controller: Fig. 2b-like figure, volume over time, animations and
+    metrics.json (collisions by true geometry, infeasible steps, time to goal)."""
+    sc = _scenario(scenario_file, map_path, start, goal, humans, method, dt, horizon)
+    x64(True)
+    res = _call(
+        hospital.run, sc, out, controllers=kinds(controller), seed=seed, animate=animate,
+        progress=lambda s: console.print(s),
+    )  # fmt: skip
+    cols = (
+        "reached_goal",
+        "time_to_goal",
+        "infeasible_steps",
+        "first_infeasible_time",
+        "collisions_humans",
+        "collisions_walls",
+        "min_human_gap",
+        "min_wall_clearance",
+        "wall_s_per_sim_s",
+    )
+    table = Table(title=f"hospital run: {res.map}, {res.humans} humans, seed {seed}")
+    table.add_column("metric")
+    for name in res.controllers:
+        table.add_column(CONTROLLERS[name].label, justify="right")
+    for c in cols:
+        vals = [res.controllers[n][c] for n in res.controllers]
+        table.add_row(c, *(f"{v:.4g}" if isinstance(v, float) else str(v) for v in vals))
+    console.print(table)
+    for k, v in res.figures.items():
+        console.print(f"{k}: {v}")
+    console.print(f"metrics: {out / res.JSON}")
+
+
+@app.command("compare")
+@guarded
+def hospital_compare(
+    out: Out = Path("results/hospital_compare"),
+    runs: Annotated[int, typer.Option(min=1, help="Number of seeds (scenes).")] = 20,
+    seed: Annotated[int, typer.Option(min=0, help="First seed; runs use seed .. seed+R-1.")] = 0,
+    map_path: MapPath = None,
+    start: Point = None,
+    goal: Point = None,
+    humans: Humans = None,
+    method: Method = None,
+    dt: Dt = None,
+    horizon: Horizon = None,
+    chunk: Annotated[
+        int, typer.Option(min=1, help="Runs per vmapped batch (Ctrl-C stops between batches).")
+    ] = 4,
+    scenario_file: ScenarioFile = None,
+    backend: Backend = "local",
+    address: Address = None,
+    resume: Resume = False,
+) -> None:
+    """Both controllers over R seeds (the sweep module): the metrics table (mean, spread,
+    counts) as compare.json and compare.md. Finished batches wait in OUT/.chunks/ until
+    then (--resume continues an interrupted run)."""
+    from rich.progress import Progress
+
+    from ..sim import check_backend
+
+    check_backend(backend, address)
+    sc = _scenario(scenario_file, map_path, start, goal, humans, method, dt, horizon)
+    x64(True)
+    with Progress(console=console) as bar:
+        tasks: dict[str, Any] = {}
+
+        def tick(what: str, done: int, total: int) -> None:
+            if what not in tasks:
+                label = "planning humans" if what == "humans" else what
+                tasks[what] = bar.add_task(label, total=total)
+            bar.update(tasks[what], completed=done)
+
+        res = _call(
+            compare, sc, out, runs=runs, seed=seed, chunk=chunk, progress=tick,
+            backend=backend, address=address, resume=resume,
+        )  # fmt: skip
+    console.print(res.to_markdown())
+    console.print(f"wrote {out / res.JSON}, {out / res.MARKDOWN}")

@@ -1,0 +1,432 @@
+"""Paper Table 1 (section V-B) and its ablation: the crowd scene's run times under the
+CBF-QP and the FS-CBF-QP over sampled starts and gains, with the safety of every run.
+
+Both are :func:`fscbf.sim.sweep` s of the crowd study (:func:`~fscbf.studies.crowd.one_run`
+and :func:`~fscbf.studies.crowd.measure`) over the scenario's `[table1]` scenes:
+:func:`table1` for each `alpha_V` of the table (:class:`Table1Result`), :func:`ablation`
+from the exact rows to the authors' prototype one choice at a time
+(:class:`AblationResult`).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..controllers import AbstractFilter
+from ..sim import ParameterTable, SweepResult, check_backend, sweep
+from ._prototype import SWITCHES, RowChoices
+from ._results import check_out
+from ._scenario import CrowdScenario, PaperTimes, Table1Scene
+from ._study import CHUNKS, Result, count, json_value, not_in_json
+from .crowd import SAFETY, Setup, batch, build, controller, measure, one_run, table1_draws
+
+__all__ = [
+    "PARAMS",
+    "TABLE1_CHUNK",
+    "AblationResult",
+    "Table1Result",
+    "ablation",
+    "ablation_variants",
+    "table1",
+]
+
+#: the sampled quantities of Table 1, in column order
+PARAMS = Table1Scene.PARAMS
+
+#: samples per vmapped batch of :func:`table1`: about half a second of the FS-CBF-QP at
+#: dt = 0.01 on two CPU cores, so a Ctrl-C stops soon. XLA may round another batch shape
+#: differently (see :mod:`fscbf.sim`), so `table1.json` records it.
+TABLE1_CHUNK = 32
+
+#: the columns of `samples.csv`
+CSV_COLUMNS = ("scene", "sample", *PARAMS, "controller", "alpha_v", "T", "end", "min_h", *SAFETY)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Table1Result(Result):
+    """`fscbf crowd table1`: per scene (`scenes`, in `table1.json`'s layout: the draws'
+    `stream` and `ranges`, `"cbf-qp"` and per `alpha_v` `"fs-cbf-qp"` statistics of the
+    run time `T` (mean, std, n, failed batches) and the safety (intrusion rate, smallest
+    distances)), the settings, the wall time `wall_s` (s) and every run as `samples`
+    (`samples.csv`, columns :data:`CSV_COLUMNS`); `papers` the paper's times per scene
+    for the Markdown (not in the JSON)."""
+
+    JSON = "table1.json"
+    MARKDOWN = "table1.md"
+    CSV = "samples.csv"
+
+    scenario: str
+    rows: str
+    seed: int
+    samples: int
+    dt: float
+    horizon: float
+    volume_method: str
+    chunk: int
+    scenes: tuple[dict[str, Any], ...]
+    wall_s: float
+    sample_rows: tuple[tuple[str, ...], ...] = not_in_json(tuple)
+    papers: tuple[PaperTimes | None, ...] = not_in_json(tuple)
+
+    def to_markdown(self) -> str:
+        papers = self.papers or (None,) * len(self.scenes)
+        return _table1_markdown(self.to_json(), list(papers))
+
+    def files(self) -> dict[str, str]:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(CSV_COLUMNS)
+        w.writerows(self.sample_rows)
+        return {**super().files(), self.CSV: buf.getvalue()}
+
+    @classmethod
+    def load(cls, path: str | Path) -> Table1Result:
+        """The result in folder `path` (its JSON and, when there, `samples.csv`); the
+        paper's times are the scenario's, not the files': they stay empty."""
+        res = super().load(path)
+        p = Path(path)
+        csv_path = (p if p.is_dir() else p.parent) / cls.CSV
+        if csv_path.exists():
+            with open(csv_path, newline="") as f:
+                rows = tuple(tuple(r) for r in list(csv.reader(f))[1:])
+            res = dataclasses.replace(res, sample_rows=rows)
+        return res
+
+
+def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> str:
+    lines = [
+        f"# Table 1 (fscbf): {res['samples']} samples per scene, seed {res['seed']}, "
+        f"dt = {res['dt']} s, horizon {res['horizon']} s, volume `{res['volume_method']}`, "
+        f"scenario `{res['scenario']}`, rows `{res['rows']}`",
+        "",
+        "Mean (std) run time in s; the paper's value in brackets. Intrusions: the share of"
+        " runs in which the robot entered a human's or a zone's safe disc (CBF-QP / FS-CBF-QP),"
+        " by true geometry.",
+        "",
+        "| scene | T1 (CBF-QP) | T2 (FS-CBF-QP) | alpha_V | intrusions | p_x | p_y | v | k_x"
+        " | k_v |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s, p in zip(res["scenes"], papers, strict=True):
+        r = s["ranges"]
+        rng = " | ".join(f"[{r[q][0]}, {r[q][1]}]" for q in PARAMS)
+        c = s["cbf-qp"]
+        for i, f in enumerate(s["fs-cbf-qp"]):
+            t1 = _time_cell(c) if i == 0 else ""
+            t2 = _time_cell(f)
+            if p is not None:
+                t1 = f"{t1} [{p.T1}]" if i == 0 else ""
+                t2 = f"{t2} [{p.T2[i]}]"
+            head = f"{s['scene']}" if i == 0 else ""
+            cells = rng if i == 0 else " | ".join([""] * len(PARAMS))
+            intr = f"{_rate_cell(c)} / {_rate_cell(f)}"
+            lines.append(f"| {head} | {t1} | {t2} | {f['alpha_v']} | {intr} | {cells} |")
+    lines += ["", f"Wall time of the batch runs: {res['wall_s']:.1f} s (incl. compilation)."]
+    return "\n".join(lines) + "\n"
+
+
+def _time_cell(e: dict[str, Any]) -> str:
+    """`mean (std)`, and how many runs have no result (a failed batch), if any."""
+    cell = "-" if e["mean"] is None else f"{e['mean']:.2f} ({e['std']:.2f})"
+    return f"{cell}, {e['failed']} failed" if e.get("failed") else cell
+
+
+def _rate_cell(e: dict[str, Any]) -> str:
+    return "-" if e["intrusion_rate"] is None else f"{e['intrusion_rate']:.0%}"
+
+
+def _table1_stats(r: SweepResult) -> dict[str, Any]:
+    """`T`'s mean, std and n, with the safety beside it: the fraction of runs with an
+    intrusion and the smallest distances to humans and zones (mean and min over runs);
+    over the runs with a result (`failed`: how many chunk failures left none, if any)."""
+    out: dict[str, Any] = dict(r.stats())
+    ok = ~r.failed
+    out["intrusion_rate"] = json_value(np.mean(r.metrics["intrusion"][ok])) if ok.any() else None
+    for q in ("min_distance_humans", "min_distance_zones"):
+        v = np.asarray(r.metrics[q])[ok]
+        out[q] = (
+            {"mean": json_value(np.mean(v)), "min": json_value(np.min(v))} if ok.any() else None
+        )
+    out["mean"] = json_value(out["mean"])
+    return out
+
+
+def _csv_value(v: Any) -> str:
+    return "" if not np.isfinite(v) else f"{float(v):.6g}"
+
+
+def _controllers(
+    setup: Setup, sc: CrowdScenario, method: str, rows: str
+) -> dict[str, AbstractFilter]:
+    """Table 1's filters by key: `"cbf-qp"` and `"fs-cbf-qp/<alpha_V>"` for each alpha_V."""
+    runs: dict[str, AbstractFilter] = {"cbf-qp": controller(setup, "cbf-qp", rows=rows)}
+    for a in sc.table1.alpha_v:
+        runs[f"fs-cbf-qp/{a}"] = controller(
+            setup, "fs-cbf-qp", alpha_v=a, method=method, compute_radius=False, rows=rows
+        )
+    return runs
+
+
+def _sweeps(
+    setup: Setup,
+    runs: dict[str, AbstractFilter],
+    draws: ParameterTable,
+    chunk: int,
+    rows: str,
+    *,
+    chunks_dir: Path | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    resume: bool = False,
+) -> dict[str, SweepResult]:
+    """Every filter of `runs` over the same draws, with the safety metrics; with
+    `chunks_dir`, each sweep's chunks are checkpointed in its own subfolder (the key, `/`
+    as `-`)."""
+    return {
+        key: sweep(
+            one_run,
+            batch(setup, ctrl, rows),
+            draws,
+            horizon=setup.sc.horizon,
+            chunk=chunk,
+            measure=measure,
+            backend=backend,
+            address=address,
+            checkpoint_dir=None if chunks_dir is None else chunks_dir / key.replace("/", "-"),
+            resume=resume,
+        )
+        for key, ctrl in runs.items()
+    }
+
+
+def table1(
+    sc: CrowdScenario,
+    out: str | Path,
+    *,
+    samples: int = 100,
+    seed: int = 0,
+    chunk: int = TABLE1_CHUNK,
+    rows: str = "exact",
+    progress: Callable[[str], None] | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    resume: bool = False,
+) -> Table1Result:
+    """Table 1 of scenario `sc`: for each scene, the same `samples` draws under the CBF-QP
+    and the FS-CBF-QP (the scenario's `fs.method`) for each `table1.alpha_v`, each a
+    :func:`fscbf.sim.sweep` in batches of `chunk` samples (a Ctrl-C under the CLI stops
+    between batches), with the safety of every run (intrusions, smallest distances);
+    `rows` as for :func:`~fscbf.studies.crowd.controller` (`"prototype"` reproduces the
+    authors' prototype, not safe). Writes `table1.json`, `table1.md` and `samples.csv`
+    under `out` (all or none).
+
+    The batches run on `backend` (`"local"` or `"ray"` at `address`; see
+    :func:`fscbf.sim.sweep`), and every finished batch is kept in `out/.chunks/`
+    (`scene-<n>/<controller>/`) until the files are written, then the folder is removed;
+    an interrupted or failed run leaves it, and `resume=True` runs only the batches
+    missing there (a folder of other settings is a `ValueError`)."""
+    count("chunk", chunk, 1)
+    RowChoices.named(rows)
+    check_backend(backend, address)
+    check_out(out)
+    setup = build(sc)
+    method = sc.fs.method
+    runs = _controllers(setup, sc, method, rows)
+    scenes = []
+    lines = []
+    # every draw first: a bad `samples` or `seed` fails before any computing
+    tables = [table1_draws(spec, samples, seed) for spec in sc.table1.scenes]
+    start = time.perf_counter()
+    chunks = Path(out) / CHUNKS
+    for spec, draws in zip(sc.table1.scenes, tables, strict=True):
+        results = _sweeps(
+            setup,
+            runs,
+            draws,
+            chunk,
+            rows,
+            chunks_dir=chunks / f"scene-{spec.scene}",
+            backend=backend,
+            address=address,
+            resume=resume,
+        )
+        scenes.append(
+            {
+                "scene": spec.scene,
+                "stream": [seed, *draws.stream],
+                "ranges": {q: list(spec.ranges[q]) for q in PARAMS},
+                "cbf-qp": _table1_stats(results["cbf-qp"]),
+                "fs-cbf-qp": [
+                    {"alpha_v": a, **_table1_stats(results[f"fs-cbf-qp/{a}"])}
+                    for a in sc.table1.alpha_v
+                ],
+            }
+        )
+        for key, r in results.items():
+            name, _, a = key.partition("/")
+            ends = r.end_names()
+            for i in range(samples):
+                lines.append(
+                    (
+                        str(spec.scene),
+                        str(i),
+                        *(f"{v:.6g}" for v in draws.values[i]),
+                        name,
+                        a,
+                        f"{r.T[i]:.6g}",
+                        ends[i],
+                        f"{r.metrics['min_h'][i]:.6g}",
+                        *(_csv_value(r.metrics[q][i]) for q in SAFETY),
+                    )
+                )
+        if progress is not None:
+            progress(f"scene {spec.scene} done")
+    result = Table1Result(
+        scenario=sc.name,
+        rows=rows,
+        seed=seed,
+        samples=samples,
+        dt=sc.dt,
+        horizon=sc.horizon,
+        volume_method=method,
+        chunk=chunk,
+        scenes=tuple(scenes),
+        wall_s=time.perf_counter() - start,
+        sample_rows=tuple(lines),
+        papers=tuple(s.paper for s in sc.table1.scenes),
+    )
+    result.write(out)
+    shutil.rmtree(chunks, ignore_errors=True)  # the result set is whole: no more resuming
+    return result
+
+
+# ---------------------------------------------------------------- the ablation
+
+
+def ablation_variants() -> tuple[str, ...]:
+    """The ablation's variants in order: `exact`, each switch alone (from the default one
+    choice at a time), `prototype` (all), and `prototype-<switch>` (each removed from it)."""
+    return ("exact", *SWITCHES, "prototype", *(f"prototype-{s}" for s in SWITCHES))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class AblationResult(Result):
+    """`fscbf crowd ablation`: per variant its row `choices` and per scene `"cbf-qp"` (T1)
+    and `"fs-cbf-qp"` (T2 at `alpha_v`) statistics as in :class:`Table1Result`
+    (`variants`, in `ablation.json`'s layout), the settings and the wall time (s);
+    `papers` (scene -> the paper's times) for the Markdown, not in the JSON."""
+
+    JSON = "ablation.json"
+    MARKDOWN = "ablation.md"
+
+    scenario: str
+    seed: int
+    samples: int
+    dt: float
+    horizon: float
+    volume_method: str
+    alpha_v: float
+    chunk: int
+    variants: dict[str, dict[str, Any]]
+    wall_s: float
+    table1_alpha_v: tuple[float, ...] = not_in_json(tuple)
+    papers: dict[int, PaperTimes | None] = not_in_json(dict)  # noqa: RUF009 (a factory)
+
+    def to_markdown(self) -> str:
+        return _ablation_markdown(self.to_json(), self.papers, self.table1_alpha_v)
+
+
+def ablation(
+    sc: CrowdScenario,
+    out: str | Path,
+    *,
+    samples: int = 30,
+    seed: int = 0,
+    chunk: int = TABLE1_CHUNK,
+    variants: Sequence[str] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> AblationResult:
+    """The paper's Table 1 explained: every variant of :func:`ablation_variants` (default
+    all) on the same draws per scene, with per scene `"cbf-qp"` (T1) and `"fs-cbf-qp"` (T2,
+    at the scenario's `[fs] alpha_v`) as in `table1.json`: `T`'s mean, std and n, the
+    intrusion rate and the smallest distances. Writes `ablation.json` and `ablation.md`
+    under `out` (both or neither)."""
+    count("chunk", chunk, 1)
+    variants = tuple(ablation_variants() if variants is None else variants)
+    for v in variants:
+        RowChoices.named(v)
+    check_out(out)
+    setup = build(sc)
+    method = sc.fs.method
+    tables = [table1_draws(spec, samples, seed) for spec in sc.table1.scenes]
+    entries: dict[str, dict[str, Any]] = {}
+    start = time.perf_counter()
+    for v in variants:
+        runs = {
+            "cbf-qp": controller(setup, "cbf-qp", rows=v),
+            "fs-cbf-qp": controller(
+                setup, "fs-cbf-qp", method=method, compute_radius=False, rows=v
+            ),
+        }
+        scenes = []
+        for spec, draws in zip(sc.table1.scenes, tables, strict=True):
+            r = _sweeps(setup, runs, draws, chunk, v)
+            scenes.append({"scene": spec.scene, **{k: _table1_stats(x) for k, x in r.items()}})
+        entries[v] = {"choices": dataclasses.asdict(RowChoices.named(v)), "scenes": scenes}
+        if progress is not None:
+            progress(f"variant {v} done")
+    result = AblationResult(
+        scenario=sc.name,
+        seed=seed,
+        samples=samples,
+        dt=sc.dt,
+        horizon=sc.horizon,
+        volume_method=method,
+        alpha_v=sc.fs.alpha_v,
+        chunk=chunk,
+        variants=entries,
+        wall_s=time.perf_counter() - start,
+        table1_alpha_v=sc.table1.alpha_v,
+        papers={s.scene: s.paper for s in sc.table1.scenes},
+    )
+    result.write(out)
+    return result
+
+
+def _ablation_markdown(
+    res: dict[str, Any], papers: dict[int, PaperTimes | None], alpha_vs: tuple[float, ...]
+) -> str:
+    a_index = list(alpha_vs).index(res["alpha_v"]) if res["alpha_v"] in alpha_vs else None
+    lines = [
+        f"# Table 1 ablation (fscbf): {res['samples']} samples per scene, seed {res['seed']}, "
+        f"dt = {res['dt']} s, volume `{res['volume_method']}`, alpha_V = {res['alpha_v']}",
+        "",
+        "Mean (std) run time in s (paper in brackets); intrusions: the share of runs that "
+        "entered a human's or a zone's safe disc (CBF-QP / FS-CBF-QP). `prototype` "
+        "reproduces the authors' published prototype; it is not safe.",
+        "",
+        "| variant | scene | T1 (CBF-QP) | T2 (FS-CBF-QP) | intrusions |",
+        "|---|---|---|---|---|",
+    ]
+    for v, entry in res["variants"].items():
+        for i, s in enumerate(entry["scenes"]):
+            p = papers.get(s["scene"])
+            c, f = s["cbf-qp"], s["fs-cbf-qp"]
+            t1, t2 = _time_cell(c), _time_cell(f)
+            if p is not None:
+                t1 += f" [{p.T1}]"
+                if a_index is not None:
+                    t2 += f" [{p.T2[a_index]}]"
+            intr = f"{_rate_cell(c)} / {_rate_cell(f)}"
+            lines.append(f"| {v if i == 0 else ''} | {s['scene']} | {t1} | {t2} | {intr} |")
+    lines += ["", f"Wall time: {res['wall_s']:.1f} s (incl. compilation)."]
+    return "\n".join(lines) + "\n"
