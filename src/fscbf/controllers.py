@@ -27,7 +27,7 @@ from __future__ import annotations
 import abc
 import enum
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -342,9 +342,18 @@ def _tree_dot(grads: Any, rate: Any) -> Array:
     return sum(jax.tree_util.tree_leaves(terms), jnp.asarray(0.0))
 
 
+class At(NamedTuple):
+    """Where a volume source is evaluated: the robot, time `t: ()`, state `x: (n,)`, scene."""
+
+    dynamics: AbstractDynamics
+    t: Array
+    x: Array
+    env: Any
+
+
 class AbstractVolumeSource(eqx.Module):
     r"""Where the FS-CBF-QP's $V(t, x, \mathrm{env})$ comes from: one call
-    `source(dynamics, t, x, env, P, ball=None) -> VolumeResult`, which the filter
+    `source(P, At(dynamics, t, x, env), ball=None) -> VolumeResult`, which the filter
     differentiates in `t`, `x` and `env` (`P = U_c(t, x)` is itself a function of them).
 
     - `name`: its spelling in results and messages (the estimator's `method`, or
@@ -370,17 +379,9 @@ class AbstractVolumeSource(eqx.Module):
         """Raise `ValueError` where the source cannot serve `dynamics`."""
 
     @abc.abstractmethod
-    def __call__(
-        self,
-        dynamics: AbstractDynamics,
-        t: Array,
-        x: Array,
-        env: Any,
-        P: Polytope,
-        ball: ChebyshevBall | None = None,
-    ) -> VolumeResult:
-        """`V` and its int32 :class:`~fscbf.GeometryStatus` at `(t, x: (n,), env)`, where
-        `P = U_c(t, x)` has `A: (N, m)`."""
+    def __call__(self, P: Polytope, at: At, ball: ChebyshevBall | None = None) -> VolumeResult:
+        """`V` and its int32 :class:`~fscbf.GeometryStatus` at `at = (dynamics, t, x: (n,),
+        env)`, where `P = U_c(t, x)` has `A: (N, m)`."""
 
 
 class EstimatedVolume(AbstractVolumeSource):
@@ -408,15 +409,7 @@ class EstimatedVolume(AbstractVolumeSource):
     def check(self, dynamics: AbstractDynamics) -> None:
         estimator(self.method).check(dict(self.options), m=dynamics.m)
 
-    def __call__(
-        self,
-        dynamics: AbstractDynamics,
-        t: Array,
-        x: Array,
-        env: Any,
-        P: Polytope,
-        ball: ChebyshevBall | None = None,
-    ) -> VolumeResult:
+    def __call__(self, P: Polytope, at: At, ball: ChebyshevBall | None = None) -> VolumeResult:
         if ball is not None and self.takes_ball:  # unjitted: inlined in the caller's trace
             return estimator(self.method)(P.padded(1), ball=ball, **dict(self.options))
         return volume_result(P, self.method, **dict(self.options))
@@ -456,16 +449,8 @@ class GivenVolume(AbstractVolumeSource):
                 f"has {size}."
             )
 
-    def __call__(
-        self,
-        dynamics: AbstractDynamics,
-        t: Array,
-        x: Array,
-        env: Any,
-        P: Polytope,
-        ball: ChebyshevBall | None = None,
-    ) -> VolumeResult:
-        vals = self.barrier.values(dynamics, t, x, env)
+    def __call__(self, P: Polytope, at: At, ball: ChebyshevBall | None = None) -> VolumeResult:
+        vals = self.barrier.values(*at)
         if vals.shape != (1,):
             raise ValueError(
                 f"`fs_cbf` must be one barrier (one member); "
@@ -628,7 +613,7 @@ class FSCBFQP(AbstractFilter):
             # start of a source that takes it (the ellipsoid, in place of its phase I,
             # without gradient; the reported radius keeps its own)
             ball = chebyshev_ball(P, basis=basis)
-        r = self.volume_source(self.dynamics, t, x, env, P, ball)
+        r = self.volume_source(P, At(self.dynamics, t, x, env), ball)
         return r.volume, (r.status, P, ball)
 
     def volume(self, t: Array, x: Array, env: Any = None) -> tuple[Array, Array]:

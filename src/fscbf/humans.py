@@ -28,6 +28,8 @@ Everything here is pure and jit/vmap-compatible; :class:`Crowd` plugs the model 
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -38,7 +40,7 @@ from ._linalg import unit_and_norm
 from .dynamics import AbstractDynamics
 from .scene import Env, Group
 
-__all__ = ["Crowd", "SocialForce"]
+__all__ = ["Crowd", "SocialForce", "desired_speeds"]
 
 
 class SocialForce(eqx.Module):
@@ -121,6 +123,15 @@ class SocialForce(eqx.Module):
         return pos + dt * v, v
 
 
+def desired_speeds(desired_speed: float | Array, k: int, dtype: Any) -> Array:
+    """`desired_speed` (m/s, one for all or one per agent) as `(k,)`, checked `> 0` where
+    it is concrete (a traced speed is taken as it comes)."""
+    speed = jnp.broadcast_to(jnp.asarray(desired_speed, dtype=dtype), (k,))
+    if not isinstance(speed, jax.core.Tracer) and not np.all(np.asarray(speed) > 0):
+        raise ValueError(f"`desired_speed` must be > 0; got {desired_speed}.")
+    return speed
+
+
 class Crowd(eqx.Module):
     """`K` social-force humans around one robot, as the scene dynamics of a rollout.
 
@@ -160,9 +171,7 @@ class Crowd(eqx.Module):
         if goals.ndim != 2 or goals.shape[1] != 2:
             raise ValueError(f"`goals` must have shape (K, 2); got {goals.shape}.")
         k = goals.shape[0]
-        speed = jnp.broadcast_to(jnp.asarray(desired_speed, dtype=goals.dtype), (k,))
-        if not isinstance(speed, jax.core.Tracer) and not np.all(np.asarray(speed) > 0):
-            raise ValueError(f"`desired_speed` must be > 0; got {desired_speed}.")
+        speed = desired_speeds(desired_speed, k, goals.dtype)
         robot_goal = jnp.asarray(robot_goal, dtype=goals.dtype)
         if robot_goal.shape != (2,):
             raise ValueError(f"`robot_goal` must have shape (2,); got {robot_goal.shape}.")

@@ -167,16 +167,9 @@ def costmap(
     extra = cell_cost * np.exp(-cost_scaling * (dist - inscribed))
     cost = np.where(dist <= inflation_radius, 1.0 + extra, 1.0)
     cost = np.where(lethal, np.inf, cost).astype(np.float32)
+    # the fields in their order (Costmap's docstring)
     return Costmap(
-        cost=cost,
-        lethal=lethal,
-        distance=dist,
-        map=map,
-        robot_radius=robot_radius,
-        margin=margin,
-        inflation_radius=inflation_radius,
-        cost_scaling=cost_scaling,
-        cell_cost=cell_cost,
+        cost, lethal, dist, map, robot_radius, margin, inflation_radius, cost_scaling, cell_cost
     )
 
 
@@ -377,11 +370,4 @@ def plan(
     dense = _resample(poly, None if spacing is None else spacing / m.resolution)
     waypoints = _cells_to_world(m, dense)
     waypoints[0], waypoints[-1] = start, goal
-    return Path(
-        cells=cells,
-        points=points,
-        waypoints=waypoints,
-        length=length,
-        astar_cells=astar_cells,
-        costmap=cm,
-    )
+    return Path(cells, points, waypoints, length, astar_cells, cm)  # in Path's field order

@@ -33,7 +33,7 @@ from scipy import ndimage
 
 from .._interrupt import checkpoint
 from .._linalg import unit_and_norm
-from ..humans import SocialForce
+from ..humans import SocialForce, desired_speeds
 from ..scene import Env, Group
 from ._map import OccupancyMap
 from ._planner import PlanningError, costmap, plan
@@ -252,9 +252,7 @@ class Walkers(eqx.Module):
             last = rn[np.arange(n), ln - 1]
             pad = np.arange(big_l)[None, :] >= ln[:, None]
             routes = jnp.asarray(np.where(pad[..., None], last[:, None, :], rn))
-        speed = jnp.broadcast_to(jnp.asarray(desired_speed, dtype=routes.dtype), (n,))
-        if not isinstance(speed, jax.core.Tracer) and not np.all(np.asarray(speed) > 0):
-            raise ValueError(f"`desired_speed` must be > 0; got {desired_speed}.")
+        speed = desired_speeds(desired_speed, n, routes.dtype)
         if not reach > 0:
             raise ValueError(f"`reach` must be > 0 (m); got {reach}.")
         self.model = SocialForce() if model is None else model

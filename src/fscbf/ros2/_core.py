@@ -201,27 +201,13 @@ def filter_spec(params: FilterParams) -> SafetyFilterSpec:
     too (walls `obstacle_margin`, `obstacle_alphas`; humans `human_radius`,
     `human_margin`, `human_alphas`; speed limits `[min_speed, max_speed]`; the filter
     `controller` with the FS settings; `on_infeasible`)."""
-    p = params
-    return SafetyFilterSpec(
-        robot_radius=p.robot_radius,
-        input_lo=tuple(p.input_lo),
-        input_hi=tuple(p.input_hi),
-        max_speed=p.max_speed,
-        min_speed=p.min_speed,
-        speed_alpha=p.speed_alpha,
-        wall_margin=p.obstacle_margin,
-        wall_alphas=tuple(p.obstacle_alphas),
-        human_radius=p.human_radius,
-        human_margin=p.human_margin,
-        human_alphas=tuple(p.human_alphas),
-        controller=p.controller,
-        method=p.method,
-        alpha_v=p.alpha_v,
-        epsilon=p.epsilon,
-        penalty=p.penalty,
-        barrier=p.barrier,
-        on_infeasible=p.on_infeasible,
-    )
+    renamed = {"wall_margin": "obstacle_margin", "wall_alphas": "obstacle_alphas"}
+    values = {
+        f.name: getattr(params, renamed.get(f.name, f.name))
+        for f in dataclasses.fields(SafetyFilterSpec)
+        if f.name != "extra"
+    }
+    return SafetyFilterSpec(**values)
 
 
 class CommandFilter:

@@ -186,7 +186,6 @@ def plot_trajectory_figure(
                    frameon=False)  # fmt: skip
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     _save(fig, path, dpi=120)
-    plt.close(fig)
 
 
 def _color(name: str, index: int = 0) -> str:
@@ -232,7 +231,10 @@ def _atomic(write: Callable[[str], None], path: str) -> None:
 
 
 def _save(fig: Any, path: str, dpi: int) -> None:
+    """Save `fig` to `path` whole or not at all, and close it (the last thing a figure
+    function does)."""
     _atomic(lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight"), path)
+    _plt().close(fig)
 
 
 def plot_volume_series(
@@ -278,4 +280,3 @@ def plot_volume_series(
               loc="center right")  # fmt: skip
     fig.tight_layout()
     _save(fig, path, dpi=120)
-    plt.close(fig)

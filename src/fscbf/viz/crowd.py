@@ -76,7 +76,6 @@ def plot_crowd_paths(
     axv.set_title("speed along the path (< 0: reversing)", fontsize=8)
     axv.grid(True, alpha=0.3)
     _common._save(fig, path, dpi=120)
-    plt.close(fig)
 
 
 def _gain_paths(ax: Any, by_gain: dict[str, tuple[np.ndarray, float, str]], text: bool) -> None:
@@ -141,7 +140,6 @@ def plot_kv_sweep(
         ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13),
                   ncol=3, frameon=False)  # fmt: skip
     _common._save(fig, path, dpi=120)
-    plt.close(fig)
 
 
 def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) -> None:
@@ -189,7 +187,6 @@ def plot_polygon_grid(path: str, trajs: dict[str, Any], times: Sequence[float]) 
                frameon=False)  # fmt: skip
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     _common._save(fig, path, dpi=110)
-    plt.close(fig)
 
 
 def animate_crowd(

@@ -107,7 +107,6 @@ def plot_hospital(
     fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=4, frameon=False)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     _common._save(fig, path, dpi=130)
-    plt.close(fig)
 
 
 def animate_hospital(

@@ -76,7 +76,6 @@ def plot_reach_panels(
     if title:
         fig.suptitle(title, fontsize=10)
     _common._save(fig, path, dpi=120)
-    plt.close(fig)
 
 
 def plot_reach_paths(
@@ -112,4 +111,3 @@ def plot_reach_paths(
     if title:
         ax.set_title(title, fontsize=9)
     _common._save(fig, path, dpi=120)
-    plt.close(fig)
