@@ -29,10 +29,10 @@ def test_every_study_has_the_protocol(name: str) -> None:
     for piece in ("build", "batch", "one_run", "measure"):
         assert callable(getattr(study, piece)), (name, piece)
     # and a typed result with the four methods
-    results = [
+    results = [  # the result sets (a base such as hospital.SceneResult names no file)
         v
         for v in vars(study).values()
-        if isinstance(v, type) and issubclass(v, Result) and v is not Result
+        if isinstance(v, type) and issubclass(v, Result) and hasattr(v, "JSON")
     ]
     assert results, name
     for r in results:
