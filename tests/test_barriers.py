@@ -302,6 +302,7 @@ def test_waypoint_follower_is_the_unicycle_law_towards_the_target_clipped():
     np.testing.assert_allclose(capped, [3.0 * (0.26 - 0.1), free[1]], atol=1e-12)
 
 
+@pytest.mark.slow  # ~7 s of eager rows; the default tier labels the hospital's (test_safety_filter)
 def test_row_labels_follow_the_polytope_rows_family_by_family():
     """`row_labels` against `feasible_polytope`: the rows labelled as a family's are that
     family's own rows, computed alone; the families name themselves."""

@@ -97,13 +97,8 @@ def _compare(case: str, out: Path) -> None:
             assert _text(got, out) == _text(want, Path("<out>")), f"{case}/{name}"
 
 
-#: the quick cases run in `make test`; the others in `make test-all`
-QUICK = {"three_circles"}
-
-
-@pytest.mark.parametrize(
-    "case", [c if c in QUICK else pytest.param(c, marks=pytest.mark.slow) for c in CASES]
-)
+@pytest.mark.slow  # each command in a fresh process: 10-60 s each, in `make test-all`
+@pytest.mark.parametrize("case", list(CASES))
 def test_cli_writes_what_the_code_before_the_redesign_wrote(case: str, tmp_path: Path) -> None:
     if case == "reach_dubins":
         pytest.importorskip("hj_reachability")

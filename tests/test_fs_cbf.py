@@ -235,6 +235,7 @@ def _two_steps(ctrl: FSCBFQP, t: jax.Array, x: jax.Array, u_ref: jax.Array):
     return cold, ctrl.step(state, t, x, None, u_ref)[0]
 
 
+@pytest.mark.slow  # ~11 s: four filter steps to compile; every FS test takes the estimator path
 def test_a_given_vc_and_an_estimator_are_one_volume_source() -> None:
     """Both volume sources go through the filter's one path: a given `V_c` equal to the
     exact area of `U_c` (moving discs: its row has a time derivative) gives the steps of

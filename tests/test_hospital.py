@@ -97,6 +97,9 @@ def _reference(setup, tr) -> dict:
     }
 
 
+_measure = eqx.filter_jit(hospital.measure)  # one compilation for both trajectories
+
+
 def _numbers(metrics: dict) -> dict:
     return {k: np.asarray(v).item() for k, v in metrics.items()}
 
@@ -106,7 +109,7 @@ def test_measure_matches_brute_force_geometry() -> None:
     # a closer human margin than the barrier's makes contacts likely: walk through them
     ctrl = hospital.controller(setup, "cbf-qp")
     tr = hospital.simulate(setup, ctrl)
-    got = _numbers(hospital.measure(hospital.batch(setup, ctrl, record=True), tr))
+    got = _numbers(_measure(hospital.batch(setup, ctrl, record=True), tr))
     ref = _reference(setup, tr)
     for key, v in ref.items():
         if isinstance(v, bool | int):
@@ -117,7 +120,7 @@ def test_measure_matches_brute_force_geometry() -> None:
     hp = np.array(tr.env["humans"].positions)
     hp[5:9, 0] = np.asarray(tr.x)[5:9, :2]  # human 0 on the robot for 4 states
     tr2 = eqx.tree_at(lambda t: t.env.groups["humans"].positions, tr, jnp.asarray(hp))
-    got2 = _numbers(hospital.measure(hospital.batch(setup, ctrl, record=True), tr2))
+    got2 = _numbers(_measure(hospital.batch(setup, ctrl, record=True), tr2))
     assert got2["collisions_humans"] == _reference(setup, tr2)["collisions_humans"] >= 1
 
 

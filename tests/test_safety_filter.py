@@ -119,7 +119,8 @@ def test_the_hospital_and_the_node_run_the_same_rows_under_the_same_labels():
     labels = feasible_row_labels(setup.dynamics, setup.cbfs, env)
     assert cf.row_labels == labels
     # the study's FS-CBF-QP and the node's CBF-QP: one U_c (the filters differ after it)
-    P = hospital.controller(setup, "fs-cbf-qp").constraints(env.time, jnp.asarray(x), env)
+    constraints = eqx.filter_jit(hospital.controller(setup, "fs-cbf-qp").constraints)
+    P = constraints(env.time, jnp.asarray(x), env)
     np.testing.assert_array_equal(cmd.mask, P.mask)
     np.testing.assert_allclose(cmd.A, P.A, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(cmd.b, P.b, rtol=1e-12, atol=1e-12)
@@ -207,12 +208,11 @@ def test_a_new_family_is_labelled_at_its_rows_and_named_in_a_conflict():
         "corridor 0", "corridor 1", "a <= max", "omega <= max", "a >= min", "omega >= min",
     ]  # fmt: skip
     ctrl = SPEC.filter()
-    assert (
-        isinstance(ctrl, CBFQP) and len(labels) == ctrl.constraints(0.0, jnp.zeros(4), env).num_rows
-    )
+    constraints = eqx.filter_jit(ctrl.constraints)
+    assert isinstance(ctrl, CBFQP) and len(labels) == constraints(0.0, jnp.zeros(4), env).num_rows
     # its rows where the labels say, by hand: h_0 = p_y - lo, h_1 = hi - p_y
     x = np.array([0.3, 0.4, 0.7, 0.5])
-    P = ctrl.constraints(0.0, jnp.asarray(x), env)
+    P = constraints(0.0, jnp.asarray(x), env)
     s, c, v = math.sin(x[2]), math.cos(x[2]), x[3]
     for k, (sign, bound) in enumerate(((1.0, -1.0), (-1.0, 1.0))):
         psi1 = sign * v * s + 2.0 * sign * (x[1] - bound)
