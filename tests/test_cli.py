@@ -42,8 +42,8 @@ def _crowd_run(out, *extra):
 
 
 @pytest.mark.parametrize(
-    "controller", [pytest.param("both", marks=pytest.mark.slow), "fs-cbf-qp"]
-)  # one rollout to compile in the default tier, two in `make test-all`
+    "controller", [pytest.param("both", marks=pytest.mark.slow), "cbf-qp"]
+)  # one rollout to compile in the default tier (the CBF-QP's: the quickest), two in test-all
 def test_crowd_run_writes_figures_and_summary(tmp_path, controller):
     res = _crowd_run(tmp_path, "--no-animate", "--controller", controller)
     assert res.exit_code == 0, res.output

@@ -385,7 +385,7 @@ def test_estimator_registry():
         fscbf.volume(P, "ellipsoid", ball=ball)  # the FS filter's seam, not an option
     with pytest.raises(TypeError, match="`ball`"):
         estimator("exact")(P, ball=ball)
-    warm = estimator("ellipsoid")(P, ball=ball)
+    warm = jax.jit(lambda P, ball: estimator("ellipsoid")(P, ball=ball))(P, ball)
     assert int(warm.status) == GeometryStatus.OK
     assert float(warm.volume) == pytest.approx(float(fscbf.volume(P, "ellipsoid")), rel=1e-6)
     estimator("monte_carlo").check({"key": jax.random.key(0), "samples": 8}, m=7)

@@ -287,8 +287,41 @@ def test_fs_cbf_qp_rollout_gradient(method: str) -> None:
     _check_rollout_gradient(method)
 
 
+def test_fs_cbf_qp_step_gradient_against_differences() -> None:
+    """The default tier's FS-CBF-QP check: the Jacobian (reverse mode) of one step's `u` in
+    `alpha_V` and the state, where the FS row binds (its row holds grad V: the exact
+    area's second derivative), against central differences."""
+    discs = Circle(
+        jnp.array([[0.8, 0.3], [-0.2, 0.9]]),
+        jnp.array([0.5, 0.4]),
+        velocity=jnp.array([[-0.3, 0.1], [0.2, -0.2]]),
+    )
+    dyn = fscbf.dynamics.SingleIntegrator2D()
+    t, u_ref = jnp.asarray(0.1), jnp.array([1.0, 0.6])
+
+    def result(theta: jax.Array) -> fscbf.FilterResult:
+        filt = fscbf.FSCBFQP(
+            dyn, (fscbf.HOCBF(discs, 1.0),), method="exact", alpha_v=theta[0],
+            epsilon=1.04, compute_radius=False,
+        )  # fmt: skip
+        return filt(t, theta[1:], None, u_ref)
+
+    theta = jnp.array([2.0, 0.0, 0.1])
+    step = jax.jit(result)  # one program for the step and its differences
+    res = step(theta)
+    assert fscbf.StepStatus(int(res.status)) == fscbf.StepStatus.SOLVED
+    assert bool(res.fs.fs_active) and float(res.fs.fs_multiplier) > 0.1  # the FS row binds
+    J = jax.jit(jax.jacrev(lambda th: result(th).u))(theta)
+    h, eye = 1e-6, jnp.eye(3)
+    fd = [(step(theta + h * e).u - step(theta - h * e).u) / (2 * h) for e in eye]
+    fd = jnp.stack(fd, axis=1)
+    assert float(jnp.max(jnp.abs(J[:, 0]))) > 1e-3  # alpha_V moves u
+    np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.slow  # ~20-28 s; the default tier checks one step (above)
 def test_fs_cbf_qp_rollout_gradient_against_differences() -> None:
-    """The default tier's FS-CBF-QP check: `grad` (reverse over the volume's reverse
+    """The quickest FS-CBF-QP rollout check: `grad` (reverse over the volume's reverse
     pass) of a Chebyshev FS rollout against central differences."""
     _check_rollout_gradient("chebyshev", steps=20, forward=False)
 

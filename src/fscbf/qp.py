@@ -220,11 +220,14 @@ def _projection_dual(
         p_next = jnp.where(step & ~full, p, -1).astype(jnp.int32)
 
         it = s.it + 1
-        # the first that holds, else -1 (still running)
-        status = jnp.select(
-            [optimal, infeasible, it >= max_iter],
-            [QPStatus.SOLVED, QPStatus.INFEASIBLE, QPStatus.NOT_CONVERGED],
-            -1,
+        status = jnp.where(
+            optimal,
+            QPStatus.SOLVED,
+            jnp.where(
+                infeasible,
+                QPStatus.INFEASIBLE,
+                jnp.where(it >= max_iter, QPStatus.NOT_CONVERGED, -1),
+            ),
         ).astype(jnp.int32)
         # certificate: e_p - sum_j r_j e_{W_j} >= 0 with G^T y = 0 and h^T y < 0
         conflict = jnp.zeros(N, dtype=bool).at[p].set(True)

@@ -124,11 +124,18 @@ def solve_lp(
         pivot = any_enter & ~unbounded_dir
         B = jnp.where(pivot, s.B.at[leave].set(j.astype(jnp.int32)), s.B)
         it = s.it + 1
-        # the first that holds, else -1 (still running)
-        status = jnp.select(
-            [optimal, infeasible_dual, dual_unbounded, it >= max_iter],
-            [LPStatus.OPTIMAL, LPStatus.UNBOUNDED, LPStatus.INFEASIBLE, LPStatus.NOT_CONVERGED],
-            -1,
+        status = jnp.where(
+            optimal,
+            LPStatus.OPTIMAL,
+            jnp.where(
+                infeasible_dual,
+                LPStatus.UNBOUNDED,
+                jnp.where(
+                    dual_unbounded,
+                    LPStatus.INFEASIBLE,
+                    jnp.where(it >= max_iter, LPStatus.NOT_CONVERGED, -1),
+                ),
+            ),
         ).astype(jnp.int32)
         phase = jnp.where(to_phase2, 2, s.phase)
         return _S(B=B, phase=phase, it=it, status=status)
