@@ -449,10 +449,13 @@ def test_gradients_in_float32() -> None:
     H, c, A, b = _random_qps(9, 100, 8, 2)
     dH, dc, dA, db = _directions(9, H, c, A, b)
 
-    def jvps(dtype):
-        args = [jnp.asarray(v, dtype) for v in (H, c, A, b, dH, dc, dA, db)]
+    @jax.jit
+    def both(*args):
         res = jax.vmap(lambda *a: fscbf.solve_qp(a[0], a[1], fscbf.Polytope(a[2], a[3])))(*args[:4])
         return res, jax.vmap(lambda *a: jax.jvp(_u, a[:4], a[4:])[1])(*args)
+
+    def jvps(dtype):
+        return both(*(jnp.asarray(v, dtype) for v in (H, c, A, b, dH, dc, dA, db)))
 
     r64, j64 = jvps(jnp.float64)
     r32, j32 = jvps(jnp.float32)
@@ -476,7 +479,7 @@ def test_gradients_in_float32() -> None:
         out = {}
         for dtype in (jnp.float32, jnp.float64):
             p = [jnp.asarray(v, dtype) for v in (A2, b2, dA2, db2)]
-            g, hv = jax.jvp(grad_b, (p[0], p[1]), (p[2], p[3]))
+            g, hv = jax.jit(lambda *q: jax.jvp(grad_b, q[:2], q[2:]))(*p)
             assert g.dtype == dtype
             out[dtype] = (np.asarray(g, float), np.asarray(hv, float))
         for x32, x64 in zip(out[jnp.float32], out[jnp.float64], strict=True):

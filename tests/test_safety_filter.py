@@ -104,6 +104,7 @@ def _unicycle_row(x, c, r, a1, a2, v_c=(0.0, 0.0)):
     return A, b
 
 
+@pytest.mark.slow  # ~10-13 s: the hospital's scene and a compiled node; the spec: below
 def test_the_hospital_and_the_node_run_the_same_rows_under_the_same_labels():
     sc, setup, x, env = _hospital()
     cf = _node()
