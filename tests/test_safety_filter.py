@@ -2,7 +2,7 @@
 from one :class:`fscbf.navigation.SafetyFilterSpec`, so at one state and scene they give
 the same rows of `U_c` under the same labels; every row is labelled by the family that
 produced it, a family new to the library included (a conflict involving it is named);
-the fallback policies are defined once (:class:`fscbf.navigation.Fallback`).
+the fallback policies are defined once (:class:`fscbf.sim.Fallback`).
 
 References: the hand-derived HOCBF rows of the dynamic unicycle (paper V-C), the input
 box's rows, and a table of the fallback decisions."""
@@ -21,10 +21,10 @@ import fscbf
 from fscbf.barriers import HOCBF, AbstractBarrier, Circle
 from fscbf.constraints import feasible_row_labels, named_rows
 from fscbf.controllers import CBFQP, FSCBFQP
-from fscbf.navigation import Fallback, SafetyFilterSpec, safety_filter
+from fscbf.navigation import SafetyFilterSpec, safety_filter
 from fscbf.polytope import RowLabel
 from fscbf.ros2 import CommandFilter, FilterParams
-from fscbf.sim import Applied
+from fscbf.sim import Applied, Fallback
 from fscbf.studies import HospitalScenario, hospital
 
 # out of the south-west ward towards the main corridor, as tests/test_hospital.py's

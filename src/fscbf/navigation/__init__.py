@@ -18,7 +18,7 @@ rule (:func:`advance`; :class:`Route` is one follower's route, progress in the s
 :func:`clearance` measures the exact distance from points to occupied cells (metrics).
 :class:`SafetyFilterSpec` is the robot's safety filter as data (the dynamic unicycle, the
 walls', humans' and speed limits' barrier families, the registered filter, the
-:class:`Fallback` policy), from which the hospital study and the ROS 2 node both build
+:class:`fscbf.sim.Fallback` policy), from which the hospital study and the ROS 2 node both build
 theirs; :func:`safety_filter` makes a registered filter from its options.
 """
 
@@ -41,7 +41,6 @@ from ._route import advance as advance
 from ._safety_filter import FILTER_OPTIONS as FILTER_OPTIONS
 from ._safety_filter import HITS as HITS
 from ._safety_filter import HUMANS as HUMANS
-from ._safety_filter import Fallback as Fallback
 from ._safety_filter import SafetyFilterSpec as SafetyFilterSpec
 from ._safety_filter import safety_filter as safety_filter
 from ._sensor import RangeSensor as RangeSensor
@@ -56,7 +55,6 @@ __all__ = [
     "HUMANS",
     "ROS_UNKNOWN_GREY",
     "Costmap",
-    "Fallback",
     "MapError",
     "OccupancyMap",
     "Path",

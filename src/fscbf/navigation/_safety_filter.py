@@ -36,7 +36,7 @@ from ..dynamics import AbstractDynamics, DynamicUnicycle
 from ..polytope import Box, RowLabel
 from ..sim import POLICIES, Fallback
 
-__all__ = ["FILTER_OPTIONS", "HITS", "HUMANS", "Fallback", "SafetyFilterSpec", "safety_filter"]
+__all__ = ["FILTER_OPTIONS", "HITS", "HUMANS", "SafetyFilterSpec", "safety_filter"]
 
 #: the scene groups of the walls' and the humans' families
 HITS, HUMANS = "hits", "humans"

@@ -49,7 +49,7 @@ range) is rejected (the method returns why) and the previous one stays in use. W
 odometry, the scan or the humans are older than `source_timeout`, or the nominal command
 older than `cmd_timeout`, the command is zero velocity with the reason (ages are taken on
 the receiving clock, `now`, not from header stamps). An infeasible step publishes the
-`on_infeasible` fallback, the rollout's policies (:class:`fscbf.navigation.Fallback` with
+`on_infeasible` fallback, the rollout's policies (:class:`fscbf.sim.Fallback` with
 `hold_timeout = cmd_timeout`): `brake` (full deceleration, `a = -v / dt` clipped to the
 input bounds, no turning: the dynamic unicycle's `brake`) or `hold` (the last solved
 command's speed, reached within the input bounds, and turn rate, for at most `cmd_timeout`
