@@ -124,7 +124,7 @@ def controller(
     `alpha_v` is stored as an array so that one compiled rollout serves every value.
     `rows`: `"exact"` (the library's rows), or the authors' prototype's approximations
     (`"prototype"`, a switch's name, `"prototype-<switch>"`; see
-    :class:`~fscbf.studies._prototype.RowChoices`): reproduces the prototype; not safe.
+    :class:`~fscbf.studies.RowChoices`): reproduces the prototype; not safe.
     `warm_start`: as for the filters (`False`: the cold pipeline, the baseline)."""
     return make_filter(
         name,
