@@ -357,3 +357,21 @@ def test_every_option_explains_itself():
         opt = next(p for p in cmd.params if p.name == name)
         # a closed set: its choices are the option's type (`<a|b|c>` in the help)
         assert "Literal" in str(opt.type_descriptor.annotation), (path, name)
+
+
+def test_scenarios_lists_and_prints_the_built_in_ones(tmp_path):
+    """`fscbf scenarios` names every built-in scenario; `fscbf scenarios NAME` prints one
+    that loads as the built-in does (the defaults every option overrides)."""
+    from fscbf.studies import CrowdScenario, HospitalScenario
+
+    res = runner.invoke(app, ["scenarios"])
+    assert res.exit_code == 0
+    for name in ("crowd", "crowd_walking", "hospital", "dubins", "three_circles"):
+        assert f"{name}:" in res.output
+    for name, schema in (("crowd_walking", CrowdScenario), ("hospital", HospitalScenario)):
+        res = runner.invoke(app, ["scenarios", name])
+        assert res.exit_code == 0
+        (tmp_path / f"{name}.toml").write_text(res.output)
+        assert schema.load(tmp_path / f"{name}.toml") == schema.load(name)
+    res = runner.invoke(app, ["scenarios", "nope"])
+    assert res.exit_code == 2 and "crowd_walking" in res.output
