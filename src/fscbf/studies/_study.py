@@ -42,6 +42,7 @@ __all__ = [
     "Study",
     "animate_each",
     "animation_files",
+    "cell",
     "count",
     "draw_volumes",
     "exact_areas",
@@ -125,7 +126,7 @@ class Result:
         """The result's numbers as Markdown: its scalar fields as a table."""
         rows = [(k, v) for k, v in self.to_json().items() if not isinstance(v, dict | list)]
         lines = [f"# {type(self).__name__}", "", "| quantity | value |", "|---|---|"]
-        lines += [f"| {k} | {_cell(v)} |" for k, v in rows]
+        lines += [f"| {k} | {cell(v)} |" for k, v in rows]
         return "\n".join(lines) + "\n"
 
     def files(self) -> dict[str, str]:
@@ -157,7 +158,8 @@ class Result:
             return schema.parse(json.load(f), cls, str(p))
 
 
-def _cell(v: Any) -> str:
+def cell(v: Any) -> str:
+    """A Markdown table cell: floats to 4 digits, None as `-`."""
     return f"{v:.4g}" if isinstance(v, float) else ("-" if v is None else str(v))
 
 

@@ -41,6 +41,7 @@ from ._study import (
     Result,
     animate_each,
     animation_files,
+    cell,
     draw_volumes,
     exact_areas,
     fs_settings,
@@ -364,13 +365,9 @@ class CrowdRun(Result):
             "|---|" + "---|" * len(cols),
         ]
         for name, c in self.controllers.items():
-            cells = (_cell(getattr(c, k)) for k in cols)
+            cells = (cell(getattr(c, k)) for k in cols)
             lines.append(f"| {CONTROLLERS[name].label} | " + " | ".join(cells) + " |")
         return "\n".join(lines) + "\n"
-
-
-def _cell(v: Any) -> str:
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
 def _describe(tr: Trajectory, goal: np.ndarray, horizon: float) -> dict[str, Any]:

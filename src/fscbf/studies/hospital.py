@@ -65,6 +65,7 @@ from ._study import (
     Result,
     animate_each,
     animation_files,
+    cell,
     count,
     draw_volumes,
     exact_areas,
@@ -455,12 +456,8 @@ class HospitalRun(SceneResult):
             if isinstance(v, dict):
                 continue
             cells = (self.controllers[n].get(k) for n in names)
-            lines.append(f"| {k} | " + " | ".join(_cell(c) for c in cells) + " |")
+            lines.append(f"| {k} | " + " | ".join(cell(c) for c in cells) + " |")
         return "\n".join(lines) + "\n"
-
-
-def _cell(v: Any) -> str:
-    return f"{v:.4g}" if isinstance(v, float) else ("-" if v is None else str(v))
 
 
 def run(
