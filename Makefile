@@ -3,6 +3,8 @@
 #   make test   -- create .venv, install fscbf[dev], run ruff and the default test tier
 #   make test-all -- also install Ray and ROS 2's wheels, run every test (what CI runs)
 #   make docs   -- install fscbf[docs], build the documentation site (build/site)
+#   make dist   -- build the sdist and the wheel into dist/ and check them (twine)
+#   make dist-check -- also install the wheel alone in a fresh venv and run the studies
 PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -11,7 +13,7 @@ ALL_STAMP := $(VENV)/.installed-test-all
 BENCH_STAMP := $(VENV)/.installed-bench
 DOCS_STAMP := $(VENV)/.installed-docs
 
-.PHONY: demo test test-all coverage lint docs bench bench-quick clean clean-cache
+.PHONY: demo test test-all coverage lint docs dist dist-check bench bench-quick clean clean-cache
 
 CORE_STAMP := $(VENV)/.installed-core
 
@@ -46,8 +48,8 @@ demo: $(CORE_STAMP)
 	$(BIN)/fscbf demo --out results/demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks examples
-	$(BIN)/ruff format --check src tests benchmarks examples
+	$(BIN)/ruff check src tests benchmarks examples tools
+	$(BIN)/ruff format --check src tests benchmarks examples tools
 
 # the default tier: every module against its references at small sizes (README: Development).
 # Compiled programs persist in .pytest_cache/fscbf-jax (make clean-cache empties it);
@@ -79,6 +81,23 @@ docs: $(DOCS_STAMP)
 	FSCBF_NO_CACHE=1 $(BIN)/fscbf three-circles --out docs/figures/three_circles
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
+DIST_STAMP := $(VENV)/.installed-dist
+
+$(DIST_STAMP): pyproject.toml $(CORE_STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[dist]'
+	touch $(DIST_STAMP)
+
+# the sdist and the wheel (python -m build, in its own isolated environment), checked
+dist: $(DIST_STAMP)
+	rm -rf dist build/lib build/bdist.*
+	$(BIN)/python -m build --outdir dist .
+	$(BIN)/python -m twine check --strict dist/*
+
+# the wheel as a user gets it: a fresh venv outside the checkout (with [hj]), the CLI's
+# studies run from an empty folder (tools/check_wheel.py)
+dist-check: dist
+	$(PYTHON) -u tools/check_wheel.py dist/fscbf-*.whl
+
 bench: $(BENCH_STAMP)
 	$(BIN)/fscbf --no-cache bench --json results/bench/bench.json
 	$(BIN)/python benchmarks/bench_compile.py --json results/bench/compile.json
@@ -91,4 +110,4 @@ bench-quick: $(BENCH_STAMP)
 	$(BIN)/python benchmarks/bench_ros2.py --duration 5 --json results/bench/ros2-quick.json
 
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) results .pytest_cache dist

@@ -1,11 +1,11 @@
 """The hospital case study's closed loop: wall time per simulated second of one scene
 (`fscbf hospital run`'s setting) under the CBF-QP and the FS-CBF-QP, compilation apart.
 
-On the AWS hospital map from (0, -33) to (-10, 18) with 20 humans when
-`../shared/maps/aws_hospital/hospital.yaml` is present (else the built-in floor plan's
-default route). Reported per controller: `compile_s`, `wall_s` (the whole rollout,
-compiled), `sim_s` (simulated), `wall_per_sim_s` and, as a same-run ratio, the FS-CBF-QP's
-cost relative to the CBF-QP's (`fs_over_cbf`). Real time needs `wall_per_sim_s < 1`.
+On the AWS hospital map (`aws-hospital`, shipped with the package) from (0, -33) to
+(-10, 18), its default route, with 20 humans. Reported per controller: `compile_s`,
+`wall_s` (the whole rollout, compiled), `sim_s` (simulated), `wall_per_sim_s` and, as a
+same-run ratio, the FS-CBF-QP's cost relative to the CBF-QP's (`fs_over_cbf`).
+Real time needs `wall_per_sim_s < 1`.
 
     python benchmarks/bench_hospital.py [--humans 20] [--seed 0] [--json PATH]
 """
@@ -29,8 +29,6 @@ from bench_compile import machine  # noqa: E402
 
 from fscbf.studies import HospitalScenario, hospital  # noqa: E402
 
-AWS = Path(__file__).resolve().parents[2] / "shared" / "maps" / "aws_hospital" / "hospital.yaml"
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -38,12 +36,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    sc = HospitalScenario.load().replace(humans={"count": args.humans})
-    if AWS.exists():
-        sc = sc.replace(map={"path": str(AWS), "start": [0.0, -33.0], "goal": [-10.0, 18.0]})
-        where = "AWS hospital, (0, -33) -> (-10, 18)"
-    else:
-        where = "built-in floor plan (AWS map not found)"
+    sc = HospitalScenario.load().replace(
+        humans={"count": args.humans}, map={"source": "aws-hospital"}
+    )
+    where = "AWS hospital, (0, -33) -> (-10, 18)"
     setup = hospital.build(sc, seed=args.seed)
     sim_s = setup.steps * setup.sc.dt
     results = []

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import functools
 import json
+from pathlib import Path
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -191,8 +193,14 @@ def test_bad_input_is_named_before_computing(tmp_path) -> None:
     )
     assert r.exit_code == 2 and "start" in r.output
     wide = {"COLUMNS": "400"}  # a long temporary path must not wrap inside the error panel
-    r = CliRunner().invoke(app, ["hospital", "run", "--map", str(tmp_path / "none.yaml")], env=wide)
-    assert r.exit_code == 2 and "none.yaml" in r.output
+    point = ["--start", "0", "0", "--goal", "1", "1"]
+    args = ["hospital", "run", "--map", str(tmp_path / "none.yaml")]
+    r = CliRunner().invoke(app, [*args, *point], env=wide)
+    assert r.exit_code == 2 and "none.yaml" in r.output and "built-in maps" in r.output
+    r = CliRunner().invoke(app, args, env=wide)  # a map file and no start: no default route
+    assert r.exit_code == 2 and "--start" in r.output and "default route" in r.output
+    r = CliRunner().invoke(app, ["hospital", "run", "--map", "aws-hospitl"], env=wide)
+    assert r.exit_code == 2 and "did you mean 'aws-hospital'" in r.output
 
 
 @pytest.mark.slow  # another hospital rollout, ~10 s (the GIF itself: test_figures)
@@ -209,3 +217,40 @@ def test_animation_frames(tmp_path) -> None:
     viz.animate_hospital(str(gif), setup.map, planned, tr, setup.goal, title="t", max_frames=4)
     with Image.open(gif) as im:
         assert im.n_frames == 4
+
+
+#: the AWS hospital map this project was given, outside the repository (the packaged copy's
+#: original; tests/test_navigation_map.py checks them pixel for pixel)
+ORIGINAL_AWS = Path(__file__).parents[2] / "shared" / "maps" / "aws_hospital" / "hospital.yaml"
+
+
+def _numbers(d: Any) -> Any:
+    """A metrics.json without what differs between two runs of one scene: timings, the
+    paths of the files written, and the map's name as it was given."""
+    if isinstance(d, dict):
+        drop = {"compile_s", "wall_s", "wall_s_per_sim_s", "figures", "map"}
+        return {k: _numbers(v) for k, v in d.items() if k not in drop}
+    if isinstance(d, list):
+        return [_numbers(v) for v in d]
+    return d
+
+
+@pytest.mark.slow  # two AWS-hospital rollouts per controller (~40 s)
+def test_builtin_aws_map_runs_as_its_file(tmp_path) -> None:
+    """`--map aws-hospital` (its default route) writes the metrics that the original map
+    file with that route given writes: the packaged map is the map."""
+    if not ORIGINAL_AWS.is_file():
+        pytest.skip(f"the original AWS hospital map is not present at {ORIGINAL_AWS}")
+    common = ["--horizon", "4", "--humans", "4", "--no-animate"]
+    by_name = ["hospital", "run", "--map", "aws-hospital", *common]
+    by_file = ["hospital", "run", "--map", str(ORIGINAL_AWS), "--start", "0", "-33"]
+    by_file += ["--goal", "-10", "18", *common]
+    out = {}
+    for key, args in (("name", by_name), ("file", by_file)):
+        r = CliRunner().invoke(app, [*args, "--out", str(tmp_path / key)])
+        assert r.exit_code == 0, r.output
+        out[key] = json.loads((tmp_path / key / "metrics.json").read_text())
+    assert out["name"]["map"] == "aws-hospital" and out["file"]["map"] == str(ORIGINAL_AWS)
+    assert out["name"]["start"] == [0.0, -33.0] and out["name"]["goal"] == [-10.0, 18.0]
+    assert _numbers(out["name"]) == _numbers(out["file"])
+    assert out["name"]["steps"] == 80 and len(out["name"]["controllers"]) == 2

@@ -15,13 +15,17 @@ from scipy import ndimage
 
 from fscbf.navigation._map import (
     FLOOR_PLAN_POINTS,
+    MAPS,
     MapError,
     OccupancyMap,
     floor_plan,
     load_map,
 )
 
-HOSPITAL = Path(__file__).parents[2] / "shared" / "maps" / "aws_hospital"
+#: the packaged AWS hospital map, and the original it was made from (outside the
+#: repository: only the check that the two agree reads it)
+HOSPITAL = MAPS["aws-hospital"].path().parent
+ORIGINAL = Path(__file__).parents[2] / "shared" / "maps" / "aws_hospital"
 
 FIELDS = {
     "resolution": 0.5,
@@ -411,25 +415,59 @@ def test_occupied_wins_over_free_and_input_checks():
 
 @pytest.fixture(scope="module")
 def hospital() -> OccupancyMap:
-    if not (HOSPITAL / "hospital.yaml").is_file():
-        pytest.skip(f"AWS hospital map not present at {HOSPITAL}")
-    return load_map(HOSPITAL / "hospital.yaml")
+    return load_map("aws-hospital")
 
 
-def test_hospital_map_loads(hospital):
-    assert hospital.shape == (1164, 531)  # (H, W) = (rows, cols); the PGM is 531 x 1164
+def _pixels(path: Path) -> tuple[np.ndarray, str]:
+    with Image.open(path) as img:
+        return np.asarray(img), img.mode
+
+
+@pytest.fixture(scope="module")
+def hospital_image() -> np.ndarray:
+    return _pixels(HOSPITAL / "hospital.png")[0]
+
+
+def test_packaged_hospital_is_the_original(hospital):
+    """The shipped map is the shared original: every pixel of the PNG equals the PGM's,
+    the YAMLs differ only in the image's name, the licence is the same text, and both
+    load to the same grid."""
+    if not (ORIGINAL / "hospital.yaml").is_file():
+        pytest.skip(f"the original AWS hospital map is not present at {ORIGINAL}")
+    (ours, mode), (theirs, their_mode) = (
+        _pixels(HOSPITAL / "hospital.png"),
+        _pixels(ORIGINAL / "hospital.pgm"),
+    )
+    np.testing.assert_array_equal(ours, theirs)
+    assert mode == their_mode == "L"  # 8-bit grey
+    yaml = (HOSPITAL / "hospital.yaml").read_text().replace("hospital.png", "hospital.pgm")
+    assert yaml == (ORIGINAL / "hospital.yaml").read_text()
+    assert (HOSPITAL / "LICENSE").read_text() == (ORIGINAL / "LICENSE").read_text()
+    original = load_map(ORIGINAL / "hospital.yaml")
+    for a, b in zip(
+        jax.tree_util.tree_leaves(hospital), jax.tree_util.tree_leaves(original), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    assert (hospital.resolution, hospital.origin) == (original.resolution, original.origin)
+
+
+def test_hospital_map_loads(hospital, hospital_image):
+    assert hospital.shape == (1164, 531)  # (H, W) = (rows, cols); the image is 531 x 1164
     assert hospital.resolution == 0.05
     assert hospital.origin == (-13.4, -35.7, 0.0)
-    img = np.asarray(Image.open(HOSPITAL / "hospital.pgm"))
+    img = hospital_image
     v = values(hospital)
     # Every pixel class maps to its cell (rows flipped: the image's last row is row 0).
     np.testing.assert_array_equal(v == -1, (img == 205)[::-1])
     np.testing.assert_array_equal(v == 100, (img == 0)[::-1])
     np.testing.assert_array_equal(np.asarray(hospital.free), (img == 254)[::-1])
+    # by name and by its installed path: one map
+    by_path = load_map(MAPS["aws-hospital"].path())
+    np.testing.assert_array_equal(values(by_path), v)
 
 
-def test_hospital_grey_205_cell_is_not_free(hospital):
-    img = np.asarray(Image.open(HOSPITAL / "hospital.pgm"))
+def test_hospital_grey_205_cell_is_not_free(hospital, hospital_image):
+    img = hospital_image
     ys, xs = np.nonzero(img == 205)
     k = len(ys) // 2
     rc = jnp.array([img.shape[0] - 1 - ys[k], xs[k]])
@@ -445,10 +483,28 @@ def test_hospital_grey_205_cell_is_not_free(hospital):
 
 
 def test_hospital_map_server_rule_would_call_grey_free():
-    if not (HOSPITAL / "hospital.yaml").is_file():
-        pytest.skip(f"AWS hospital map not present at {HOSPITAL}")
-    m = load_map(HOSPITAL / "hospital.yaml", unknown_grey=False)
+    m = load_map("aws-hospital", unknown_grey=False)
     assert not np.any(np.asarray(m.unknown))  # map_server: grey 205 (p = .196 < .25) is free
+
+
+def test_builtin_maps_by_name(tmp_path, monkeypatch):
+    """Names are the built-in maps (their default routes free on them); the floor plan
+    takes no file options; a near miss is suggested; a file named like a map is read as
+    a file when given as a path."""
+    np.testing.assert_array_equal(values(load_map("floor-plan")), values(floor_plan()))
+    for m in MAPS.values():
+        grid = load_map(m.name)
+        assert bool(grid.is_free(jnp.asarray(m.start))) and bool(grid.is_free(jnp.asarray(m.goal)))
+    with pytest.raises(MapError, match="'floor-plan' is drawn by code and takes no free_thresh"):
+        load_map("floor-plan", free_thresh=0.2)
+    with pytest.raises(MapError, match="did you mean 'aws-hospital'"):
+        load_map("aws-hospitl")
+    with pytest.raises(MapError, match="drawn by code"):
+        MAPS["floor-plan"].path()
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "floor-plan").write_text(_yaml_text(FIELDS) + "image: none.pgm\n")
+    with pytest.raises(MapError, match=r"none\.pgm"):
+        load_map(Path("floor-plan"))  # a Path is a file, whatever its name
 
 
 # ------------------------------------------------------------------ floor plan

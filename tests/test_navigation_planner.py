@@ -5,13 +5,13 @@ the error messages."""
 from __future__ import annotations
 
 import itertools
-from pathlib import Path as FsPath
 
 import numpy as np
 import pytest
 
 from fscbf.navigation import (
     FLOOR_PLAN_POINTS,
+    MAPS,
     Costmap,
     OccupancyMap,
     PlanningError,
@@ -19,10 +19,6 @@ from fscbf.navigation import (
     floor_plan,
     load_map,
     plan,
-)
-
-HOSPITAL_YAML = (
-    FsPath(__file__).resolve().parents[2] / "shared" / "maps" / "aws_hospital" / "hospital.yaml"
 )
 
 
@@ -162,10 +158,8 @@ def test_floor_plan_path_between_wards(plan_map: OccupancyMap, plan_costmap: Cos
 
 @pytest.mark.slow
 def test_hospital_map_path() -> None:
-    if not HOSPITAL_YAML.is_file():
-        pytest.skip(f"AWS hospital map not found at {HOSPITAL_YAML}")
-    m = load_map(HOSPITAL_YAML)
-    start, goal = (0.0, -33.0), (-10.0, 18.0)
+    m = load_map("aws-hospital")
+    start, goal = MAPS["aws-hospital"].start, MAPS["aws-hospital"].goal  # (0, -33), (-10, 18)
     path = plan(m, start, goal)
     _assert_collision_free(path, start, goal)
     _check_against_mcp(path)

@@ -87,6 +87,35 @@ def scenarios(
     typer.echo(found[name].resolve(name).read_text(), nl=False)
 
 
+@app.command("maps")
+def maps(
+    name: Annotated[
+        str | None,
+        typer.Argument(
+            help="A built-in map (floor-plan, aws-hospital); none: list them.",
+            show_default="list the built-in maps",
+        ),
+    ] = None,
+) -> None:
+    """List the built-in maps (`--map NAME` of `fscbf hospital`, `load_map(NAME)`), or print
+    one's map_server YAML path (nav2's map_server reads it as it is)."""
+    from ..navigation import MAPS, MapError
+
+    if name is None:
+        for m in MAPS.values():
+            file = m.path() if m.yaml is not None else "drawn by code, no file"
+            typer.echo(f"{m.name}: {m.description}")
+            typer.echo(f"  default route {m.start} -> {m.goal} (m); {file}")
+            typer.echo(f"  source: {m.source}")
+        return
+    if name not in MAPS:
+        raise typer.BadParameter(f"must be one of {', '.join(MAPS)}; got {name!r}")
+    try:
+        typer.echo(str(MAPS[name].path()))
+    except MapError as err:
+        raise typer.BadParameter(str(err)) from None
+
+
 app.command("demo")(crowd.demo)
 app.add_typer(crowd.app, name="crowd")
 app.command("three-circles")(reach.three_circles)

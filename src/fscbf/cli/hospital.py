@@ -25,19 +25,21 @@ app = typer.Typer(
 OPTIONS = {
     "dt": "--dt",
     "horizon": "--horizon",
-    "map.path": "--map",
+    "map.source": "--map",
     "map.start": "--start",
     "map.goal": "--goal",
     "humans.count": "--humans",
     "fs.method": "--method",
 }
 
-MapPath = Annotated[
-    Path | None,
+MapSource = Annotated[
+    str | None,
     typer.Option(
         "--map",
-        help="map_server YAML (e.g. the AWS hospital).",
-        show_default="the scenario's; built-in: the floor plan",
+        metavar="NAME|YAML",
+        help="A built-in map (floor-plan, aws-hospital: the paper's; `fscbf maps` lists"
+        " them) or a map_server YAML file (then also --start and --goal).",
+        show_default="the scenario's; built-in: floor-plan",
     ),
 ]
 Point = Annotated[
@@ -45,7 +47,7 @@ Point = Annotated[
     typer.Option(
         metavar="X Y",
         help="A point in m (map frame).",
-        show_default="the scenario's; built-in: the floor plan's wards",
+        show_default="the scenario's, else the built-in map's route",
     ),
 ]
 Humans = Annotated[
@@ -68,7 +70,7 @@ ScenarioFile = Annotated[
 
 def _scenario(
     path: Path | None,
-    map_path: Path | None,
+    map_source: str | None,
     start: Any,
     goal: Any,
     humans: int | None,
@@ -83,7 +85,7 @@ def _scenario(
         dt=dt,
         horizon=horizon,
         map={
-            "path": None if map_path is None else str(map_path),
+            "source": map_source,
             "start": None if start is None else list(start),
             "goal": None if goal is None else list(goal),
         },
@@ -106,7 +108,7 @@ def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
 @guarded
 def hospital_run(
     out: Out = Path("results/hospital"),
-    map_path: MapPath = None,
+    map_source: MapSource = None,
     start: Point = None,
     goal: Point = None,
     humans: Humans = None,
@@ -120,7 +122,7 @@ def hospital_run(
 ) -> None:
     """One scene per controller: Fig. 2b-like figure, volume over time, animations and
     metrics.json (collisions by true geometry, infeasible steps, time to goal)."""
-    sc = _scenario(scenario_file, map_path, start, goal, humans, method, dt, horizon)
+    sc = _scenario(scenario_file, map_source, start, goal, humans, method, dt, horizon)
     x64(True)
     res = _call(
         hospital.run, sc, out, controllers=kinds(controller), seed=seed, animate=animate,
@@ -156,7 +158,7 @@ def hospital_compare(
     out: Out = Path("results/hospital_compare"),
     runs: Annotated[int, typer.Option(min=1, help="Number of seeds (scenes).")] = 20,
     seed: Annotated[int, typer.Option(min=0, help="First seed; runs use seed .. seed+R-1.")] = 0,
-    map_path: MapPath = None,
+    map_source: MapSource = None,
     start: Point = None,
     goal: Point = None,
     humans: Humans = None,
@@ -179,7 +181,7 @@ def hospital_compare(
     from ..sim import check_backend
 
     check_backend(backend, address)
-    sc = _scenario(scenario_file, map_path, start, goal, humans, method, dt, horizon)
+    sc = _scenario(scenario_file, map_source, start, goal, humans, method, dt, horizon)
     x64(True)
     with Progress(console=console) as bar:
         tasks: dict[str, Any] = {}

@@ -4,8 +4,10 @@
 row of the map, world `y` grows with the row index, `origin = (x, y, yaw)` is the pose of
 the lower-left corner of cell `(0, 0)`). :func:`load_map` reads a ROS `map_server` YAML +
 PGM/PNG map with Nav2 `map_io` semantics (plus one documented safety deviation: the
-exact ROS unknown grey 205 stays unknown); :func:`floor_plan` draws a built-in
-hospital-like plan that needs no files. Unknown space is never free.
+exact ROS unknown grey 205 stays unknown), or a built-in map by name (:data:`MAPS`:
+``"aws-hospital"``, the AWS RoboMaker hospital shipped with the package, MIT-0, and
+``"floor-plan"``, a hospital-like plan drawn by :func:`floor_plan`). Unknown space is
+never free.
 :func:`cast_rays` casts rays by exact grid traversal, returning :class:`RayHits`;
 :class:`RangeSensor` observes the walls into a scene group of hit points, one barrier row
 per ray (`GroupCircle("hits", r)`).
@@ -24,7 +26,9 @@ theirs; :func:`safety_filter` makes a registered filter from its options.
 
 from ._clearance import clearance as clearance
 from ._map import FLOOR_PLAN_POINTS as FLOOR_PLAN_POINTS
+from ._map import MAPS as MAPS
 from ._map import ROS_UNKNOWN_GREY as ROS_UNKNOWN_GREY
+from ._map import BuiltinMap as BuiltinMap
 from ._map import MapError as MapError
 from ._map import OccupancyMap as OccupancyMap
 from ._map import floor_plan as floor_plan
@@ -53,7 +57,9 @@ __all__ = [
     "FLOOR_PLAN_POINTS",
     "HITS",
     "HUMANS",
+    "MAPS",
     "ROS_UNKNOWN_GREY",
+    "BuiltinMap",
     "Costmap",
     "MapError",
     "OccupancyMap",

@@ -1,4 +1,5 @@
-r"""Occupancy maps: a ROS `map_server` loader and a built-in hospital-like floor plan.
+r"""Occupancy maps: a ROS `map_server` loader, the maps built in (:data:`MAPS`: the AWS
+hospital shipped with the package, a hospital-like floor plan drawn by code).
 
 **Grid convention (read this first).** An :class:`OccupancyMap` holds `(H, W)` grids
 indexed `[row, col]` where **row 0 is the BOTTOM row of the map** and world `y` grows
@@ -19,8 +20,11 @@ a planner reading `free`) must treat unknown like an obstacle; only `free` cells
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
 import math
 from collections.abc import Sequence
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +36,9 @@ from jax.typing import ArrayLike
 
 __all__ = [
     "FLOOR_PLAN_POINTS",
+    "MAPS",
     "ROS_UNKNOWN_GREY",
+    "BuiltinMap",
     "MapError",
     "OccupancyMap",
     "floor_plan",
@@ -228,7 +234,7 @@ def _read_image(path: Path, yaml_path: Path) -> tuple[np.ndarray, np.ndarray | N
 
 
 def load_map(
-    yaml_path: str | Path,
+    source: str | Path,
     *,
     occupied_thresh: float | None = None,
     free_thresh: float | None = None,
@@ -236,7 +242,12 @@ def load_map(
     mode: str | None = None,
     unknown_grey: bool = True,
 ) -> OccupancyMap:
-    r"""Load a ROS `map_server` map: a YAML file naming a PGM/PNG image.
+    r"""Load a map: a built-in one by name (:data:`MAPS`: ``"aws-hospital"``,
+    ``"floor-plan"``), or a ROS `map_server` map, a YAML file naming a PGM/PNG image.
+
+    A `str` that names a built-in map is that map (a file of that name is ``./name``); a
+    `Path`, or any other `str`, is a YAML file. The keyword arguments apply to a map read
+    from a file (``"aws-hospital"`` too); the floor plan, drawn by code, takes none.
 
     Follows Nav2's `nav2_map_server/src/map_io.cpp` (`loadMapYaml`, `loadMapFromFile`,
     ros-navigation/navigation2) cell for cell, except for the one deliberate deviation
@@ -287,9 +298,29 @@ def load_map(
     """
     import yaml
 
-    path = Path(yaml_path)
+    if isinstance(source, str) and source in MAPS:
+        builtin = MAPS[source]
+        if builtin.yaml is None:
+            given = {
+                "occupied_thresh": occupied_thresh,
+                "free_thresh": free_thresh,
+                "negate": negate,
+                "mode": mode,
+            }
+            given = [k for k, v in given.items() if v is not None]
+            if given:
+                raise MapError(
+                    f"map {source!r} is drawn by code and takes no {', '.join(given)} "
+                    "(a map read from a file does)"
+                )
+            return floor_plan()
+        source = builtin.path()
+    path = Path(source)
     if not path.is_file():
-        raise _err(path, None, "map YAML file does not exist")
+        close = difflib.get_close_matches(str(source), list(MAPS), n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        names = ", ".join(MAPS)
+        raise _err(path, None, f"map YAML file does not exist ({hint}built-in maps: {names})")
     try:
         doc = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as e:
@@ -497,3 +528,58 @@ def floor_plan(
                 wall |= box(bx[0], bx[1], by[0], by[1])
     unknown &= ~wall
     return OccupancyMap(wall, ~wall & ~unknown, resolution, origin)
+
+
+# --------------------------------------------------------------------------- built-in maps
+
+
+@dataclasses.dataclass(frozen=True)
+class BuiltinMap:
+    """A map that ships with fscbf, loaded by name (:func:`load_map`, ``--map NAME``).
+
+    - `name`: its name; `description`: one line.
+    - `start`, `goal`: a default route (m, map frame) between two free places, the one
+      the hospital study drives when its scenario gives no `start`/`goal`.
+    - `source`: where the map comes from and its licence.
+    - `yaml`: the map_server YAML inside the package (relative to this module's folder);
+      `None` for a map drawn by code (:func:`floor_plan`).
+    """
+
+    name: str
+    description: str
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    source: str
+    yaml: str | None = None
+
+    def path(self) -> Path:
+        """The installed map_server YAML (nav2's `map_server` reads it as it is).
+
+        **Raises** :class:`MapError` for a map drawn by code, which has no file."""
+        if self.yaml is None:
+            raise MapError(f"map {self.name!r} is drawn by code (floor_plan); it has no file")
+        return Path(str(files(__package__).joinpath(self.yaml)))
+
+
+#: The built-in maps by name, the first the default of the hospital study.
+MAPS: dict[str, BuiltinMap] = {
+    m.name: m
+    for m in (
+        BuiltinMap(
+            "floor-plan",
+            "a hospital-like floor plan, 20 m x 40 m (floor_plan())",
+            start=FLOOR_PLAN_POINTS["ward_sw"],
+            goal=FLOOR_PLAN_POINTS["ward_nw"],
+            source="fscbf (MIT)",
+        ),
+        BuiltinMap(
+            "aws-hospital",
+            "the AWS RoboMaker hospital, 26.55 m x 58.2 m at 0.05 m (the paper's floor)",
+            start=(0.0, -33.0),  # the south entrance hall
+            goal=(-10.0, 18.0),  # a north-west ward
+            source="AWS RoboMaker hospital world (github.com/aws-robotics/"
+            "aws-robomaker-hospital-world), MIT-0: maps/aws_hospital/LICENSE",
+            yaml="maps/aws_hospital/hospital.yaml",
+        ),
+    )
+}

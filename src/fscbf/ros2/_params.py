@@ -305,7 +305,9 @@ class SimParams(_Params):
     SCENES: ClassVar[tuple[str, ...]] = ("hospital",)
 
     scene: str = _field("hospital", "the study scene (hospital: paper case study 3)")
-    map_path: str = _field("", "hospital: a map_server YAML; empty: the built-in floor plan")
+    map: str = _field(
+        "floor-plan", "hospital: a built-in map (floor-plan, aws-hospital) or a map_server YAML"
+    )
     humans: int = _field(6, "hospital: walking humans")
     seed: int = _field(0, "hospital: the humans' routes are drawn from this seed")
     rate: float = _field(20.0, "the simulation and publishing rate", "Hz")

@@ -55,9 +55,9 @@ class World:
             "the fscbf_sim parameters",
             dt=base.dt if math.isclose(base.dt, self.dt) else self.dt,
             map={
-                "path": params.map_path or base.map.path,
-                "start": list(base.map.start if start is None else start),
-                "goal": list(base.map.goal if goal is None else goal),
+                "source": params.map,
+                "start": None if start is None else list(start),
+                "goal": None if goal is None else list(goal),
             },
             humans={"count": params.humans},
         )

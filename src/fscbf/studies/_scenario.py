@@ -23,6 +23,7 @@ from typing import ClassVar, Self
 
 from .. import schema
 from ..geometry import METHODS, estimator
+from ..navigation import MAPS
 from ..reachability import ACCURACIES, min_nodes
 from ..schema import Problem, increasing, load, nonempty, one_of, positive, problem, toml_key
 
@@ -386,24 +387,53 @@ class ThreeCirclesScenario(Scenario):
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MapSpec(Section):
-    """The floor: a map_server YAML `path` (relative to the working directory; ``""``: the
-    built-in :func:`fscbf.navigation.floor_plan`), the robot's `start` and `goal` (m), and
-    optional `occupied_thresh` / `free_thresh` overriding the YAML's."""
+    """The floor: `source`, a built-in map's name (:data:`fscbf.navigation.MAPS`:
+    ``"floor-plan"``, drawn by :func:`fscbf.navigation.floor_plan`; ``"aws-hospital"``,
+    the AWS RoboMaker hospital, the paper's) or a map_server YAML path (relative to the
+    working directory); the robot's `start` and `goal` (m), by default a built-in map's
+    own route (a map file needs both); optional `occupied_thresh` / `free_thresh`
+    overriding the YAML's."""
 
-    path: str
-    start: tuple[float, float]
-    goal: tuple[float, float]
+    source: str = "floor-plan"
+    start: tuple[float, float] | None = None
+    goal: tuple[float, float] | None = None
     occupied_thresh: float | None = None
     free_thresh: float | None = None
 
     def validate(self) -> Iterator[Problem]:
+        close = difflib.get_close_matches(self.source, list(MAPS), n=1)
+        if not self.source or (
+            self.source not in MAPS and close and not os.path.exists(self.source)
+        ):
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            expected = "a built-in map (" + ", ".join(MAPS) + ") or a map_server YAML file"
+            key, message = problem("source", expected, self.source)
+            yield key, message + hint
+            return
         for name in ("occupied_thresh", "free_thresh"):
             v = getattr(self, name)
             if v is not None and not 0 <= v <= 1:
                 yield problem(name, "a number in [0, 1]", v)
         for name in ("start", "goal"):
-            if not all(math.isfinite(v) for v in getattr(self, name)):
-                yield problem(name, "finite coordinates (m)", getattr(self, name))
+            v = getattr(self, name)
+            if v is None and self.source not in MAPS:
+                yield (
+                    name,
+                    (
+                        "required with a map file: only the built-in maps ("
+                        + ", ".join(MAPS)
+                        + ") have a default route"
+                    ),
+                )
+            elif v is not None and not all(math.isfinite(c) for c in v):
+                yield problem(name, "finite coordinates (m)", v)
+
+    def route(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """`(start, goal)` (m): the given ones, else the built-in map's."""
+        builtin = MAPS.get(self.source)
+        start = self.start if self.start is not None else builtin.start  # type: ignore[union-attr]
+        goal = self.goal if self.goal is not None else builtin.goal  # type: ignore[union-attr]
+        return start, goal
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -49,7 +49,6 @@ from ..navigation import (
     Route,
     Walkers,
     clearance,
-    floor_plan,
     load_map,
     plan,
     wall_field,
@@ -150,12 +149,10 @@ class Setup(NamedTuple):
 
 
 def load_floor(sc: HospitalScenario) -> OccupancyMap:
-    """The scenario's floor: `map.path` with the scenario's threshold overrides, or the
-    built-in floor plan when the path is empty."""
-    if not sc.map.path:
-        return floor_plan()
+    """The scenario's floor: `map.source` (a built-in map or a map_server YAML) with the
+    scenario's threshold overrides."""
     m = sc.map
-    return load_map(m.path, occupied_thresh=m.occupied_thresh, free_thresh=m.free_thresh)
+    return load_map(m.source, occupied_thresh=m.occupied_thresh, free_thresh=m.free_thresh)
 
 
 def _route(sc: HospitalScenario, grid: OccupancyMap, start: Any, goal: Any) -> PlannedPath:
@@ -195,18 +192,19 @@ def build(
     route: PlannedPath | None = None,
 ) -> Setup:
     """The scene of scenario `sc` (default the built-in one) on its floor, from its
-    `map.start` to its `map.goal` (m), with `humans.count` walkers drawn from `seed`. The
-    robot starts at rest facing its first waypoint beyond `nominal.reach`. The horizon (s)
-    is the scenario's, else `time_factor` times the planned length over the speed limit.
-    The floor already loaded (`grid`) and its planned `route` may be passed to skip
-    loading and planning (the scenes of several seeds).
+    `map.start` to its `map.goal` (m; default the built-in map's route), with
+    `humans.count` walkers drawn from `seed`. The robot starts at rest facing its first
+    waypoint beyond `nominal.reach`. The horizon (s) is the scenario's, else
+    `time_factor` times the planned length over the speed limit. The floor already
+    loaded (`grid`) and its planned `route` may be passed to skip loading and planning
+    (the scenes of several seeds).
 
     Raises :class:`fscbf.navigation.PlanningError` naming the start or goal when it is
     off the map, in an obstacle, in unknown space or unreachable."""
     sc = HospitalScenario.load() if sc is None else sc
     seed = count("seed", seed, 0)
     n = sc.humans.count
-    start_p, goal_p = np.asarray(sc.map.start, float), np.asarray(sc.map.goal, float)
+    start_p, goal_p = (np.asarray(p, float) for p in sc.map.route())
     grid = load_floor(sc) if grid is None else grid
     path = _route(sc, grid, start_p, goal_p) if route is None else route
     r = sc.robot
@@ -405,7 +403,7 @@ def header(setup: Setup) -> dict[str, Any]:
     sc = setup.sc
     return {
         "scenario": sc.name,
-        "map": sc.map.path or "built-in floor plan",
+        "map": sc.map.source,
         "start": tuple(float(v) for v in np.asarray(setup.x0)[:2]),
         "goal": tuple(setup.goal.tolist()),
         "planned_length_m": float(setup.path.length),
