@@ -375,3 +375,23 @@ def test_scenarios_lists_and_prints_the_built_in_ones(tmp_path):
         assert schema.load(tmp_path / f"{name}.toml") == schema.load(name)
     res = runner.invoke(app, ["scenarios", "nope"])
     assert res.exit_code == 2 and "crowd_walking" in res.output
+
+
+def test_maps_lists_and_locates_the_built_in_ones():
+    """`fscbf maps` names every built-in map with its default route; `fscbf maps NAME`
+    prints the installed YAML that `load_map` reads (the floor plan has none)."""
+    from fscbf.navigation import MAPS, load_map
+
+    res = runner.invoke(app, ["maps"])
+    assert res.exit_code == 0
+    for m in MAPS.values():
+        assert f"{m.name}: " in res.output and f"{m.start} -> {m.goal}" in res.output
+    res = runner.invoke(app, ["maps", "aws-hospital"])
+    assert res.exit_code == 0
+    path = Path(res.output.strip())
+    assert path.name == "hospital.yaml" and (path.parent / "LICENSE").is_file()
+    assert load_map(path).shape == (1164, 531)
+    res = runner.invoke(app, ["maps", "floor-plan"])
+    assert res.exit_code == 2 and "drawn by code" in res.output
+    res = runner.invoke(app, ["maps", "nope"])
+    assert res.exit_code == 2 and "aws-hospital" in res.output
