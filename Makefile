@@ -75,11 +75,20 @@ $(DOCS_STAMP): pyproject.toml $(CORE_STAMP)
 	touch $(DOCS_STAMP)
 
 # the documentation site -> build/site; strict: a broken reference, snippet or figure
-# fails. Its figures are made here, by the commands the pages describe (docs/figures/)
+# fails. Its figures are made here, by the commands the pages describe (docs/figures/);
+# MathJax is vendored from the npm registry (pinned and checked; downloaded once, into
+# docs/javascripts/vendor/), so the site needs no network. Then every page is checked
+# (tools/docs_site.py): links and #fragments, images, no asset from another host, and, in
+# headless Chromium where one is installed, every formula typeset (without one: the
+# static checks only; FSCBF_DOCS_REQUIRE_BROWSER=1 makes that a failure). api.github.com:
+# mkdocs-material's repository stars and forks beside repo_url, fetched by script, left
+# out offline
 docs: $(DOCS_STAMP)
 	FSCBF_NO_CACHE=1 $(BIN)/fscbf demo --no-animate --out docs/figures/demo
 	FSCBF_NO_CACHE=1 $(BIN)/fscbf three-circles --out docs/figures/three_circles
+	$(BIN)/python tools/docs_site.py fetch-mathjax docs/javascripts/vendor/mathjax
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+	$(BIN)/python tools/docs_site.py check build/site --allow-host api.github.com
 
 DIST_STAMP := $(VENV)/.installed-dist
 

@@ -6,11 +6,15 @@ site_dir: build/site
 strict: true
 theme:
   name: material
+  # the system's fonts, not Google Fonts': the site loads nothing from another host
+  # (tools/docs_site.py check fails on an asset from one)
+  font: false
   features:
     - navigation.sections
     - content.code.copy
 nav:
   - Getting started: index.md
+  - Tutorial: tutorial.ipynb
   - Concepts: concepts.md
   - Examples: examples.md
   - Case studies: studies.md
@@ -39,11 +43,26 @@ markdown_extensions:
   - pymdownx.snippets:
       base_path: ["."]
       check_paths: true
+# MathJax's configuration, then MathJax itself: a pinned copy that `make docs` vendors
+# from the npm registry (git-ignored; for `mkdocs serve`, first run
+# `python tools/docs_site.py fetch-mathjax docs/javascripts/vendor/mathjax`)
 extra_javascript:
   - javascripts/mathjax.js
-  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/vendor/mathjax/es5/tex-mml-chtml.js
 plugins:
   - search
+  # the notebook tutorial, executed at every build: a cell that raises fails the build
+  - mkdocs-jupyter:
+      include: ["*.ipynb"]  # not the .py and (jupytext) .md files it also takes by default
+      execute: true
+      allow_errors: false
+      # the interpreter that runs mkdocs (.venv's), whatever kernel the notebook names
+      kernel_name: python3
+      cache: false  # keyed on the notebook alone: it would hide a change to fscbf
+      include_requirejs: false
+      # its template always writes a MathJax 2 <script src> (a CDN's by default): an empty
+      # script instead; the site's MathJax 3 typesets the notebook (javascripts/mathjax.js)
+      custom_mathjax_url: "data:text/javascript,"
   - mkdocstrings:
       handlers:
         python:

@@ -713,7 +713,7 @@ def feasible_space_table(
 
 
 def interval(P: Polytope) -> tuple[Array, Array, Array, Array]:
-    """A 1-D polytope's interval `[lo, hi] = [max_j lo_j, min_j hi_j]` of its rows in closed
+    r"""A 1-D polytope's interval `[lo, hi] = [max_j lo_j, min_j hi_j]` of its rows in closed
     form: `(length, radius, center: (1,), status)`, `radius = (hi - lo) / 2` (< 0 where
     empty), `length = max(hi - lo, 0)`, status `OK`, `EMPTY` or `BAD_INPUT`.
 
