@@ -284,3 +284,24 @@ def test_fs_rows_dropped_are_counted_and_warned(monkeypatch, request):
     assert np.all(np.asarray(tr.fs.volume_status) == GeometryStatus.NOT_CONVERGED)
     cbf = rollout(CBFQP(dyn, cbfs), nominal, jnp.zeros(2), dt=0.05, steps=20)
     assert int(cbf.fs_dropped) == 0
+
+
+def test_dropped_fs_row_warning_advises_other_methods(monkeypatch):
+    """The warning's advice names only methods other than the one that failed, and
+    float64 only in float32."""
+    import types
+
+    import fscbf.sim._rollout as rollout_module
+
+    def warned(method: str, dtype: type) -> str:
+        monkeypatch.setattr(rollout_module, "_WARNED", set())
+        ctrl = types.SimpleNamespace(fs_cbf=None, method=method)
+        tr = types.SimpleNamespace(fs_dropped=np.array(3), x=np.zeros(2, dtype))
+        with pytest.warns(RuntimeWarning) as rec:
+            rollout_module._warn_dropped(ctrl, tr)
+        return str(rec[0].message)
+
+    assert "prefer 'chebyshev' or 'exact', or enable float64." in warned("ellipsoid", np.float32)
+    assert "prefer 'chebyshev', or enable float64." in warned("exact", np.float32)
+    assert "prefer 'exact', or enable float64." in warned("chebyshev", np.float32)
+    assert "prefer" not in warned("exact", np.float64)

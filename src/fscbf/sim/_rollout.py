@@ -325,7 +325,11 @@ def _warn_dropped(controller: Any, tr: Trajectory) -> None:
             advice = "."
         else:
             why = f"the `{key[0]}` volume in {key[1]} was not OK, see Trajectory.fs.volume_status"
-            advice = "; in float32 prefer 'chebyshev' or 'exact', or enable float64."
+            # advice names the other methods only, and float64 only where it is not on
+            others = " or ".join(f"'{m}'" for m in ("chebyshev", "exact") if m != key[0])
+            advice = (
+                f"; in float32 prefer {others}, or enable float64." if key[1] == "float32" else "."
+            )
         warnings.warn(
             f"{type(controller).__name__}: {n} step(s) solved without the feasible-space "
             f"row ({why}); those steps were plain CBF-QP steps. Count them with "
