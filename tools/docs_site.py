@@ -366,12 +366,7 @@ def static_checks(site: Path, pages: dict[str, Page], report: Report) -> None:
                     )
         for what, url in page.assets:
             report.count("assets")
-            if is_external(url):
-                report.problems.append(f"{p}: external asset {what} {url}")
-                continue
-            where = resolve(p, url)
-            if where is not None and _exists(site, where[0]) is None:
-                report.problems.append(f"{p}: missing asset {what} {url}")
+            asset_problem(site, p, what, url, report)
         for what, url in page.images:
             report.count("images")
             if url.startswith("data:"):
@@ -412,14 +407,18 @@ def css_problems(site: Path, where: str, css: str, report: Report) -> None:
     urls += [("url()", m.group(2)) for m in CSS_URL.finditer(css)]
     for what, url in urls:
         url = url.strip()
-        if not url or url.startswith(("data:", "#")):
-            continue
-        if is_external(url):
-            report.problems.append(f"{where}: external asset {what} {url}")
-            continue
-        resolved = resolve(where, url)
-        if resolved is not None and _exists(site, resolved[0]) is None:
-            report.problems.append(f"{where}: missing asset {what} {url}")
+        if url and not url.startswith(("data:", "#")):
+            asset_problem(site, where, what, url, report)
+
+
+def asset_problem(site: Path, where: str, what: str, url: str, report: Report) -> None:
+    """An asset (`what`: its tag or CSS rule) from another host, or a local one missing."""
+    if is_external(url):
+        report.problems.append(f"{where}: external asset {what} {url}")
+        return
+    resolved = resolve(where, url)
+    if resolved is not None and _exists(site, resolved[0]) is None:
+        report.problems.append(f"{where}: missing asset {what} {url}")
 
 
 # --- the browser -------------------------------------------------------------------------
