@@ -63,9 +63,10 @@ class _Counting:
     """Wraps `_run_block`: counts the chunks run (by their first row) and fails the chunks
     of `fail` (first row -> how many times)."""
 
-    def __init__(self, fail=None):
+    def __init__(self, fail=None, error=jax.errors.JaxRuntimeError):
         self.real = sweep_module._run_block
         self.fail = dict(fail or {})
+        self.error = error
         self.ran: list[int] = []
 
     def __call__(self, one_run, model, names, block, *args):
@@ -73,7 +74,7 @@ class _Counting:
         self.ran.append(lo)
         if self.fail.get(lo, 0) > 0:
             self.fail[lo] -= 1
-            raise RuntimeError(f"chunk at row {lo} broke")
+            raise self.error(f"chunk at row {lo} broke (try {self.ran.count(lo)})")
         return self.real(one_run, model, names, block, *args)
 
 
@@ -212,7 +213,10 @@ def test_a_failing_chunk_is_retried_then_recorded(tmp_path, plain, monkeypatch):
     np.testing.assert_array_equal(res.failed, [False] * 3 + [True] * 3 + [False])
     assert (res.end[3:6] == CHUNK_FAILED).all() and np.isnan(res.T[3:6]).all()
     assert (res.steps_run[3:6] == -1).all() and np.isnan(res.metrics["x_T"][3:6]).all()
-    assert list(res.errors) == [3] and "chunk at row 3 broke" in res.errors[3]
+    err = res.errors[3]
+    assert list(res.errors) == [3] and err.type == "jax.errors.JaxRuntimeError"
+    assert err.message == "chunk at row 3 broke (try 1)" and err.attempts == 2  # the first
+    assert "Traceback" in err.traceback and "in __call__" in err.traceback
     keep = ~res.failed
     np.testing.assert_array_equal(res.T[keep], plain.T[keep])
     s = res.stats()
@@ -234,6 +238,10 @@ def test_an_error_inside_xla_fails_only_its_chunk(plain):
         res = sweep(refusing_run, CTRL, TABLE, horizon=1.5, metrics={"x_T": final_x}, chunk=3)
     bad = int(np.flatnonzero(TABLE.column("gain") > 2.8)[0]) // 3 * 3
     assert list(res.errors) == [bad]
+    # the first failure, as the callback raised it, with its traceback
+    err = res.errors[bad]
+    assert err.type.endswith(("JaxRuntimeError", "ValueError")) and "gain above 2.8" in str(err)
+    assert "Traceback" in err.traceback
     rows = np.arange(bad, min(bad + 3, 7))
     assert (res.end[rows] == CHUNK_FAILED).all()
     keep = ~res.failed
@@ -251,6 +259,23 @@ def refusing_run(ctrl, p):
         _refuse, jax.ShapeDtypeStruct((), jnp.float64), p["gain"], vmap_method="sequential"
     )
     return one_run(ctrl, {**p, "y0": p["y0"] + zero})
+
+
+def test_a_bug_of_the_program_is_raised_at_once(monkeypatch, tmp_path):
+    """A Python error (not the machine's) is raised as it is, not retried, not recorded:
+    a `KeyError` while tracing `one_run`, and any non-runtime error of a chunk."""
+    with pytest.raises(KeyError, match="no_such_parameter"):
+        sweep(misnamed_run, CTRL, TABLE, horizon=1.5, chunk=3, checkpoint_dir=tmp_path)
+    bug = _Counting(fail={3: 2}, error=ValueError)
+    monkeypatch.setattr(sweep_module, "_run_block", bug)
+    with pytest.raises(ValueError, match=r"chunk at row 3 broke \(try 1\)"):
+        _sweep(checkpoint_dir=tmp_path)
+    assert bug.ran == [0, 3]  # not retried, and the sweep stopped there
+    assert (tmp_path / "chunk-00000.npz").exists()  # the chunk finished before it is kept
+
+
+def misnamed_run(ctrl, p):
+    return one_run(ctrl, {**p, "y0": p["no_such_parameter"]})
 
 
 def test_every_chunk_failing_raises(monkeypatch):
@@ -306,6 +331,9 @@ def test_ray_gives_the_local_numbers(ray_local, tmp_path, plain):
     assert len(list(tmp_path.glob("chunk-*.npz"))) == 3
     # a resume on the local backend takes the Ray chunks: one fingerprint for both
     _same(_sweep(checkpoint_dir=tmp_path, resume=True), plain)
+    # the program's bug in a worker is raised in the driver as itself, not retried
+    with pytest.raises(KeyError, match="no_such_parameter"):
+        sweep(misnamed_run, CTRL, TABLE, horizon=1.5, chunk=3, backend="ray")
 
 
 def crashing_run(ctrl, p):
@@ -328,7 +356,7 @@ def test_a_dying_ray_worker_fails_only_its_chunk(ray_local, plain):
         res = sweep(crashing_run, CTRL, TABLE, horizon=1.5, metrics={"x_T": final_x}, chunk=3,
                     backend="ray")  # fmt: skip
     bad = int(np.flatnonzero(TABLE.column("gain") > 2.8)[0]) // 3 * 3
-    assert list(res.errors) == [bad]
+    assert list(res.errors) == [bad] and res.errors[bad].type.startswith("ray.exceptions.")
     keep = ~res.failed
     assert keep.sum() >= 4
     np.testing.assert_array_equal(res.T[keep], plain.T[keep])

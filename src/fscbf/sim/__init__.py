@@ -9,6 +9,7 @@ from ._rollout import Trajectory as Trajectory
 from ._rollout import rollout as rollout
 from ._sweep import BACKENDS as BACKENDS
 from ._sweep import CHUNK_FAILED as CHUNK_FAILED
+from ._sweep import ChunkError as ChunkError
 from ._sweep import ParameterTable as ParameterTable
 from ._sweep import SweepResult as SweepResult
 from ._sweep import check_backend as check_backend
@@ -20,6 +21,7 @@ __all__ = [
     "CHUNK_FAILED",
     "POLICIES",
     "Applied",
+    "ChunkError",
     "Fallback",
     "ParameterTable",
     "SweepResult",

@@ -36,13 +36,18 @@ loads the chunks of a matching fingerprint and runs only the missing ones; a fol
 another sweep is a `ValueError` naming what differs, never mixed in. The result is
 assembled from complete chunks only.
 
-**Failures.** A chunk that raises (an XLA runtime error, a Ray worker that died) is run
-once more; if it fails again its rows get `end = CHUNK_FAILED` (-2), `T` NaN,
-`steps_run` -1, float metrics NaN, integer ones -1 and boolean ones False, the error is
-kept in `SweepResult.errors` and a `RuntimeWarning` says so; the other chunks go on. Such
-a chunk is not checkpointed, so a resumed sweep runs it again. A row whose own numbers fail
-(a NaN parameter) is no chunk failure: its rollout ends with the step's status
-(`BAD_INPUT`).
+**Failures.** Only a failure of the machine is retried: an XLA runtime error
+(`jax.errors.JaxRuntimeError`, e.g. a host callback that raised, memory exhausted) or a Ray
+worker or node that died. Such a chunk is run once more; if it fails again its rows get
+`end = CHUNK_FAILED` (-2), `T` NaN, `steps_run` -1, float metrics NaN, integer ones -1 and
+boolean ones False, the first failure is kept in `SweepResult.errors` (a
+:class:`ChunkError`: type, message, traceback text) and a `RuntimeWarning` says so; the
+other chunks go on. Such a chunk is not checkpointed, so a resumed sweep runs it again.
+Anything else, which is a bug of the program (an error raised while tracing or compiling
+`one_run`: a `KeyError`, a shape error), is raised at once with its own traceback and the
+sweep stops (the chunks finished by then stay in `checkpoint_dir`). A row whose own
+numbers fail (a NaN parameter) is no chunk failure: its rollout ends with the step's
+status (`BAD_INPUT`).
 """
 
 from __future__ import annotations
@@ -54,8 +59,10 @@ import json
 import math
 import os
 import re
+import sys
 import tempfile
 import time
+import traceback
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -74,6 +81,7 @@ from ._rollout import Trajectory
 __all__ = [
     "BACKENDS",
     "CHUNK_FAILED",
+    "ChunkError",
     "ParameterTable",
     "SweepResult",
     "check_backend",
@@ -176,8 +184,9 @@ class SweepResult:
     - `wall_s`: wall time of the batches run here, compilation included (chunks loaded
       from a checkpoint take none);
     - `loaded`: how many chunks came from the checkpoint folder;
-    - `errors`: `{first row of the chunk: error}` of the chunks that failed twice (their
-      rows have `end == CHUNK_FAILED`).
+    - `errors`: `{first row of the chunk: ChunkError}` of the chunks that failed twice
+      (their rows have `end == CHUNK_FAILED`): the first failure's type, message and
+      traceback.
     """
 
     table: ParameterTable
@@ -187,7 +196,7 @@ class SweepResult:
     metrics: dict[str, np.ndarray]
     wall_s: float
     loaded: int = 0
-    errors: Mapping[int, str] = dataclasses.field(default_factory=dict)
+    errors: Mapping[int, ChunkError] = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.T)
@@ -277,7 +286,14 @@ def _run_block(
     dtype = jnp.result_type(float)
     vals = jnp.asarray(block, dtype=dtype)
     hz = None if horizon is None else jnp.asarray(horizon, dtype=dtype)
-    out = jax.device_get(_chunk(one_run, model, names, vals, hz, metrics, measure))
+    args = (one_run, model, names, vals, hz, metrics, measure)
+    # tracing and compiling apart (cached after the first chunk): their errors are the
+    # program's and propagate as they are; only running it can fail transiently
+    compiled = _chunk.lower(*args).compile()
+    try:
+        out = jax.device_get(compiled(*args))
+    except Exception as err:
+        raise _RunFailure(ChunkError.of(err)) from err
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
 
 
@@ -484,19 +500,76 @@ def _ray_task(
     return _run_block(one_run, model, names, block, size, horizon, metrics, measure)
 
 
-Done = Callable[[int, "tuple[Any, ...] | Exception"], None]
+@dataclasses.dataclass(frozen=True)
+class ChunkError:
+    """Why a chunk failed (:attr:`SweepResult.errors`): its first failure's `type`
+    (qualified name), `message` and `traceback` (the formatted text), after `attempts`
+    runs."""
+
+    type: str
+    message: str
+    traceback: str
+    attempts: int = 2
+
+    @classmethod
+    def of(cls, err: BaseException, attempts: int = 2) -> ChunkError:
+        t = type(err)
+        return cls(
+            f"{t.__module__}.{t.__qualname__}",
+            str(err),
+            "".join(traceback.format_exception(err)),
+            attempts,
+        )
+
+    def __str__(self) -> str:
+        return f"{self.type}: {self.message}"
 
 
-def _attempts(run: Callable[[], tuple[Any, ...]]) -> tuple[Any, ...] | Exception:
-    """`run()`, once more if it raises; the second error if both fail."""
-    try:
-        return run()
-    except Exception:
-        pass
+class _RunFailure(Exception):
+    """A chunk's compiled program failed while it ran (its :class:`ChunkError` the one
+    argument: it travels from a Ray worker as text)."""
+
+
+def _failure(err: BaseException) -> ChunkError:
+    """The :class:`ChunkError` of a transient failure (a Ray task's: of its cause)."""
+    cause = getattr(err, "cause", err)  # a Ray task's error carries the worker's
+    if isinstance(cause, _RunFailure) and cause.args and isinstance(cause.args[0], ChunkError):
+        return cause.args[0]
+    return ChunkError.of(err)
+
+
+def _transient(err: BaseException) -> bool:
+    """Whether a chunk's failure is the machine's (worth one more run): its compiled program
+    failed while running (an XLA runtime error, a host callback that raised), or Ray
+    failed (a worker or node that died, an object lost). Never an error raised while
+    tracing or compiling: the program's own (a Ray task's error is judged by its cause)."""
+    if isinstance(err, _RunFailure | jax.errors.JaxRuntimeError):
+        return True
+    ray_exceptions = sys.modules.get("ray.exceptions")
+    return ray_exceptions is not None and (
+        isinstance(err, ray_exceptions.RayError)
+        and not isinstance(err, ray_exceptions.RayTaskError)
+    )
+
+
+Done = Callable[[int, "tuple[Any, ...] | ChunkError"], None]
+
+
+def _attempts(run: Callable[[], tuple[Any, ...]]) -> tuple[Any, ...] | ChunkError:
+    """`run()`, once more if it fails transiently; the first failure if both do. A failure
+    that is not :func:`_transient` is raised as it is."""
     try:
         return run()
     except Exception as err:
-        return err
+        if not _transient(err):
+            raise
+        first = _failure(err)  # the text now: the frames are not kept alive
+    try:
+        return run()
+    except Exception as err:
+        if not _transient(err):
+            raise
+        return first
 
 
 def _local(job: tuple[Any, ...], blocks: dict[int, np.ndarray], size: int, done: Done) -> None:
@@ -532,20 +605,25 @@ def _ray(
     payload = ray.put(cloudpickle.dumps(job))
     # our own retry (once), not Ray's: a chunk that kills its worker twice is recorded
     task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
-    refs = {task.remote(config, payload, b, size): (i, 0) for i, b in blocks.items()}
+    refs: dict[Any, tuple[int, ChunkError | None]] = {
+        task.remote(config, payload, b, size): (i, None) for i, b in blocks.items()
+    }
     try:
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.25)
             checkpoint()  # only waiting here, nothing of ours runs in XLA
             for ref in ready:
-                i, tries = refs.pop(ref)
+                i, first = refs.pop(ref)
                 try:
-                    out: tuple[Any, ...] | Exception = ray.get(ref)
+                    out: tuple[Any, ...] | ChunkError = ray.get(ref)
                 except Exception as err:
-                    if tries == 0:
-                        refs[task.remote(config, payload, blocks[i], size)] = (i, 1)
+                    if not _transient(err):
+                        raise  # the program's error (Ray's is an instance of its type)
+                    if first is None:
+                        retry = task.remote(config, payload, blocks[i], size)
+                        refs[retry] = (i, _failure(err))
                         continue
-                    out = err
+                    out = first
                 done(i, out)
     finally:
         for ref in refs:  # interrupted: the finished chunks are on disk, drop the rest
@@ -648,15 +726,15 @@ def sweep(
     rows_done = [sum(spans[i][1] - spans[i][0] for i in results)]
     if progress is not None and results:
         progress(rows_done[0], n)
-    errors: dict[int, Exception] = {}
+    errors: dict[int, ChunkError] = {}
 
-    def done(i: int, out: tuple[Any, ...] | Exception) -> None:
+    def done(i: int, out: tuple[Any, ...] | ChunkError) -> None:
         lo, hi = spans[i]
-        if isinstance(out, Exception):
+        if isinstance(out, ChunkError):
             errors[i] = out
             warnings.warn(
-                f"sweep: the chunk of rows {lo}..{hi - 1} failed twice ({out!r}); its rows"
-                " are recorded as CHUNK_FAILED",
+                f"sweep: the chunk of rows {lo}..{hi - 1} failed twice (first: {out}); its"
+                " rows are recorded as CHUNK_FAILED (SweepResult.errors has the traceback)",
                 RuntimeWarning,
                 stacklevel=4,
             )
@@ -677,9 +755,10 @@ def sweep(
         _local(job, blocks, size, done)
     checkpoint()
     if not results:
+        last = errors[max(errors)]
         raise RuntimeError(
-            f"sweep: every chunk failed; the last error: {errors[max(errors)]!r}"
-        ) from errors[max(errors)]
+            f"sweep: every chunk failed; the last chunk's first failure: {last}\n{last.traceback}"
+        )
     template = next(iter(results.values()))
     parts_in_order = [
         results[i] if i in results else _failed_rows(template, hi - lo)
@@ -694,5 +773,5 @@ def sweep(
         mets,
         time.perf_counter() - start,
         loaded=loaded,
-        errors={spans[i][0]: repr(e) for i, e in sorted(errors.items())},
+        errors={spans[i][0]: e for i, e in sorted(errors.items())},
     )
