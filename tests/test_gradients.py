@@ -42,7 +42,7 @@ def _u(H, c, A, b):
     return fscbf.solve_qp(H, c, fscbf.Polytope(A, b)).u
 
 
-@pytest.mark.parametrize("m", [2, 3])
+@pytest.mark.parametrize("m", [2, pytest.param(3, marks=pytest.mark.slow)])  # m = 3: test-all
 def test_qp_jvp_and_vjp_against_central_differences(m: int) -> None:
     """500 random QPs in all (250 per m): JVPs and VJPs of `u*` in random directions of
     `(H, c, A, b)` against central differences, on the QPs away from an active-set change
@@ -166,7 +166,12 @@ ESTIMATORS = [  # ~3-30 s each (cold): six compiled transforms of the estimator
     ("exact", 2, {}),
     pytest.param("chebyshev", 2, {}, marks=pytest.mark.slow),
     pytest.param("ellipsoid", 2, {}, marks=pytest.mark.slow),
-    ("smooth", 2, {"box": fscbf.Box(-4.0 * jnp.ones(2), 4.0 * jnp.ones(2))}),
+    pytest.param(
+        "smooth",
+        2,
+        {"box": fscbf.Box(-4.0 * jnp.ones(2), 4.0 * jnp.ones(2))},
+        marks=pytest.mark.slow,
+    ),
     pytest.param("exact", 3, {}, marks=pytest.mark.slow),
     pytest.param("chebyshev", 3, {}, marks=pytest.mark.slow),
     pytest.param("ellipsoid", 3, {}, marks=pytest.mark.slow),
@@ -443,6 +448,7 @@ def test_rollout_checks_still_run_with_traced_gains() -> None:
         jax.jit(run)(2.0)
 
 
+@pytest.mark.slow  # the float32 variant of the checks above (~15 s cold)
 def test_gradients_in_float32() -> None:
     """JAX's default precision: the QP's JVP and the exact and Chebyshev volumes' first and
     second derivatives in float32 against float64's, on the same instances."""
