@@ -253,3 +253,83 @@ def test_a_thin_wedge_keeps_its_exact_area_in_float32():
     r = fscbf.volume_result(Polytope(A, jnp.asarray([0.0, 0.0, 1.0, 1.0], jnp.float32)), "exact")
     assert int(r.status) == GeometryStatus.OK
     assert float(r.volume) == pytest.approx(np.tan(th) * 0.5, rel=1e-3)  # y in [0, 1]
+
+
+# ------------------------------------------------- far redundant rows (issue 27, item 1)
+
+
+def test_a_far_row_leaves_the_float32_ball_inside():
+    """A redundant row whose input gain is round-off (`0.001338 u <= 2.024`, 1513 away)
+    beside the rows that bind at 0.5: solved in units of the farthest row, float32's LP
+    tolerance left the ball 0.0056 over `u <= 0.5` with status OK; in units of the rows
+    that bind it is the interval's own ball, and the bounding box is the interval."""
+    A = np.array([[2.241], [0.001338], [2.790], [1.0], [-1.0]])
+    b = np.array([1.133, 2.024, 5.659, 0.5, 0.5])
+    P = Polytope(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32))
+    ball = fscbf.chebyshev_ball(P)
+    assert int(ball.status) == GeometryStatus.OK
+    c, r = float(ball.center[0]), float(ball.radius)
+    # float64's answer is c = 0, r = 0.5 (the rows u <= 0.5 and -u <= 0.5 bind)
+    assert abs(c) <= 1e-6 and abs(r - 0.5) <= 1e-6
+    assert np.all(A[:, 0] * c + r * np.abs(A[:, 0]) <= b + 1e-6)
+    lo, hi, status = fscbf.geometry.bounding_box(P)
+    assert int(status) == GeometryStatus.OK
+    np.testing.assert_allclose([float(lo[0]), float(hi[0])], [-0.5, 0.5], atol=1e-6)
+
+
+def _far_rows(rng: np.random.Generator, n: int, m: int, k_max: int = 8):
+    """`n` sets in R^m: 3..k_max random rows (offsets 0.05..2, the origin inside), one of
+    them with its gain scaled by `10^U(-9, -2)` (a far redundant row), and the box
+    `|u_i| <= 0.5`, padded to one shape with masked rows: `A (n, K, m)`, `b`, `mask`."""
+    K = k_max + 2 * m
+    A, b, mask = np.zeros((n, K, m)), np.ones((n, K)), np.zeros((n, K), bool)
+    for i in range(n):
+        k = int(rng.integers(3, k_max + 1))
+        A[i, :k] = rng.normal(size=(k, m))
+        b[i, :k] = rng.uniform(0.05, 2.0, size=k)
+        j = int(rng.integers(k))
+        A[i, j] *= 10.0 ** rng.uniform(-9, -2)
+        A[i, k_max:] = np.vstack([np.eye(m), -np.eye(m)])
+        b[i, k_max:] = 0.5
+        mask[i, :k] = mask[i, k_max:] = True
+    return A, b, mask
+
+
+#: float32 against float64 on the same numbers, relative, where float32 says OK
+FAR_ROW_TOL = {"chebyshev": 1e-5, "smooth": 1e-5, "exact": 1e-5, "ellipsoid": 2e-4}
+
+
+def _volumes(method: str, A: np.ndarray, b: np.ndarray, mask: np.ndarray):
+    """`volume_result` of every set, vmapped (in the arrays' dtype)."""
+    one = lambda A, b, M: fscbf.volume_result(Polytope(A, b, M), method)  # noqa: E731
+    return jax.jit(jax.vmap(one))(jnp.asarray(A), jnp.asarray(b), jnp.asarray(mask))
+
+
+@pytest.mark.slow  # 4 methods x 2 dims x 2 dtypes, vmapped over 200 sets each (~2 min)
+@pytest.mark.parametrize("m", [1, 2])
+def test_far_redundant_rows_in_both_precisions(m):
+    """200 random sets per dimension with a far redundant row (gain 1e-9..1e-2): in float32
+    and float64 every OK Chebyshev ball lies inside P, and every float32 volume that is
+    OK agrees with float64's on the same numbers (a status other than OK is allowed:
+    it says what float32 cannot resolve; silent wrong answers are not)."""
+    A, b, mask = _far_rows(np.random.default_rng(27 + m), 200, m)
+    A32, b32 = A.astype(np.float32), b.astype(np.float32)
+    A64, b64 = A32.astype(np.float64), b32.astype(np.float64)  # the same numbers
+    for Ad, bd, eps in ((A32, b32, 1e-6), (A64, b64, 1e-12)):
+        one = lambda A, b, M: fscbf.chebyshev_ball(Polytope(A, b, M))  # noqa: E731
+        balls = jax.jit(jax.vmap(one))(jnp.asarray(Ad), jnp.asarray(bd), jnp.asarray(mask))
+        ok = np.asarray(balls.status) == GeometryStatus.OK
+        c, r = np.asarray(balls.center, float), np.asarray(balls.radius, float)
+        reach = np.einsum("nkm,nm->nk", A64, c) + r[:, None] * np.linalg.norm(A64, axis=2)
+        over = np.where(mask, reach - b64, -np.inf).max(axis=1)
+        assert ok.all() and np.all(over <= eps), (Ad.dtype, over.max())
+    for method, tol in FAR_ROW_TOL.items():
+        ref = _volumes(method, A64, b64, mask)
+        assert np.all(np.asarray(ref.status) == GeometryStatus.OK), method
+        got = _volumes(method, A32, b32, mask)
+        ok = np.asarray(got.status) == GeometryStatus.OK
+        v64 = np.asarray(ref.volume)
+        rel = np.abs(np.asarray(got.volume, float) - v64) / v64
+        assert np.all(rel[ok] <= tol), (method, rel[ok].max())
+        if method in ("chebyshev", "smooth"):  # the LP-based ones resolve every set
+            assert ok.all(), (method, np.unique(np.asarray(got.status), return_counts=True))

@@ -51,6 +51,29 @@ class ChebyshevBall(eqx.Module):
     iterations: Array
 
 
+def _binding_scale(rows: Rows, bases: Array, statuses: Array) -> Array:
+    """The size (<= 1, in units of the farthest row) of the offsets of the rows in the
+    optimal `bases: (L, k)` of `L` LPs over `rows` (`statuses: (L,)`), 1 where none is
+    optimal or they are all 0; no gradient.
+
+    The LPs are solved once in units of the farthest row, `s`, then again from their
+    optimal bases in units of `s` times this: in units of `s` alone, a redundant row far
+    out (a gain at round-off, `L_g h ~ 1e-3`) leaves the LP's tolerance, and so the
+    overhang of the ball and of the box, at that row's distance times 30 eps (float32)."""
+    N = rows.b.shape[0]
+    real = (bases < N) & (statuses == LPStatus.OPTIMAL)[:, None]
+    offsets = jnp.abs(rows.b[jnp.where(real, bases, 0)])
+    near = jax.lax.stop_gradient(jnp.max(jnp.where(real, offsets, 0.0)))
+    return jnp.where((near > 0) & (near < 1), near, 1.0)
+
+
+def _refine_below(dtype: jnp.dtype) -> float:
+    """The binding scale below which the LPs are solved again (`_binding_scale`): where
+    the first solve's tolerance (30 eps in float32, 1e3 eps in float64, in units of the
+    farthest row) is no longer far below `flat_tol` in units of the rows that bind."""
+    return 1e-2 if float(jnp.finfo(dtype).eps) > 1e-10 else 1e-4
+
+
 def unit_ball_volume(m: int) -> float:
     """Volume of the unit ball in `R^m`: `pi^(m/2) / Gamma(m/2 + 1)`."""
     return math.pi ** (m / 2) / math.gamma(m / 2 + 1)
@@ -69,9 +92,15 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     **Returns:** a :class:`ChebyshevBall`; `radius` is `+inf` with status `UNBOUNDED` when
     balls of any size fit, and negative with status `EMPTY` when `P` is empty (the relaxed
     LP's optimum: the largest `r` with `a_i c + ||a_i|| r <= b_i`). Within
-    `+-flat_tol(dtype) * s` of 0 (`s = max_i |b_i| / ||a_i||`, the scale it solves in) the
-    status is `DEGENERATE`: a point, a segment or a sliver, nonempty with no resolvable
-    interior. Differentiable in `P.A` and `P.b`.
+    `+-flat_tol(dtype)` of 0, relative to the offsets of the rows that bind, the status is
+    `DEGENERATE`: a point, a segment or a sliver, nonempty with no resolvable interior.
+    Differentiable in `P.A` and `P.b`.
+
+    It solves in units of the farthest row, `s = max_i |b_i| / ||a_i||`, then, where the
+    rows of the optimal basis are far inside that (below 1e-2 of `s` in float32, 1e-4
+    in float64: a redundant row far out, as a gain at round-off makes), once more from
+    that basis in units of theirs, so that such a row leaves the ball inside `P` to
+    float32's precision of the set itself, not of the far row.
     """
     P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
     P, s = rescaled(P)
@@ -80,6 +109,17 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     G = jnp.concatenate([rows.a, jnp.ones((N, 1), rows.a.dtype)], axis=1)
     c = jnp.zeros(m + 1, rows.a.dtype).at[m].set(1.0)
     lp = jax.lax.stop_gradient(solve_lp(G, rows.b, rows.live, c, basis=basis))
+    # again in units of the rows that bind, where they are far inside (`_binding_scale`)
+    k = _binding_scale(rows, lp.basis[None], lp.status[None])
+    k = jnp.where(k < _refine_below(G.dtype), k, 1.0)
+    rows = eqx.tree_at(lambda r: r.b, rows, jnp.where(rows.live, rows.b / k, 1.0))
+    s = s * k
+    two = jnp.asarray(2.0, G.dtype)
+    lp = jax.lax.cond(
+        k < 1,
+        lambda: jax.lax.stop_gradient(solve_lp(G, rows.b, rows.live, c, basis=lp.basis, scale=two)),
+        lambda: lp,
+    )
     basis = lp.basis
     real = basis < N
     # differentiable re-solve on the optimal basis rows (artificial slots: y_j = 0)
@@ -133,6 +173,19 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     m = P.A.shape[1]
     dirs = jnp.concatenate([jnp.eye(m, dtype=rows.a.dtype), -jnp.eye(m, dtype=rows.a.dtype)])
     lps = jax.vmap(lambda c: solve_lp(rows.a, rows.b, rows.live, c))(dirs)
+    # again in units of the rows that bind, where they are far inside (`_binding_scale`)
+    k = _binding_scale(rows, lps.basis, lps.status)
+    k = jnp.where(k < _refine_below(rows.a.dtype), k, 1.0)
+    b = jnp.where(rows.live, rows.b / k, 1.0)
+    two = jnp.asarray(2.0, rows.a.dtype)
+    lps = jax.lax.cond(
+        k < 1,
+        lambda: jax.vmap(lambda c, B: solve_lp(rows.a, b, rows.live, c, basis=B, scale=two))(
+            dirs, lps.basis
+        ),
+        lambda: lps,
+    )
+    s = s * k
     vals = jnp.einsum("kj,kj->k", lps.y, dirs)
     unb = lps.status == LPStatus.UNBOUNDED
     inf = jnp.any(lps.status == LPStatus.INFEASIBLE)

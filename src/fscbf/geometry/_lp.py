@@ -69,15 +69,20 @@ def solve_lp(
     c: Array,
     max_iter: int | None = None,
     basis: Array | None = None,
+    scale: Array | None = None,
 ) -> LPResult:
     """`max c^T y  s.t.  G[i] y <= h[i]` for live rows; `G: (N, k)`, `h: (N,)`, `c: (k,)`;
-    `basis: (k,)` int32 an optional warm basis (see the module docstring)."""
+    `basis: (k,)` int32 an optional warm basis (see the module docstring); `scale` the
+    size of the offsets that bind, which the tolerances are relative to (default
+    `1 + max |h_i|` over live rows: a far redundant row then loosens them, so a caller
+    that knows the binding rows passes theirs)."""
     N, k = G.shape
     dtype = G.dtype
     max_iter = 20 * (N + k) if max_iter is None else max_iter
     sign = jnp.where(c < 0, -1.0, 1.0).astype(dtype)
     cols = jnp.concatenate([G.T, jnp.diag(sign)], axis=1)  # (k, N + k)
-    scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(h), 0.0))
+    if scale is None:
+        scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(h), 0.0))
     low = jnp.finfo(dtype).eps > 1e-10
     # reduced-cost tolerance: a basis is optimal to within it, so the primal answer is
     # feasible to about it; 1e3 eps in float64, 30 eps in float32 (1e3 eps = 1.2e-4 there
