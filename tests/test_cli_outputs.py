@@ -42,7 +42,10 @@ def _tolerance(case: str) -> tuple[float, float]:
     """(relative, absolute): XLA's default tier compiles at optimisation level 0 (see
     conftest), which rounds differently; `make test-all` compiles as the recording did."""
     if os.environ.get(FULL) or case not in FLOAT32:
-        return 1e-9, 1e-12
+        # float64: another CPU's instructions (AVX2 here, the recording's machine had
+        # others) round differently, and the FS-CBF-QP's closed loop amplifies it: 6.5e-9
+        # in the crowd run's final distance on an AMD EPYC, with the recording's own code
+        return 1e-7, 1e-10
     return 1e-4, 1e-5  # float32 round-off of another instruction order
 
 
