@@ -275,6 +275,14 @@ def test_a_far_row_leaves_the_float32_ball_inside():
     lo, hi, status = fscbf.geometry.bounding_box(P)
     assert int(status) == GeometryStatus.OK
     np.testing.assert_allclose([float(lo[0]), float(hi[0])], [-0.5, 0.5], atol=1e-6)
+    # a row only 35 times farther out, beside two that differ by 2e-4 (the review's case)
+    A = np.array([[1.0], [1.0], [-1.0], [1.0 / 35.0]])
+    b = np.array([0.5, 0.5002, 0.5, 1.0])
+    P = Polytope(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32))
+    ball = fscbf.chebyshev_ball(P)
+    reach = A[:, 0] * float(ball.center[0]) + float(ball.radius) * np.abs(A[:, 0])
+    assert int(ball.status) == GeometryStatus.OK and np.all(reach <= b + 1e-6)
+    assert abs(float(fscbf.geometry.bounding_box(P)[1][0]) - 0.5) <= 1e-6
 
 
 def _far_rows(rng: np.random.Generator, n: int, m: int, k_max: int = 8):

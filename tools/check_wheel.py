@@ -115,8 +115,10 @@ def main() -> int:
         if not pkg.is_relative_to(venv):
             failures.append(f"fscbf imported from {pkg}, not from the fresh environment")
         failures += [f"package data missing: {f}" for f in PACKAGE_DATA if not (pkg / f).is_file()]
-        if licences.count("LICENSE") < 2:
-            failures.append(f"the wheel's licence files are not both there: {licences!r}")
+        want = {"licenses/LICENSE", "licenses/src/fscbf/navigation/maps/aws_hospital/LICENSE"}
+        found = {w for w in want if any(f.endswith(".dist-info/" + w) for f in licences.split(","))}
+        if found != want:
+            failures.append(f"the wheel lacks licence files {sorted(want - found)}: {licences!r}")
 
     rc, out, dt = run([str(fscbf), "--version"], empty, env)
     if rc != 0 or out.strip() != f"fscbf {version}":

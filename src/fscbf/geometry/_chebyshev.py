@@ -68,10 +68,11 @@ def _binding_scale(rows: Rows, bases: Array, statuses: Array) -> Array:
 
 
 def _refine_below(dtype: jnp.dtype) -> float:
-    """The binding scale below which the LPs are solved again (`_binding_scale`): where
-    the first solve's tolerance (30 eps in float32, 1e3 eps in float64, in units of the
-    farthest row) is no longer far below `flat_tol` in units of the rows that bind."""
-    return 1e-2 if float(jnp.finfo(dtype).eps) > 1e-10 else 1e-4
+    """The binding scale below which the LPs are solved again (`_binding_scale`): the first
+    solve's tolerance is 30 eps (float32; 1e3 eps in float64) over this scale relative to
+    the rows that bind, so anything well below 1 is worth the second solve (one pivot or
+    none from the optimal basis)."""
+    return 0.5
 
 
 def unit_ball_volume(m: int) -> float:
@@ -97,10 +98,10 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     Differentiable in `P.A` and `P.b`.
 
     It solves in units of the farthest row, `s = max_i |b_i| / ||a_i||`, then, where the
-    rows of the optimal basis are far inside that (below 1e-2 of `s` in float32, 1e-4
-    in float64: a redundant row far out, as a gain at round-off makes), once more from
-    that basis in units of theirs, so that such a row leaves the ball inside `P` to
-    float32's precision of the set itself, not of the far row.
+    rows of the optimal basis are well inside that (below half of `s`: a redundant row
+    farther out, as a gain at round-off makes), once more from that basis in units of
+    theirs, so that such a row leaves the ball inside `P` to the precision of the set
+    itself, not of the far row. `iterations` counts both solves.
     """
     P = P.padded(1)  # no rows: the whole space (unbounded), not a crash
     P, s = rescaled(P)
@@ -109,6 +110,7 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     G = jnp.concatenate([rows.a, jnp.ones((N, 1), rows.a.dtype)], axis=1)
     c = jnp.zeros(m + 1, rows.a.dtype).at[m].set(1.0)
     lp = jax.lax.stop_gradient(solve_lp(G, rows.b, rows.live, c, basis=basis))
+    first_iterations = lp.iterations
     # again in units of the rows that bind, where they are far inside (`_binding_scale`)
     k = _binding_scale(rows, lp.basis[None], lp.status[None])
     k = jnp.where(k < _refine_below(G.dtype), k, 1.0)
@@ -118,8 +120,9 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     lp = jax.lax.cond(
         k < 1,
         lambda: jax.lax.stop_gradient(solve_lp(G, rows.b, rows.live, c, basis=lp.basis, scale=two)),
-        lambda: lp,
+        lambda: eqx.tree_at(lambda r: r.iterations, lp, jnp.zeros_like(lp.iterations)),
     )
+    lp = eqx.tree_at(lambda r: r.iterations, lp, lp.iterations + first_iterations)
     basis = lp.basis
     real = basis < N
     # differentiable re-solve on the optimal basis rows (artificial slots: y_j = 0)

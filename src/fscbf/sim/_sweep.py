@@ -37,17 +37,17 @@ another sweep is a `ValueError` naming what differs, never mixed in. The result 
 assembled from complete chunks only.
 
 **Failures.** Only a failure of the machine is retried: an XLA runtime error
-(`jax.errors.JaxRuntimeError`, e.g. a host callback that raised, memory exhausted) or a Ray
-worker or node that died. Such a chunk is run once more; if it fails again its rows get
-`end = CHUNK_FAILED` (-2), `T` NaN, `steps_run` -1, float metrics NaN, integer ones -1 and
-boolean ones False, the first failure is kept in `SweepResult.errors` (a
-:class:`ChunkError`: type, message, traceback text) and a `RuntimeWarning` says so; the
-other chunks go on. Such a chunk is not checkpointed, so a resumed sweep runs it again.
-Anything else, which is a bug of the program (an error raised while tracing or compiling
-`one_run`: a `KeyError`, a shape error), is raised at once with its own traceback and the
-sweep stops (the chunks finished by then stay in `checkpoint_dir`). A row whose own
-numbers fail (a NaN parameter) is no chunk failure: its rollout ends with the step's
-status (`BAD_INPUT`).
+(`jax.errors.JaxRuntimeError`, e.g. a host callback that raised, memory exhausted, also
+where XLA's compiler raises one) or a Ray worker or node that died. Such a chunk is run
+once more; if it fails again its rows get `end = CHUNK_FAILED` (-2), `T` NaN,
+`steps_run` -1, float metrics NaN, integer ones -1 and boolean ones False, the first
+failure is kept in `SweepResult.errors` (a :class:`ChunkError`: type, message, traceback
+text) and a `RuntimeWarning` says so; the other chunks go on. Such a chunk is not
+checkpointed, so a resumed sweep runs it again. Anything else, which is a bug of the
+program (a Python error raised while tracing `one_run`: a `KeyError`, a shape error), is
+raised at once with its own traceback and the sweep stops (the chunks finished by then
+stay in `checkpoint_dir`). A row whose own numbers fail (a NaN parameter) is no chunk
+failure: its rollout ends with the step's status (`BAD_INPUT`).
 """
 
 from __future__ import annotations
@@ -546,10 +546,12 @@ def _transient(err: BaseException) -> bool:
     if isinstance(err, _RunFailure | jax.errors.JaxRuntimeError):
         return True
     ray_exceptions = sys.modules.get("ray.exceptions")
-    return ray_exceptions is not None and (
-        isinstance(err, ray_exceptions.RayError)
-        and not isinstance(err, ray_exceptions.RayTaskError)
-    )
+    if ray_exceptions is None or not isinstance(err, ray_exceptions.RayError):
+        return False
+    if isinstance(err, ray_exceptions.RayTaskError):  # the worker's own error decides
+        cause = getattr(err, "cause", None)
+        return cause is not None and cause is not err and _transient(cause)
+    return True
 
 
 Done = Callable[[int, "tuple[Any, ...] | ChunkError"], None]

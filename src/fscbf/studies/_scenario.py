@@ -410,9 +410,12 @@ class MapSpec(Section):
             key, message = problem("source", expected, self.source)
             yield key, message + hint
             return
+        drawn = self.source in MAPS and MAPS[self.source].yaml is None
         for name in ("occupied_thresh", "free_thresh"):
             v = getattr(self, name)
-            if v is not None and not 0 <= v <= 1:
+            if v is not None and drawn:
+                yield name, f"applies only to a map read from a file, not {self.source!r}"
+            elif v is not None and not 0 <= v <= 1:
                 yield problem(name, "a number in [0, 1]", v)
         for name in ("start", "goal"):
             v = getattr(self, name)
