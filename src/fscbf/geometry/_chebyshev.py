@@ -59,20 +59,18 @@ def _binding_scale(rows: Rows, bases: Array, statuses: Array) -> Array:
     The LPs are solved once in units of the farthest row, `s`, then again from their
     optimal bases in units of `s` times this: in units of `s` alone, a redundant row far
     out (a gain at round-off, `L_g h ~ 1e-3`) leaves the LP's tolerance, and so the
-    overhang of the ball and of the box, at that row's distance times 30 eps (float32)."""
+    overhang of the ball and of the box, at that row's distance times 30 eps (float32).
+    Below :data:`REFINE_BELOW` it is worth the second solve (one pivot or none from the
+    optimal basis); at or above it this is 1 and the first solve stands."""
     N = rows.b.shape[0]
     real = (bases < N) & (statuses == LPStatus.OPTIMAL)[:, None]
     offsets = jnp.abs(rows.b[jnp.where(real, bases, 0)])
     near = jax.lax.stop_gradient(jnp.max(jnp.where(real, offsets, 0.0)))
-    return jnp.where((near > 0) & (near < 1), near, 1.0)
+    return jnp.where((near > 0) & (near < REFINE_BELOW), near, 1.0)
 
 
-def _refine_below(dtype: jnp.dtype) -> float:
-    """The binding scale below which the LPs are solved again (`_binding_scale`): the first
-    solve's tolerance is 30 eps (float32; 1e3 eps in float64) over this scale relative to
-    the rows that bind, so anything well below 1 is worth the second solve (one pivot or
-    none from the optimal basis)."""
-    return 0.5
+#: the binding scale (in units of the farthest row) below which the LPs solve again
+REFINE_BELOW = 0.5
 
 
 def unit_ball_volume(m: int) -> float:
@@ -113,7 +111,6 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     first_iterations = lp.iterations
     # again in units of the rows that bind, where they are far inside (`_binding_scale`)
     k = _binding_scale(rows, lp.basis[None], lp.status[None])
-    k = jnp.where(k < _refine_below(G.dtype), k, 1.0)
     rows = eqx.tree_at(lambda r: r.b, rows, jnp.where(rows.live, rows.b / k, 1.0))
     s = s * k
     two = jnp.asarray(2.0, G.dtype)
@@ -178,7 +175,6 @@ def bounding_box(P: Polytope) -> tuple[Array, Array, Array]:
     lps = jax.vmap(lambda c: solve_lp(rows.a, rows.b, rows.live, c))(dirs)
     # again in units of the rows that bind, where they are far inside (`_binding_scale`)
     k = _binding_scale(rows, lps.basis, lps.status)
-    k = jnp.where(k < _refine_below(rows.a.dtype), k, 1.0)
     b = jnp.where(rows.live, rows.b / k, 1.0)
     two = jnp.asarray(2.0, rows.a.dtype)
     lps = jax.lax.cond(
