@@ -317,3 +317,29 @@ def run_in_child(*node_ids: str, timeout: float = 600) -> None:
     if r.returncode != 0 or " passed" not in r.stdout:
         raise AssertionError(f"child pytest failed ({r.returncode}):\n{r.stdout[-6000:]}\n"
                              f"{r.stderr[-3000:]}")  # fmt: skip
+
+
+def far_rows(rng: np.random.Generator, n: int, m: int, k_max: int = 8):
+    """`n` sets in R^m: 3..k_max random rows (offsets 0.05..2, the origin inside) and the
+    box `|u_i| <= 0.5`, padded to one shape with masked rows, one row of each set made far:
+    by its gain, scaled by `10^U(-9, -2)` (a gain at round-off; kind 0), or by its offset,
+    scaled by `10^U(2, 8)` (kind 1), both redundant; or (kind 2) a tiny-gain row with a
+    negative offset, beyond the box: the set is empty. `A (n, K, m)`, `b`, `mask`, `kind`."""
+    K = k_max + 2 * m
+    A, b, mask = np.zeros((n, K, m)), np.ones((n, K)), np.zeros((n, K), bool)
+    kind = rng.integers(0, 3, size=n)
+    for i in range(n):
+        k = int(rng.integers(3, k_max + 1))
+        A[i, :k] = rng.normal(size=(k, m))
+        b[i, :k] = rng.uniform(0.05, 2.0, size=k)
+        j = int(rng.integers(k))
+        if kind[i] == 1:
+            b[i, j] *= 10.0 ** rng.uniform(2, 8)
+        else:
+            A[i, j] *= 10.0 ** rng.uniform(-9, -2) / np.linalg.norm(A[i, j])
+            if kind[i] == 2:  # `a u <= -|b|` needs `|u| >= 5`: outside the box
+                b[i, j] = -b[i, j]
+        A[i, k_max:] = np.vstack([np.eye(m), -np.eye(m)])
+        b[i, k_max:] = 0.5
+        mask[i, :k] = mask[i, k_max:] = True
+    return A, b, mask, kind

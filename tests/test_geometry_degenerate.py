@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import scipy_volume
+from helpers import far_rows, scipy_volume
 
 import fscbf
 from fscbf import GeometryStatus, Polytope
@@ -285,24 +285,6 @@ def test_a_far_row_leaves_the_float32_ball_inside():
     assert abs(float(fscbf.geometry.bounding_box(P)[1][0]) - 0.5) <= 1e-6
 
 
-def _far_rows(rng: np.random.Generator, n: int, m: int, k_max: int = 8):
-    """`n` sets in R^m: 3..k_max random rows (offsets 0.05..2, the origin inside), one of
-    them with its gain scaled by `10^U(-9, -2)` (a far redundant row), and the box
-    `|u_i| <= 0.5`, padded to one shape with masked rows: `A (n, K, m)`, `b`, `mask`."""
-    K = k_max + 2 * m
-    A, b, mask = np.zeros((n, K, m)), np.ones((n, K)), np.zeros((n, K), bool)
-    for i in range(n):
-        k = int(rng.integers(3, k_max + 1))
-        A[i, :k] = rng.normal(size=(k, m))
-        b[i, :k] = rng.uniform(0.05, 2.0, size=k)
-        j = int(rng.integers(k))
-        A[i, j] *= 10.0 ** rng.uniform(-9, -2)
-        A[i, k_max:] = np.vstack([np.eye(m), -np.eye(m)])
-        b[i, k_max:] = 0.5
-        mask[i, :k] = mask[i, k_max:] = True
-    return A, b, mask
-
-
 #: float32 against float64 on the same numbers, relative, where float32 says OK
 FAR_ROW_TOL = {"chebyshev": 1e-5, "smooth": 1e-5, "exact": 1e-5, "ellipsoid": 2e-4}
 
@@ -313,31 +295,70 @@ def _volumes(method: str, A: np.ndarray, b: np.ndarray, mask: np.ndarray):
     return jax.jit(jax.vmap(one))(jnp.asarray(A), jnp.asarray(b), jnp.asarray(mask))
 
 
-@pytest.mark.slow  # 4 methods x 2 dims x 2 dtypes, vmapped over 200 sets each (~2 min)
+@pytest.mark.slow  # 4 methods x 2 dims x 2 dtypes, vmapped over 300 sets each (~2 min)
 @pytest.mark.parametrize("m", [1, 2])
 def test_far_redundant_rows_in_both_precisions(m):
-    """200 random sets per dimension with a far redundant row (gain 1e-9..1e-2): in float32
-    and float64 every OK Chebyshev ball lies inside P, and every float32 volume that is
-    OK agrees with float64's on the same numbers (a status other than OK is allowed:
-    it says what float32 cannot resolve; silent wrong answers are not)."""
-    A, b, mask = _far_rows(np.random.default_rng(27 + m), 200, m)
+    """300 random sets per dimension with a far row (`helpers.far_rows`: a tiny gain
+    1e-9..1e-2 or an offset 1e2..1e8 times the set's, redundant, or a tiny-gain row no
+    input in the box meets): in float32 and float64 every method says OK for the nonempty
+    sets and EMPTY for the empty ones, every Chebyshev ball lies inside P, and every
+    float32 volume agrees with float64's on the same numbers within the README's float32
+    table."""
+    A, b, mask, kind = far_rows(np.random.default_rng(27 + m), 300, m)
     A32, b32 = A.astype(np.float32), b.astype(np.float32)
     A64, b64 = A32.astype(np.float64), b32.astype(np.float64)  # the same numbers
+    want = np.where(kind == 2, GeometryStatus.EMPTY, GeometryStatus.OK)
     for Ad, bd, eps in ((A32, b32, 1e-6), (A64, b64, 1e-12)):
         one = lambda A, b, M: fscbf.chebyshev_ball(Polytope(A, b, M))  # noqa: E731
         balls = jax.jit(jax.vmap(one))(jnp.asarray(Ad), jnp.asarray(bd), jnp.asarray(mask))
-        ok = np.asarray(balls.status) == GeometryStatus.OK
+        status = np.asarray(balls.status)
+        assert np.array_equal(status, want), (Ad.dtype, np.flatnonzero(status != want))
         c, r = np.asarray(balls.center, float), np.asarray(balls.radius, float)
+        assert np.all(r[kind == 2] < 0)
         reach = np.einsum("nkm,nm->nk", A64, c) + r[:, None] * np.linalg.norm(A64, axis=2)
         over = np.where(mask, reach - b64, -np.inf).max(axis=1)
-        assert ok.all() and np.all(over <= eps), (Ad.dtype, over.max())
+        assert np.all(over[kind != 2] <= eps), (Ad.dtype, over[kind != 2].max())
     for method, tol in FAR_ROW_TOL.items():
         ref = _volumes(method, A64, b64, mask)
-        assert np.all(np.asarray(ref.status) == GeometryStatus.OK), method
+        assert np.array_equal(np.asarray(ref.status), want), method
         got = _volumes(method, A32, b32, mask)
-        ok = np.asarray(got.status) == GeometryStatus.OK
-        v64 = np.asarray(ref.volume)
-        rel = np.abs(np.asarray(got.volume, float) - v64) / v64
-        assert np.all(rel[ok] <= tol), (method, rel[ok].max())
-        if method in ("chebyshev", "smooth"):  # the LP-based ones resolve every set
-            assert ok.all(), (method, np.unique(np.asarray(got.status), return_counts=True))
+        status = np.asarray(got.status)
+        assert np.array_equal(status, want), (method, np.flatnonzero(status != want))
+        ok = kind != 2
+        v64 = np.asarray(ref.volume)[ok]
+        rel = np.abs(np.asarray(got.volume, float)[ok] - v64) / v64
+        assert np.all(rel <= tol), (method, rel.max())
+        assert np.all(np.asarray(got.volume)[~ok] == 0.0), method
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.slow)])
+def test_a_row_on_its_offset_alone(dtype):
+    """A gain below what the dtype resolves beside its offset (`||a||^2` underflows, or
+    `b / ||a||` overflows) is a row on its offset alone: beside the triangle `u_1, u_2,
+    -u_1 - u_2 <= 0.5` it is vacuous when `b >= 0` (every method gives the triangle's
+    answer, status OK) and empties the set when `b < 0` (EMPTY, volume 0, a negative
+    Chebyshev radius; the CBF-QP says infeasible) -- never the scale of a row at infinity.
+    """
+    tri = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]])
+    inradius = 2 * 1.125 / (3.0 + 1.5 * np.sqrt(2.0))  # 2 area / perimeter
+    tiny = 1e-44 if dtype == jnp.float32 else 1e-320  # subnormal: `||a||^2` is 0
+    cases = [(tiny, 1.0), (tiny, -1.0), (0.0, -1.0)]
+    if dtype == jnp.float32:  # `b / ||a||` beyond float32's largest number
+        cases += [(1e-9, 1e30), (1e-9, -1e30)]
+    for g, off in cases:
+        A = jnp.asarray(np.r_[tri, [[g, g]]], dtype)
+        P = Polytope(A, jnp.asarray(np.r_[0.5 * np.ones(3), off], dtype))
+        expected = GeometryStatus.OK if off >= 0 else GeometryStatus.EMPTY
+        for method, r in _all(P).items():
+            assert int(r.status) == expected, (g, off, method)
+            if off < 0:
+                assert float(r.volume) == 0.0, (g, off, method)
+        exact = float(fscbf.volume_result(P, "exact").volume)
+        assert exact == pytest.approx(1.125 if off >= 0 else 0.0, rel=1e-6)
+        ball = fscbf.chebyshev_ball(P)
+        assert int(ball.status) == expected
+        assert float(ball.radius) == pytest.approx(inradius if off >= 0 else -inradius, rel=1e-5)
+        qp = fscbf.cbf_qp(P, jnp.asarray([0.3, 0.3], dtype))
+        assert bool(qp.feasible) == (off >= 0), (g, off)
+        if off >= 0:
+            np.testing.assert_allclose(np.asarray(qp.u), [0.3, 0.3], atol=1e-6)

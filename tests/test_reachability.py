@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import far_rows
 
 import fscbf
 from fscbf import HOCBF, Box
@@ -304,6 +305,32 @@ def test_interval_far_row_float32():
     length, radius, _, status = interval(fscbf.Polytope(A0, jnp.array([-0.1, 0.5, 0.5])))
     assert float(length) == 0.0 and float(radius) < 0
     assert int(status) == int(fscbf.GeometryStatus.EMPTY)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_interval_is_the_general_answer(dtype):
+    """The closed form is only a speed path: on 300 random 1-D sets (`helpers.far_rows`:
+    tiny gains 1e-9..1e-2, offsets 1e2..1e8 times the set's, empty ones) it gives the exact
+    volume, the Chebyshev radius and centre, and the status of the general routines, in
+    both dtypes."""
+    A, b, mask, _ = far_rows(np.random.default_rng(5), 300, 1)
+    A, b, mask = jnp.asarray(A, dtype), jnp.asarray(b, dtype), jnp.asarray(mask)
+
+    def both(A, b, M):
+        P = fscbf.Polytope(A, b, M)
+        vr, ball = fscbf.volume_result(P, "exact"), fscbf.chebyshev_ball(P)
+        return interval(P), (vr.volume, ball.radius, ball.center, vr.status, ball.status)
+
+    (length, radius, center, status), (v, r, c, st, st_ball) = jax.jit(jax.vmap(both))(A, b, mask)
+    assert np.array_equal(np.asarray(st), np.asarray(st_ball))
+    assert set(np.unique(np.asarray(st)).tolist()) == {0, 1}  # OK and EMPTY both drawn
+    np.testing.assert_array_equal(np.asarray(status), np.asarray(st))
+    tol = 1e-5 if dtype == jnp.float32 else 1e-12
+    np.testing.assert_allclose(np.asarray(length), np.asarray(v), rtol=tol, atol=tol)
+    ok = np.asarray(st) == 0
+    np.testing.assert_allclose(np.asarray(radius)[ok], np.asarray(r)[ok], rtol=tol, atol=tol)
+    np.testing.assert_allclose(np.asarray(center)[ok], np.asarray(c)[ok], rtol=tol, atol=tol)
+    assert np.all(np.asarray(radius)[~ok] < 0) and np.all(np.asarray(r)[~ok] < 0)
 
 
 @pytest.mark.slow

@@ -373,6 +373,10 @@ def solve_qp(
         G = jax.scipy.linalg.solve_triangular(L, A.T, lower=True).T  # (N, m)
         z0 = -jax.scipy.linalg.solve_triangular(L, c, lower=True)
     G, h, scale, nonzero = normalize_rows(G, b)
+    # a gain below what the dtype resolves beside its offset (`b / ||a||` overflows) is a
+    # row on its offset alone, as a zero row
+    nonzero = nonzero & jnp.isfinite(h)
+    G = jnp.where(nonzero[:, None], G, 0.0)
     # zero rows: vacuous when b >= 0; when b < 0 they alone are infeasible, so give them
     # a huge violation that the solver picks first and cannot fix
     h = jnp.where(nonzero, h, jnp.where(b < 0, -jnp.finfo(dtype).max / 4, 1.0))

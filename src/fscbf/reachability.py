@@ -674,7 +674,8 @@ def feasible_space_table(
     every node of `grid`, vmapped in batches of `batch` nodes.
 
     For one input (`m = 1`) the set is an interval, and its exact length and signed
-    half-length come in closed form (`method` and `options` are not used); for `m > 1`,
+    half-length come in closed form (:func:`interval`, the general answer without an LP;
+    `method` and `options` are not used); for `m > 1`,
     `volume(P, method, **options)` and :func:`~fscbf.chebyshev_ball`. The model's input
     set must be bounded (a :class:`~fscbf.Box`, or a bounded polytope)."""
     if grid.ndim != dynamics.n:
@@ -717,11 +718,13 @@ def interval(P: Polytope) -> tuple[Array, Array, Array, Array]:
     form: `(length, radius, center: (1,), status)`, `radius = (hi - lo) / 2` (< 0 where
     empty), `length = max(hi - lo, 0)`, status `OK`, `EMPTY` or `BAD_INPUT`.
 
-    Not :func:`~fscbf.volume` and :func:`~fscbf.chebyshev_ball`: both work in units of the
-    farthest row (`max_j |b_j| / |a_j|`), and a row whose input gain is round-off
-    ($L_g h \approx 10^{-6}$ where a table is flat in the heading) puts that at ~1e6 times the
-    interval, where their tolerances call a unit interval `DEGENERATE` and let the LP's
-    ball overhang a bound. The closed form needs no scale."""
+    The speed path of :func:`feasible_space_table` for one input: one min and one max per
+    node where :func:`~fscbf.chebyshev_ball` solves an LP. It is the general answer
+    (`exact` volume, Chebyshev radius and centre, status) wherever that is `OK` or
+    `EMPTY`, far rows included (a gain at round-off, $L_g h \approx 10^{-6}$ where a table
+    is flat in the heading; the test suite checks it on random rows in both dtypes); an
+    interval thinner than :func:`~fscbf.geometry.flat_tol`, which those call
+    `DEGENERATE` (volume 0), keeps its length here, status `OK`."""
     rows = clean_rows(P)
     a, b = rows.a[:, 0], rows.b
     hi = jnp.min(jnp.where(rows.live & (a > 0), b, jnp.inf))

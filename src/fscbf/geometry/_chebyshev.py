@@ -90,7 +90,9 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
 
     **Returns:** a :class:`ChebyshevBall`; `radius` is `+inf` with status `UNBOUNDED` when
     balls of any size fit, and negative with status `EMPTY` when `P` is empty (the relaxed
-    LP's optimum: the largest `r` with `a_i c + ||a_i|| r <= b_i`). Within
+    LP's optimum: the largest `r` with `a_i c + ||a_i|| r <= b_i`; minus the other rows'
+    radius where a row on its offset alone, a zero gain or one below what the dtype
+    resolves beside its offset, has `b_i < 0`: no input meets it). Within
     `+-flat_tol(dtype)` of 0, relative to the offsets of the rows that bind, the status is
     `DEGENERATE`: a point, a segment or a sliver, nonempty with no resolvable interior.
     Differentiable in `P.A` and `P.b`.
@@ -139,6 +141,9 @@ def chebyshev_ball(P: Polytope, basis: Array | None = None) -> ChebyshevBall:
     binding = jnp.zeros(N, dtype=bool).at[jnp.where(real, basis, N)].set(True, mode="drop")
     tol = flat_tol(rows.a.dtype) * local_scale(rows.b, binding & rows.live)
     empty = rows.empty_zero_row | (stands & (radius < -tol))
+    # a row on its offset alone that no input meets (`clean_rows`) takes no part in the
+    # LP: the set is empty whatever the radius of the rest, so the signed radius is < 0
+    radius = jnp.where(rows.empty_zero_row, -jnp.abs(radius), radius)
     status = status_of(rows.bad, empty, unbounded, capped, stands & (radius <= tol))
     radius, status = finish(radius * s, status, keep=True)  # inf / NaN; kept otherwise
     active = binding & (lp.lam > 0) & (status != GeometryStatus.BAD_INPUT)

@@ -72,7 +72,7 @@ from jax import Array
 
 from .._linalg import cholesky_solve
 from ..polytope import Polytope
-from ._chebyshev import ChebyshevBall, bounding_box, unit_ball_volume
+from ._chebyshev import REFINE_BELOW, ChebyshevBall, bounding_box, unit_ball_volume
 from ._status import GeometryStatus, Rows, clean_rows, finish, flat_tol, local_scale, rescaled
 
 GAP = 1e-9  # final duality gap in log det B (float64; see _tolerances)
@@ -141,6 +141,9 @@ def _pack(B: Array, d: Array) -> Array:
 class _P1(eqx.Module):
     x: Array
     t: Array
+    b: Array  # the offsets in the current units (`zoom` times the rescaled ones)
+    rho: Array
+    zoom: Array
     it: Array
     empty: Array
     stop: Array
@@ -348,7 +351,12 @@ def _phase1(  # type: ignore[no-untyped-def]
     `min s + rho/2 |d|^2` s.t. `sigma_i = b_i - a_i d + s > 0` (unit rows; the margin is
     `r = -s`), from `d = 0`, `s = max_i(-b_i) + scale`, `t0 = sum_i 1/sigma_i`. Returns
     `(d, r, r_hi, empty, iterations, capped, tol)`, `r <= r* <= r_hi` at a centred point,
-    `tol` the flatness tolerance there."""
+    `tol` the flatness tolerance there.
+
+    At a centred point whose binding rows (`near`) have offsets below `REFINE_BELOW`
+    (a far redundant row set the units, e.g. a gain at round-off), it goes on in units of
+    theirs (`x / k`, `t k`, `rho k`: the same barrier problem), so that the flatness test
+    and the round-off are those of the set, not of the far row."""
     ac = [a[:, j] for j in range(m)]
     n1 = jnp.sum(live).astype(a.dtype)
     scale = jnp.max(jnp.where(live, jnp.abs(b), 0.0))
@@ -358,9 +366,10 @@ def _phase1(  # type: ignore[no-untyped-def]
     t0 = jnp.sum(jnp.where(live, 1.0 / jnp.where(live, b + s0, 1.0), 0.0))
     rho = rho / scale
     cs = [-c for c in ac] + [1.0]  # d sigma_i / d x
+    k_min = jnp.sqrt(jnp.finfo(a.dtype).tiny)  # far rows stay finite in the new units
 
     def body(st: _P1) -> _P1:
-        x, t = st.x, st.t
+        x, t, b, rho = st.x, st.t, st.b, st.rho
         sig = b - sum(ac[j] * x[j] for j in range(m)) + x[m]
         w = jnp.where(live, 1.0 / jnp.where(live, sig, 1.0), 0.0)
         w2 = w * w
@@ -395,14 +404,31 @@ def _phase1(  # type: ignore[no-untyped-def]
         stop = empty | (centred & (r >= START_FRAC * (r + gap)))
         x = jnp.where(ok & ~stop, x + h * jnp.stack(dx), x)
         t = jnp.where(centred & ~stop, t * MU_I, t)
+        # on in units of the rows that bind, where they are far inside the current ones
+        k = jnp.max(jnp.where(near, jnp.abs(b), 0.0))
+        k = jnp.where(centred & ~stop & (k > k_min) & (k < REFINE_BELOW), k, 1.0)
         it = st.it + 1
         # a non-finite step ends the loop unstopped: NOT_CONVERGED
         done = stop | ~ok | (it >= MAX_PHASE1)
-        return _P1(x=x, t=t, it=it, empty=empty, stop=stop, done=done, tol=tol_here)
+        return _P1(
+            x=x / k,
+            t=t * k,
+            b=b / k,
+            rho=rho * k,
+            zoom=st.zoom * k,
+            it=it,
+            empty=empty,
+            stop=stop,
+            done=done,
+            tol=tol_here * st.zoom,
+        )
 
     init = _P1(
         x=jnp.zeros(m + 1, a.dtype).at[m].set(s0),
         t=t0,
+        b=b,
+        rho=jnp.asarray(rho, a.dtype),
+        zoom=jnp.asarray(1.0, a.dtype),
         it=jnp.asarray(0, jnp.int32),
         empty=jnp.asarray(False),
         stop=jnp.asarray(False),
@@ -410,7 +436,8 @@ def _phase1(  # type: ignore[no-untyped-def]
         tol=jnp.asarray(tol, a.dtype),
     )
     out = jax.lax.while_loop(lambda s: ~s.done, body, init)
-    return out.x[:m], -out.x[m], -out.x[m] + n1 / out.t, out.empty, out.it, ~out.stop, out.tol
+    x, z = out.x * out.zoom, out.zoom
+    return x[:m], -x[m], z * (-out.x[m] + n1 / out.t), out.empty, out.it, ~out.stop, out.tol
 
 
 def _recession(rows: Rows) -> Array:
@@ -452,6 +479,20 @@ def _phase1_status(
         ),
     ).astype(jnp.int32)
     return c0, r0, it1, status
+
+
+def _binding_units(rows: Rows, c: Array) -> Array:
+    """The units phase II works in from the interior point `c: (m,)` (rescaled units):
+    the largest `|b_i|` among the rows that bind there (slack within 10x the smallest),
+    where that is below `REFINE_BELOW`, else 1; no gradient. Barrier and gap are the same
+    in any units; in those of a far redundant row (a gain at round-off), float32's slacks
+    `q_i ~ r^2` of a small set underflow its Hessian."""
+    rows = jax.lax.stop_gradient(rows)
+    sig = jnp.where(rows.live, rows.b - rows.a @ jax.lax.stop_gradient(c), jnp.inf)
+    near = rows.live & (sig <= 10.0 * jnp.min(sig))
+    k = jnp.max(jnp.where(near, jnp.abs(rows.b), 0.0))
+    k_min = jnp.sqrt(jnp.finfo(rows.b.dtype).tiny)
+    return jnp.where((k > k_min) & (k < REFINE_BELOW), k, 1.0)
 
 
 @eqx.filter_jit
@@ -522,10 +563,13 @@ def inscribed_ellipsoid(P: Polytope, ball: ChebyshevBall | None = None) -> Ellip
         c0, r0, it1, status = _phase1_status(rows, substitute, run1, rec, pre, m)
     ok = status == GeometryStatus.OK
     a, b, live = substitute(ok, rows_d)
-    z0 = _pack(START_B * jnp.where(ok, r0, 1.0) * eye, jnp.where(ok, c0, 0.0))
+    # phase II in units of the rows that bind at the start (`_binding_units`)
+    k = jnp.where(ok, _binding_units(rows, c0), 1.0)
+    b = b / k
+    z0 = _pack(START_B * jnp.where(ok, r0 / k, 1.0) * eye, jnp.where(ok, c0 / k, 0.0))
     z_star, t_fin, it2, conv = jax.lax.stop_gradient(_solve(a, b, live, z0, m))
     z = _optimal_z(a, b, live, z_star, t_fin)  # the problem solved: dummy where not ok
-    B, d = _unpack(z, m)
+    B, d = _unpack(z * k, m)
     status = jnp.where(~conv & ok, GeometryStatus.NOT_CONVERGED, status)
     B = jnp.where(ok, B, 0.0)
     d = jnp.where(ok, d, jnp.where(status == GeometryStatus.BAD_INPUT, 0.0, c0))

@@ -87,12 +87,11 @@ def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
         return _polygon(a, b, live)
     N = a.shape[0]
     idx = jnp.arange(N)
-    scale = 1.0 + jnp.max(jnp.where(live, jnp.abs(b), 0.0))
     # rows within sqrt(eps) of parallel to row i count as parallel to it: the sliver so
     # ignored is of that relative size, and the trace of a row at angle theta, computed
     # separately in both facets, is off by eps / theta -- the two balance at sqrt(eps)
     eps_a = jnp.sqrt(jnp.finfo(a.dtype).eps)
-    eps_b = 1e3 * jnp.finfo(a.dtype).eps * scale
+    eps = jnp.finfo(a.dtype).eps
 
     def facet(i: Array) -> tuple[Array, Array, Array, Array]:
         T = _complement_basis(a[i])
@@ -106,7 +105,9 @@ def _measure(a: Array, b: Array, live: Array, d: int) -> _Measure:
         same = a @ a[i] > 0
         # same direction: the tighter offset wins (ties: the lower index), decided on the
         # offsets themselves so that exactly one of the two facets survives; opposite: they
-        # conflict when b_i + b_j < 0
+        # conflict when b_i + b_j < 0. The round-off is that of the two offsets compared
+        # (not of the farthest row: a far redundant one must not merge near rows)
+        eps_b = 1e3 * eps * (jnp.abs(b) + jnp.abs(b[i]))
         tighter = (b < b[i] - eps_b) | ((jnp.abs(b - b[i]) <= eps_b) & (idx < i))
         kill = live & other & par & jnp.where(same, tighter, b2 < -eps_b)
         empty = jnp.any(kill) | ~live[i]
@@ -233,10 +234,11 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
     """`(volume, status)`: the exact `m`-volume of `P` for `m <= 3` (`m` is checked by the
     estimator registry, `DIMS`); 0 when empty, `inf` when unbounded, NaN for bad input.
     Computed in units of the scale `s = max_i |b_i| / ||a_i||` (`rescaled`); a nonempty
-    set whose volume is at round-off level (`(16 eps s)^m`), or that two opposite rows
-    pinch to within `flat_tol` of their offsets (a line is flat even though unbounded), is
-    `DEGENERATE` (volume 0). A thin sliver keeps its exact volume (the other methods,
-    which see its inscribed radius, may call it `DEGENERATE`).
+    set whose volume is at round-off level (`(16 eps l)^m`, `l` the largest `|b_i| /
+    ||a_i||` among the rows with a facet, so that a far redundant row inflates nothing),
+    or that two opposite rows pinch to within `flat_tol` of their offsets (a line is flat
+    even though unbounded), is `DEGENERATE` (volume 0). A thin sliver keeps its exact
+    volume (the other methods, which see its inscribed radius, may call it `DEGENERATE`).
     Differentiable in `P.A`, `P.b` (analytic)."""
     m = P.A.shape[1]
     P, s = rescaled(P)
@@ -247,13 +249,18 @@ def exact_volume(P: Polytope) -> tuple[Array, Array]:
     v = _with_facet_gradient(rows.a, rows.b, rows.live, meas.vol, F, S) * s**m
     empty = rows.empty_zero_row | ~meas.nonempty
     eps = jnp.finfo(rows.a.dtype).eps
+    # the size of the set's own rows, those with a facet (1 without: a point, a line)
+    near = jnp.max(jnp.where(rows.live & (meas.F > 0), jnp.abs(rows.b), 0.0))
+    near = jnp.where(near > 0, near, 1.0)
     # two opposite rows (within the round-off `_polygon` calls parallel) whose offsets
     # nearly cancel make the set flat even where it is unbounded (a line)
     opposite = jnp.sqrt(jnp.sum((rows.a[:, None, :] + rows.a[None, :, :]) ** 2, axis=-1))
     pair = rows.live[:, None] & rows.live[None, :] & (opposite <= 16.0 * eps)
     width = jnp.abs(rows.b[:, None] + rows.b[None, :])
-    size = jnp.maximum(jnp.maximum(jnp.abs(rows.b[:, None]), jnp.abs(rows.b[None, :])), FLAT_FLOOR)
+    size = jnp.maximum(
+        jnp.maximum(jnp.abs(rows.b[:, None]), jnp.abs(rows.b[None, :])), FLAT_FLOOR * near
+    )
     pinched = jnp.any(pair & (width <= flat_tol(rows.a.dtype) * size))
     # otherwise only a volume at round-off level: a thin sliver keeps its (exact) volume
-    flat = pinched | (~meas.unbounded & (meas.vol <= (16.0 * eps) ** m))
+    flat = pinched | (~meas.unbounded & (meas.vol <= (16.0 * eps * near) ** m))
     return finish(v, status_of(rows.bad, empty, meas.unbounded, degenerate=flat))

@@ -64,6 +64,8 @@ def rescaled(P: Polytope) -> tuple[Polytope, Array]:
     sq = jnp.sum(A * A, axis=1)
     use = mask & jnp.all(jnp.isfinite(A), axis=1) & jnp.isfinite(b) & (sq > 0)
     dist = jnp.abs(b) / jnp.sqrt(jnp.where(use, sq, 1.0))
+    # a row whose distance overflows is on its offset alone (`clean_rows`): no scale
+    use = use & jnp.isfinite(dist)
     s = jax.lax.stop_gradient(jnp.max(jnp.where(use, dist, 0.0)))
     s = jnp.where((s > 0) & jnp.isfinite(s), s, 1.0).astype(A.dtype)
     return Polytope(A, b / s, mask), s
@@ -83,15 +85,21 @@ class Rows(eqx.Module):
 def clean_rows(P: Polytope) -> Rows:
     """Drop masked and vacuous rows (`a_i = 0, b_i >= 0`), flag bad input and zero rows
     with `b_i < 0` (which make the polytope empty), and normalise the rest. Dead rows
-    become `a_i = 0, b_i = 1` so every downstream formula may ignore them safely."""
+    become `a_i = 0, b_i = 1` so every downstream formula may ignore them safely.
+
+    A row whose gain is below what the dtype resolves beside its offset (`||a_i||^2`
+    underflows, or `b_i / ||a_i||` overflows: a distance beyond the largest number) is
+    what it is in that dtype, a row on its offset alone: vacuous when `b_i >= 0`, empty
+    when `b_i < 0`."""
     A, b, mask = P.A, P.b, P.mask
     finite = jnp.all(jnp.isfinite(A), axis=1) & jnp.isfinite(b)
     bad = jnp.any(mask & ~finite)
     A = jnp.where(mask[:, None] & finite[:, None], A, 0.0)
     b = jnp.where(mask & finite, b, 1.0)
     a_unit, b_unit, _, nz = normalize_rows(A, b)
-    empty_zero_row = jnp.any(mask & finite & ~nz & (b < 0))
-    live = mask & finite & nz
+    offset_only = ~nz | ~jnp.isfinite(b_unit)
+    empty_zero_row = jnp.any(mask & finite & offset_only & (b < 0))
+    live = mask & finite & ~offset_only
     a_hat = jnp.where(live[:, None], a_unit, 0.0)
     b_hat = jnp.where(live, b_unit, 1.0)
     return Rows(a=a_hat, b=b_hat, live=live, bad=bad, empty_zero_row=empty_zero_row)
