@@ -112,6 +112,7 @@ bench: $(BENCH_STAMP)
 	$(BIN)/python benchmarks/bench_compile.py --json results/bench/compile.json
 	$(BIN)/python benchmarks/bench_hospital.py --json results/bench/hospital.json
 	$(BIN)/python benchmarks/bench_ros2.py --duration 60 --json results/bench/ros2.json
+	$(BIN)/python benchmarks/bench_long_process.py --json results/bench/long_process.json
 
 # the suite at small sizes, under a minute (CI runs it after the tests)
 bench-quick: $(BENCH_STAMP)

@@ -4,9 +4,11 @@ For random bounded polytopes (m = 2 and 3, 6 to 12 rows: random rows around an i
 point plus a box, and the same with one row nearly parallel to another), each entry point
 runs on the float32 numbers and on the same numbers cast exactly to float64; the table
 gives the median and the largest relative difference of the value and of the gradient in
-`b`, and how often float32's status differs from float64's, for plain instances and for
-those with a nearly parallel pair apart. `cbf_qp` compares `u`. Monte Carlo draws other
-samples in each dtype, so its row is its sampling noise (~1/sqrt(4096)), not round-off.
+`b`, and how often float32's status differs from float64's, for plain instances, for
+those with a nearly parallel pair, and for those with a far row (a gain at round-off,
+1e-9 to 1e-2, or an offset 1e2 to 1e8 times the set's), apart. `cbf_qp` compares `u`.
+Monte Carlo draws other samples in each dtype, so its row is its sampling noise
+(~1/sqrt(4096)), not round-off.
 
     python benchmarks/accuracy_float32.py [--count 200] [--json results/bench/precision.json]
 
@@ -54,6 +56,27 @@ def instances(rng: np.random.Generator, m: int, count: int) -> tuple[np.ndarray,
     return A, b, mask
 
 
+def far_instances(
+    rng: np.random.Generator, m: int, count: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`count` polytopes as :func:`instances` (no near-parallel pair), each with one far
+    row: its gain scaled to `10^U(-9, -2)` (a barrier flat in the input: redundant) or,
+    every other one, its offset scaled by `10^U(2, 8)`; float32-representable."""
+    A, b, mask = instances(rng, m, 4 * count)
+    # plain ones whose first row is a random row, not the box's (its far copy would
+    # stretch the box: an elongated set, not a far row)
+    keep = np.flatnonzero((np.arange(4 * count) % 2 == 0) & (mask.sum(axis=1) > 2 * m))
+    keep = keep[:count]
+    A, b, mask = A[keep].copy(), b[keep].copy(), mask[keep]
+    for k in range(count):
+        if k % 2:
+            b[k, 0] *= 10.0 ** rng.uniform(2, 8)
+        else:
+            A[k, 0] *= 10.0 ** rng.uniform(-9, -2) / np.linalg.norm(A[k, 0])
+    A, b = A.astype(np.float32).astype(np.float64), b.astype(np.float32).astype(np.float64)
+    return A, b, mask
+
+
 def _opts(name: str) -> dict:
     return {"key": jax.random.key(0)} if name == "monte_carlo" else {}
 
@@ -68,7 +91,10 @@ def _one(A, b, mask):
             r = fscbf.volume_result(Polytope(A, bb, mask), name, **_opts(name))
             return r.volume, r.status
 
-        (v, s), g = jax.value_and_grad(vol, has_aux=True)(b)
+        if name == "monte_carlo":  # no derivative (it refuses one): its row says 0
+            (v, s), g = vol(b), jnp.zeros_like(b)
+        else:
+            (v, s), g = jax.value_and_grad(vol, has_aux=True)(b)
         out[name] = (v, s, g)
     u_ref = jnp.full(A.shape[1], 3.0, A.dtype)
     q = fscbf.cbf_qp(Polytope(A, b, mask), u_ref)
@@ -104,12 +130,19 @@ def table(count: int, seed: int) -> dict:
     rows = {}
     for m in (2, 3):
         A, b, mask = instances(rng, m, count)
+        far = far_instances(rng, m, count // 2)
+        A, b, mask = (np.concatenate([x, y]) for x, y in zip((A, b, mask), far, strict=True))
         r64 = jax.tree_util.tree_map(np.asarray, _batched(jnp.asarray(A), jnp.asarray(b), mask))
         r32 = jax.tree_util.tree_map(
             np.asarray,
             _batched(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32), mask),
         )
-        kinds = {"plain": np.arange(count) % 2 == 0, "near-parallel": np.arange(count) % 2 == 1}
+        i = np.arange(len(A))
+        kinds = {
+            "plain": (i < count) & (i % 2 == 0),
+            "near-parallel": (i < count) & (i % 2 == 1),
+            "far row": i >= count,
+        }
         for kind, sel in kinds.items():
             for name in METHODS:
                 v64, s64, g64 = (x[sel] for x in r64[name])

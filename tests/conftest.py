@@ -76,7 +76,16 @@ def _release_compiled_programs():
     here). Clearing after every module kept a worker under 13,000 mappings in the whole
     suite but made every module compile its programs again, eager ones included; so the
     compiled programs are shared across modules until a quarter of the cap (where
-    /proc is missing, they are dropped after every module, as before)."""
+    /proc is missing, they are dropped after every module, as before).
+
+    Why it stays now that the library is bounded (issue 27: a new gain, Python float or
+    array, is no new program; tests/test_long_process.py): the suite compiles thousands of
+    distinct programs on purpose (every volume method x dimension x dtype x static option,
+    scene sizes, a fresh `Barrier(fn)` or nominal function per test), and JAX keeps each
+    jitted function's executables while the function lives (module-level ones for ever,
+    up to 8192 per cache). A process that compiles that many different programs needs
+    this whatever the library does; one that builds many filters of one structure does
+    not."""
     yield
     if MAP_LIMIT is None or _mappings() > MAP_LIMIT:
         jax.clear_caches()

@@ -419,7 +419,9 @@ def test_a_mean_over_a_vmapped_batch_is_differentiable() -> None:
 def test_gains_are_data_and_still_validated_when_concrete() -> None:
     cbf = fscbf.HOCBF(Circle(ZONES, 0.5), (jnp.asarray(2.0), 6.0))
     assert isinstance(cbf.alphas[0].gain, jax.Array)  # a leaf: one compile for every value
-    assert cbf.alphas[1].gain == 6.0  # a Python number stays one
+    # a Python number is a weakly typed leaf too (it takes the rows' dtype)
+    assert isinstance(cbf.alphas[1].gain, jax.Array) and cbf.alphas[1].gain.weak_type
+    assert cbf.alphas[1].gain == 6.0
     with pytest.raises(ValueError, match="gain` must be > 0"):
         fscbf.HOCBF(Circle(ZONES, 0.5), (jnp.asarray(-1.0), 6.0))
     with pytest.raises(TypeError, match=r"alphas\[0\]` as an array must be a real scalar"):

@@ -13,6 +13,7 @@ import functools
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -237,9 +238,10 @@ def test_the_spec_picks_the_registered_filter_and_its_settings():
     fs = SafetyFilterSpec(**{**_fields(SPEC), "controller": "fs-cbf-qp", "alpha_v": 2.5})
     ctrl = fs.filter(compute_radius=False)
     assert isinstance(ctrl, FSCBFQP) and ctrl.alpha_v == 2.5 and not ctrl.compute_radius
-    assert isinstance(ctrl.alpha_v, float)  # compiled in as a constant (the node)
+    # a leaf either way (one compiled rollout for every value); weakly typed by default
+    assert isinstance(ctrl.alpha_v, jax.Array) and ctrl.alpha_v.weak_type
     traced = fs.filter(traced_gains=True)
-    assert isinstance(traced.alpha_v, jnp.ndarray) and float(traced.alpha_v) == 2.5
+    assert not traced.alpha_v.weak_type and float(traced.alpha_v) == 2.5
     assert isinstance(SPEC.filter(warm_start=False), CBFQP)
     # the same rows from the dynamics and barriers a host built itself
     dyn, cbfs = SPEC.dynamics(), SPEC.barriers()

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._leaves import leaf_field
 from .barriers import HOCBF, AbstractBarrier, barrier_mask, barrier_values
 from .constraints import feasible_polytope
 from .dynamics import AbstractDynamics
@@ -405,9 +406,9 @@ class FSCBFQP(AbstractFilter):
 
     dynamics: AbstractDynamics
     cbfs: tuple[HOCBF, ...]
-    alpha_v: float | Array
-    epsilon: float | Array
-    penalty: float | Array
+    alpha_v: float | Array = leaf_field()
+    epsilon: float | Array = leaf_field()
+    penalty: float | Array = leaf_field()
     env_rate: EnvRate | None
     barrier: str = eqx.field(static=True)
     compute_radius: bool = eqx.field(static=True)

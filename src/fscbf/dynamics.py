@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from ._leaves import leaf_field
 from .polytope import Box, Polytope
 from .qp import cbf_qp
 
@@ -159,7 +160,7 @@ class DubinsCar(AbstractDynamics):
     - `speed`: the fixed forward speed `v` (m/s), default 1.
     """
 
-    speed: float | Array = 1.0
+    speed: float | Array = leaf_field(default=1.0)
     input_set: Box | Polytope = eqx.field(default_factory=_box((-0.5,), (0.5,)))
     n: ClassVar[int] = 3
     m: ClassVar[int] = 1

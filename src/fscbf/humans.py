@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._leaves import leaf_field
 from ._linalg import unit_and_norm
 from .dynamics import AbstractDynamics
 from .scene import Env, Group
@@ -55,14 +56,14 @@ class SocialForce(eqx.Module):
     - `goal_radius`: agents this close to their goal stop (m), 0.5.
     """
 
-    tau: float = 0.5
-    v0: float = 2.1
-    sigma: float = 0.3
-    step_width: float = 0.4
-    fov_deg: float = 200.0
-    out_of_view: float = 0.5
-    max_speed_factor: float = 1.3
-    goal_radius: float = 0.5
+    tau: float | Array = leaf_field(default=0.5)
+    v0: float | Array = leaf_field(default=2.1)
+    sigma: float | Array = leaf_field(default=0.3)
+    step_width: float | Array = leaf_field(default=0.4)
+    fov_deg: float | Array = leaf_field(default=200.0)
+    out_of_view: float | Array = leaf_field(default=0.5)
+    max_speed_factor: float | Array = leaf_field(default=1.3)
+    goal_radius: float | Array = leaf_field(default=0.5)
 
     def __check_init__(self) -> None:
         for name in ("tau", "sigma", "step_width", "max_speed_factor"):

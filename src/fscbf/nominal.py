@@ -10,6 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._leaves import leaf_field
+
 __all__ = ["GoToGoal", "HeadingToGoal", "UnicycleToGoal", "WaypointFollower", "wrap_angle"]
 
 
@@ -21,8 +23,8 @@ class GoToGoal(eqx.Module):
     """
 
     goal: Array
-    gain: float | Array = 1.0
-    max_speed: float | Array = 1.0
+    gain: float | Array = leaf_field(default=1.0)
+    max_speed: float | Array = leaf_field(default=1.0)
 
     def __call__(self, t: Array, x: Array, env: Any = None) -> Array:
         u = self.gain * (jnp.asarray(self.goal, dtype=x.dtype) - x[:2])
@@ -44,8 +46,8 @@ class HeadingToGoal(eqx.Module):
     """
 
     goal: Array
-    gain: float | Array = 1.0
-    max_rate: float | Array = 0.5
+    gain: float | Array = leaf_field(default=1.0)
+    max_rate: float | Array = leaf_field(default=0.5)
 
     def __check_init__(self) -> None:
         for name in ("gain", "max_rate"):
@@ -80,10 +82,10 @@ class UnicycleToGoal(eqx.Module):
     """
 
     goal: Array
-    k_omega: float | Array = 2.0
-    k_x: float | Array = 1.0
-    k_v: float | Array = 1.5
-    min_distance: float | Array = 0.0
+    k_omega: float | Array = leaf_field(default=2.0)
+    k_x: float | Array = leaf_field(default=1.0)
+    k_v: float | Array = leaf_field(default=1.5)
+    min_distance: float | Array = leaf_field(default=0.0)
     taper: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t: Array, x: Array, env: Any = None) -> Array:
@@ -132,10 +134,10 @@ class WaypointFollower(eqx.Module):
     `k_v` (1/s), `max_speed` $v_{max}$ (m/s).
     """
 
-    k_omega: float | Array
-    k_x: float | Array
-    k_v: float | Array
-    max_speed: float | Array
+    k_omega: float | Array = leaf_field()
+    k_x: float | Array = leaf_field()
+    k_v: float | Array = leaf_field()
+    max_speed: float | Array = leaf_field()
     group: str = eqx.field(static=True, default="route")
 
     def __call__(self, t: Array, x: Array, env: Any) -> Array:

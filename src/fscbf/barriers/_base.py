@@ -22,9 +22,14 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from .._leaves import eval_shape
 from ..dynamics import AbstractDynamics
 
 __all__ = ["AbstractBarrier", "Barrier"]
+
+
+def _members(barrier: AbstractBarrier, env: Any) -> Any:
+    return barrier.members(env)
 
 
 class AbstractBarrier(eqx.Module):
@@ -66,7 +71,7 @@ class AbstractBarrier(eqx.Module):
 
     def size(self, env: Any) -> int:
         """`K`, the number of members (static: it is an array shape)."""
-        leaves = jax.tree_util.tree_leaves(jax.eval_shape(self.members, env))
+        leaves = jax.tree_util.tree_leaves(eval_shape(_members, self, env))
         if not leaves:
             raise TypeError(f"{type(self).__name__}.members(env) returned no arrays.")
         return leaves[0].shape[0]

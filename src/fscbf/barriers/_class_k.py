@@ -12,6 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .._leaves import leaf_field
+
 __all__ = ["AbstractClassK", "ClassK", "Linear", "as_class_k"]
 
 
@@ -23,9 +25,10 @@ class AbstractClassK(eqx.Module):
 
 
 class Linear(AbstractClassK):
-    r"""$\alpha(h) = \text{gain} \cdot h$, `gain > 0`."""
+    r"""$\alpha(h) = \text{gain} \cdot h$, `gain > 0` (a Python number is stored as a
+    weakly typed 0-d array: a pytree leaf, so a new gain is not a new compiled program)."""
 
-    gain: float | Array
+    gain: float | Array = leaf_field()
 
     def __check_init__(self) -> None:
         if not isinstance(self.gain, jax.core.Tracer) and not np.all(np.asarray(self.gain) > 0):
@@ -48,9 +51,9 @@ class ClassK(AbstractClassK):
 def as_class_k(alpha: Any, k: int) -> AbstractClassK:
     """`alphas[k]` as a class-K function: a number or a scalar array (a traced one too, so
     gains can be differentiated and vmapped) is a linear gain, a callable is used as is;
-    anything else raises a `TypeError` naming `alphas[k]`. A Python number stays a Python
-    number (static under `jit`: one compile per value); an array is a pytree leaf (one
-    compile for every value)."""
+    anything else raises a `TypeError` naming `alphas[k]`. A Python or numpy number becomes a
+    weakly typed 0-d array (it takes the dtype of the rows it enters) and a JAX array stays
+    itself: either way the gain is a pytree leaf, one compile for every value."""
     if isinstance(alpha, AbstractClassK):
         return alpha
     if isinstance(alpha, jax.Array | np.ndarray | np.generic):

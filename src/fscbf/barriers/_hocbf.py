@@ -26,9 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .._leaves import eval_shape
 from ..dynamics import AbstractDynamics
 from ..polytope import Polytope, RowLabel
-from ._base import AbstractBarrier, Barrier
+from ._base import AbstractBarrier, Barrier, _members
 from ._class_k import AbstractClassK, Linear, as_class_k
 
 __all__ = [
@@ -51,10 +52,16 @@ def _as_barrier(barrier: Any) -> AbstractBarrier:
     return Barrier(barrier)
 
 
+def _member_value(
+    barrier: AbstractBarrier, theta: Any, t: Any, x: Any, env: Any, dyn: AbstractDynamics
+) -> Array:
+    return barrier.value(theta, t, x, env, dyn)
+
+
 def _check_scalar(barrier: AbstractBarrier, dyn: AbstractDynamics, t: Any, x: Any, env: Any):
-    theta = jax.eval_shape(barrier.members, env)
+    theta = eval_shape(_members, barrier, env)
     first = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), theta)
-    out = jax.eval_shape(lambda th: barrier.value(th, t, x, env, dyn), first)
+    out = eval_shape(_member_value, barrier, first, t, x, env, dyn)
     if out.shape != ():
         raise TypeError(
             f"barrier {type(barrier).__name__} must return a scalar h(t, x, env) per member; "
@@ -269,6 +276,36 @@ def _probed(barrier: AbstractBarrier, env: Any) -> np.ndarray:
     return use
 
 
+@eqx.filter_jit
+def _probe(
+    barrier: AbstractBarrier,
+    dynamics: AbstractDynamics,
+    t: Array,
+    x: Array,
+    env: Any,
+    scale: Array,
+    j: int,
+    samples: int,
+    seed: int,
+) -> tuple[Array, Array]:
+    """`(|d psi_j / dt + L_f psi_j|, max |L_g psi_j|)`, `(K, S)` each, of every member at
+    `x: (n,)` and the `S - 1 = samples` states `x + scale * N(0, I)` (from
+    `jax.random.key(seed)`), with `psi_j` the chain of unit gains. Compiled: one program
+    per barrier type, shapes, `j`, `samples` and `seed`, whatever the values (run op by op
+    it cost ~70 ms per filter, on every new filter a process builds)."""
+    noise = jax.random.normal(jax.random.key(seed), (samples, x.shape[0]), dtype=x.dtype)
+    xs = jnp.concatenate([x[None], x[None] + scale * noise])
+
+    def lg(th: Any, xi: Array) -> tuple[Array, Array]:
+        h = lambda t, x: barrier.value(th, t, x, env, dynamics)  # noqa: E731
+        psi = _psi_chain(h, (Linear(1.0),) * j, dynamics)[-1]
+        _, dpsi, lg_ = lie_derivatives(psi, dynamics, t, xi)
+        return jnp.abs(dpsi), jnp.max(jnp.abs(lg_))
+
+    theta = barrier.members(env)
+    return jax.vmap(lambda th: jax.vmap(lambda xi: lg(th, xi))(xs))(theta)
+
+
 def relative_degree(
     barrier: AbstractBarrier | Callable,
     dynamics: AbstractDynamics,
@@ -307,22 +344,13 @@ def relative_degree(
             f"in this scene, so it has no relative degree to find; probe it with a scene "
             f"that holds at least one."
         )
-    noise = jax.random.normal(jax.random.key(seed), (samples, x.shape[0]), dtype=x.dtype)
-    xs = jnp.concatenate([x[None], x[None] + scale * noise])
-    theta = barrier.members(env)
-    # inactive members (a ray that hit nothing, NaN) take no part, and are not probed
-    theta = jax.tree_util.tree_map(lambda a: a[np.flatnonzero(use)], theta)
+    scale_ = jnp.asarray(scale, dtype=x.dtype)
     degree = np.zeros(int(use.sum()), dtype=int)  # 0: not found yet
     for j in range(max_degree):
-
-        def lg(th: Any, xi: Array, j: int = j) -> tuple[Array, Array]:
-            h = lambda t, x: barrier.value(th, t, x, env, dynamics)  # noqa: E731
-            psi = _psi_chain(h, (Linear(1.0),) * j, dynamics)[-1]
-            _, dpsi, lg_ = lie_derivatives(psi, dynamics, t, xi)
-            return jnp.abs(dpsi), jnp.max(jnp.abs(lg_))
-
-        drift, gmag = jax.vmap(lambda th: jax.vmap(lambda xi: lg(th, xi))(xs))(theta)
-        moved = np.any(np.asarray(gmag) > rtol * (1.0 + np.asarray(drift)), axis=1)
+        drift, gmag = _probe(barrier, dynamics, t, x, env, scale_, j, int(samples), int(seed))
+        # inactive members (a ray that hit nothing, NaN) take no part: their rows dropped
+        drift, gmag = np.asarray(drift)[use], np.asarray(gmag)[use]
+        moved = np.any(gmag > rtol * (1.0 + drift), axis=1)
         degree = np.where((degree == 0) & moved, j + 1, degree)
         if np.all(degree > 0):
             break

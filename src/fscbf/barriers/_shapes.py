@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from .._leaves import leaf_field
 from ..dynamics import AbstractDynamics
 from ..scene import group_of
 from ._base import AbstractBarrier
@@ -57,7 +58,7 @@ class Circle(AbstractBarrier):
     center: Array
     radius: Array
     velocity: Array | None
-    t0: float | Array
+    t0: float | Array = leaf_field()
 
     def __init__(
         self,
@@ -100,7 +101,7 @@ class GroupCircle(AbstractBarrier):
     """
 
     group: str = eqx.field(static=True)
-    radius: float | Array = 0.5
+    radius: float | Array = leaf_field(default=0.5)
 
     def members(self, env: Any) -> tuple[Array, Array]:
         g = group_of(env, self.group)

@@ -1,6 +1,7 @@
 """The `fscbf` command line: one module per study (:mod:`.crowd`, :mod:`.hospital`,
-:mod:`.reach`), the benchmarks (:mod:`.bench`) and the ROS 2 nodes (:mod:`.ros2`); what
-they share (the exit codes, options as scenario overrides) is :mod:`._common`.
+:mod:`.reach`), the benchmarks (:mod:`.bench`), the ROS 2 nodes (:mod:`.ros2`) and the
+compilation cache (:mod:`.cache`); what they share (the exit codes, options as scenario
+overrides) is :mod:`._common`.
 
 Every option a scenario holds is an override of it: the command loads the scenario once,
 ``Scenario.load(path).replace(**overrides)``, and a bad value is a usage error naming the
@@ -15,6 +16,7 @@ import typer
 from .. import __version__
 from ..studies import CrowdScenario, DubinsScenario, HospitalScenario, ThreeCirclesScenario
 from . import bench, crowd, hospital, reach, ros2
+from . import cache as cache_cli
 from ._common import cache_dir as cache_dir
 from ._common import compilation_cache, console, set_debug
 
@@ -46,8 +48,9 @@ def main(
         typer.Option(
             "--cache/--no-cache",
             help="Keep compiled XLA programs on disk ($FSCBF_CACHE_DIR, default"
-            " ~/.cache/fscbf/jax) so the next run skips their compilation; also off with"
-            " FSCBF_NO_CACHE=1.",
+            " ~/.cache/fscbf/jax; capped at $FSCBF_CACHE_MAX_SIZE, default 1G, the least"
+            " recently read evicted) so the next run skips their compilation; also off with"
+            " FSCBF_NO_CACHE=1. See `fscbf cache info`.",
         ),
     ] = True,
 ) -> None:
@@ -123,6 +126,7 @@ app.add_typer(reach.app, name="reach")
 app.add_typer(hospital.app, name="hospital")
 app.command("bench")(bench.bench_cmd)
 app.add_typer(ros2.app, name="ros2")
+app.add_typer(cache_cli.app, name="cache")
 
 
 def _compilation_cache(enable: bool) -> None:

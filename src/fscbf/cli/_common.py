@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import inspect
-import os
 import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -20,6 +19,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from .. import _cache
 from .._interrupt import Interrupted, defer_sigint
 from ..schema import SchemaError
 from ..studies import Scenario, ScenarioError
@@ -135,26 +135,19 @@ def x64(enable: bool) -> None:
 
 def cache_dir() -> Path:
     """Where the CLI keeps JAX's persistent compilation cache: `$FSCBF_CACHE_DIR`, else
-    `$XDG_CACHE_HOME/fscbf/jax`, else `~/.cache/fscbf/jax`."""
-    if os.environ.get("FSCBF_CACHE_DIR"):
-        return Path(os.environ["FSCBF_CACHE_DIR"]).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base).expanduser() / "fscbf" / "jax"
+    `$XDG_CACHE_HOME/fscbf/jax`, else `~/.cache/fscbf/jax` (:func:`fscbf._cache.cache_dir`)."""
+    return _cache.cache_dir()
 
 
 def compilation_cache(enable: bool) -> None:
-    """Keep compiled XLA programs in :func:`cache_dir` (unless `enable` is off,
-    FSCBF_NO_CACHE is set, or the user chose a cache directory for JAX)."""
+    """Keep compiled XLA programs in :func:`cache_dir`, capped at
+    `$FSCBF_CACHE_MAX_SIZE` (default 1 GiB, least recently read entries evicted), unless
+    `enable` is off or FSCBF_NO_CACHE is set; a cache directory the user chose for JAX is
+    kept, with JAX's own cap for it (:func:`fscbf._cache.enable`)."""
     # the CLI is an application and may configure JAX (the library never does): a second
     # run of a command loads its XLA programs from disk instead of compiling them again
-    if not enable or os.environ.get("FSCBF_NO_CACHE", "") not in ("", "0"):
-        return
-    import jax
-
-    if jax.config.jax_compilation_cache_dir:  # set by the user (JAX_COMPILATION_CACHE_DIR)
-        return
-    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
-    # JAX's default skips programs that compile in under 1 s; keep them all (a warm
-    # `crowd table1 --samples 2` took 6.2 s with every program, 6.7 s with those over 0.1 s)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if enable:
+        try:
+            _cache.enable()
+        except ValueError as err:  # a bad FSCBF_CACHE_MAX_SIZE
+            raise error(str(err), USAGE) from None

@@ -171,9 +171,11 @@ class SafetyFilterSpec:
         - `env_rate`: the scene's `d env / dt` for the FS-CBF-QP (None: the scene's own
           time dependence, constant-velocity humans).
         - `compute_radius`, `warm_start`: as :class:`fscbf.FSCBFQP`'s.
-        - `traced_gains`: store `alpha_v`, `epsilon`, `penalty` as float arrays (pytree
-          leaves: one compiled rollout serves every value, as a study's sweep wants);
-          default Python floats, compiled in as constants (the node).
+        - `traced_gains`: pass `alpha_v`, `epsilon`, `penalty` as strongly typed float
+          arrays (JAX's default float); default the spec's Python floats, which the
+          filter stores as weakly typed 0-d arrays. Either way they are pytree leaves (one
+          compiled rollout serves every value); :func:`fscbf.compile_step` compiles them
+          in as constants (the node).
         """
         gain = (lambda v: jnp.asarray(v, dtype=float)) if traced_gains else (lambda v: v)
         return safety_filter(

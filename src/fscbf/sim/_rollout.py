@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .._leaves import leaf
 from ..controllers import NOT_COMPUTED, FSInfo, StepStatus
 
 __all__ = ["POLICIES", "Applied", "Fallback", "Trajectory", "rollout"]
@@ -278,6 +279,8 @@ def rollout(
     earlier steps only).
     """
     _check_args(dt, steps, on_infeasible, checkpoint)
+    # a Python `dt` or `t0` would be static to the compiled rollout: one program per value
+    dt, t0 = leaf(dt), leaf(t0)
     x0 = jnp.asarray(x0)
     if not (_has_tracer(x0) or _has_tracer(env)):
         # the eager checks, even inside an outer `jit` (whose constants are traced unless

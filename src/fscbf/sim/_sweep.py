@@ -26,8 +26,12 @@ the backend.
 `backend="ray"` runs each chunk as one Ray task (`ray.init(address=...)`: an existing
 cluster, or a local instance when `address` is None; the optional extra `fscbf[ray]`),
 the model, `one_run` and the metrics shipped with cloudpickle; the JAX settings that
-decide the numbers (`jax_enable_x64`, the matmul precision) and the persistent compilation
-cache settings are set in the worker before the model is unpickled.
+decide the numbers (`jax_enable_x64`, the matmul precision) are set in the worker before
+the model is unpickled. Where the driver keeps a persistent compilation cache, each worker
+keeps one in its own node's directory (its `JAX_COMPILATION_CACHE_DIR`, else fscbf's
+default resolved on that node: `$FSCBF_CACHE_DIR`, `$XDG_CACHE_HOME/fscbf/jax`,
+`~/.cache/fscbf/jax`, capped at the node's `$FSCBF_CACHE_MAX_SIZE`, default 1 GiB), never
+the driver's path, which a remote node may not have.
 
 **Checkpoints.** With `checkpoint_dir`, every finished chunk is written there as it
 finishes (`chunk-00000.npz`, ...; temp file + `os.replace`), beside `sweep.json`, the
@@ -74,6 +78,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .. import _cache
 from .._interrupt import checkpoint
 from ..controllers import StepStatus
 from ._rollout import Trajectory
@@ -476,23 +481,43 @@ def check_backend(backend: str, address: str | None = None) -> None:
 
 
 #: the JAX settings a Ray worker takes from the driver before it unpickles the model
-#: (unpickling makes the arrays, in float32 unless x64 is on)
+#: (unpickling makes the arrays, in float32 unless x64 is on); the cache's directory and
+#: cap are not among them: they belong to the worker's node (:func:`_worker_cache`)
 _SHIPPED_CONFIG = (
     "jax_enable_x64",
     "jax_default_matmul_precision",
-    "jax_compilation_cache_dir",
     "jax_persistent_cache_min_compile_time_secs",
     "jax_persistent_cache_min_entry_size_bytes",
 )
 
 
+def _driver_config() -> dict[str, Any]:
+    """The settings a Ray task takes to its worker: :data:`_SHIPPED_CONFIG`'s values and
+    `cache`, whether the driver keeps a persistent compilation cache."""
+    config = {name: getattr(jax.config, name) for name in _SHIPPED_CONFIG}
+    return {**config, "cache": bool(jax.config.jax_compilation_cache_dir)}
+
+
+def _worker_cache(cache: bool) -> None:
+    """Where the driver keeps a compilation cache, the worker keeps one in its own node's
+    directory: the `JAX_COMPILATION_CACHE_DIR` of its environment, else fscbf's
+    :func:`fscbf._cache.cache_dir` resolved there (`$FSCBF_CACHE_DIR`, `$XDG_CACHE_HOME`,
+    the worker's home), capped at its `$FSCBF_CACHE_MAX_SIZE`; never the driver's path,
+    which another node may not have. `FSCBF_NO_CACHE` on the node turns it off there; a
+    bad `FSCBF_CACHE_MAX_SIZE` there is the task's `ValueError` (raised in the driver)."""
+    if cache:
+        _cache.enable()  # a JAX_COMPILATION_CACHE_DIR of the node's is kept as it is
+
+
 def _ray_task(
     config: dict[str, Any], payload: bytes, block: np.ndarray, size: int
 ) -> tuple[Any, ...]:
-    """One chunk in a Ray worker: the driver's JAX settings, then the job, then
-    :func:`_run_block`."""
+    """One chunk in a Ray worker: the driver's JAX settings and the node's own cache, then
+    the job, then :func:`_run_block`."""
     from ray import cloudpickle
 
+    config = dict(config)
+    _worker_cache(config.pop("cache", False))
     for name, value in config.items():
         if getattr(jax.config, name) != value:
             jax.config.update(name, value)
@@ -603,7 +628,7 @@ def _ray(
             # Ray starts its processes by fork + exec: nothing of JAX's runs in the child
             warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
             ray.init(address=address, log_to_driver=False)
-    config = {name: getattr(jax.config, name) for name in _SHIPPED_CONFIG}
+    config = _driver_config()
     payload = ray.put(cloudpickle.dumps(job))
     # our own retry (once), not Ray's: a chunk that kills its worker twice is recorded
     task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
