@@ -112,6 +112,7 @@ def test_the_cap_evicts_the_least_recently_read_entries(tmp_path):
     assert res.returncode == 2 and "FSCBF_CACHE_MAX_SIZE" in res.stdout
 
 
+@pytest.mark.slow  # three child processes: the default tier keeps info/clear and the cap
 def test_a_directory_chosen_for_jax_keeps_jax_s_own_settings(tmp_path):
     """`JAX_COMPILATION_CACHE_DIR` wins, without fscbf's cap; FSCBF_NO_CACHE leaves JAX
     alone."""
@@ -151,6 +152,7 @@ print(json.dumps({"shipped": sorted(config), "dir": c.jax_compilation_cache_dir,
 """
 
 
+@pytest.mark.slow  # three child processes: the default tier keeps info/clear and the cap
 def test_a_ray_worker_resolves_its_own_node_s_cache(tmp_path):
     """The driver ships whether it keeps a cache, not its path; the worker's own
     environment decides where (its FSCBF_CACHE_DIR and cap, or its JAX_COMPILATION_CACHE_DIR
