@@ -1,8 +1,9 @@
 """The ROS 2 filter node's latency: from the last input message to the filtered command.
 
 A driver (this process) publishes, at `--rate` Hz for `--duration` s, what a robot stack
-would: odometry (the robot on a circle), a 360-beam scan of a corridor, 5 humans with
-velocities, then the nominal Twist. `fscbf ros2 filter` runs in a subprocess (the
+would: odometry (the robot on a circle), a 360-beam scan of a corridor, 5 humans (a
+`PoseArray` and their velocities, a `MultiDOFJointState` of the same stamp), then the
+nominal Twist. `fscbf ros2 filter` runs in a subprocess (the
 command as a user starts it, `--params` with `rate` and the controller) and answers each
 nominal Twist with the filtered one. The commands are `TwistStamped`, and the node's
 answer carries the stamp of the nominal command it answers: the latency of a command is
@@ -62,18 +63,17 @@ def drive(duration: float, rate: float, wait_s: float) -> dict:
     """Publish the inputs at `rate` for `duration` s; latencies and the node's step times."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import Pose, PoseArray, TwistStamped
+    from geometry_msgs.msg import Pose, PoseArray, Twist, TwistStamped
     from nav_msgs.msg import Odometry
     from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import LaserScan
-    from std_msgs.msg import Float64MultiArray
+    from sensor_msgs.msg import LaserScan, MultiDOFJointState
 
     rclpy.init()
     n = rclpy.create_node("bench_driver")
     p_odom = n.create_publisher(Odometry, "odom", 10)
     p_scan = n.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
     p_hum = n.create_publisher(PoseArray, "humans", qos_profile_sensor_data)
-    p_vel = n.create_publisher(Float64MultiArray, "humans/velocities", 10)
+    p_vel = n.create_publisher(MultiDOFJointState, "humans/velocities", 10)
     p_cmd = n.create_publisher(TwistStamped, "cmd_vel_smoothed", 10)
     sent: dict[tuple[int, int], float] = {}  # stamp -> publication time
     got: list[tuple[float, tuple[int, int]]] = []
@@ -118,12 +118,19 @@ def drive(duration: float, rate: float, wait_s: float) -> dict:
         p_scan.publish(s)
         a = PoseArray()
         a.header.frame_id = "odom"
+        a.header.stamp = n.get_clock().now().to_msg()  # the velocities' stamp too
         for hx, hy in hum0 + hvel * (t % 10):
             q = Pose()
             q.position.x, q.position.y, q.orientation.w = float(hx), float(hy), 1.0
             a.poses.append(q)
         p_hum.publish(a)
-        p_vel.publish(Float64MultiArray(data=hvel.reshape(-1).tolist()))
+        m = MultiDOFJointState()
+        m.header = a.header
+        for vx, vy in hvel:
+            tv = Twist()
+            tv.linear.x, tv.linear.y = float(vx), float(vy)
+            m.twist.append(tv)
+        p_vel.publish(m)
         tw = TwistStamped()
         tw.header.frame_id = "base_link"
         tw.header.stamp.sec, tw.header.stamp.nanosec = k // 1000, k % 1000  # its number

@@ -385,7 +385,7 @@ def test_malformed_input_is_rejected_and_stale_input_stops():
     cf.humans(1.2, "odom", [[1.0, 0.0], [0.0, 1.0]])
     cf.nominal(1.2, 0.2, 0.0)
     cf.scan(1.2, "base_link", ok, 0.0, np.deg2rad(1.0), 0.1, 3.5)
-    assert "2 stale for 2 humans" in cf.command(1.2).warnings[0]
+    assert "none received within source_timeout 0.5 s" in cf.command(1.2).warnings[0]
 
 
 def test_map_source_sees_the_walls_the_hospital_sensor_sees():
@@ -425,7 +425,7 @@ def test_the_ros2_graph_tests_in_a_process_of_their_own():
     pytest of their own (tests/helpers.py: run_in_child)."""
     names = [n for n, f in globals().items() if n.startswith("test_") and
              any(m.name == "child_only" for m in getattr(f, "pytestmark", []))]  # fmt: skip
-    assert len(names) == 4
+    assert len(names) == 5
     requires("rclpy", "ros2")
     run_in_child(*(f"{__file__}::{n}" for n in names))
 
@@ -508,6 +508,13 @@ def test_sim_and_filter_nodes_drive_the_hospital_without_a_collision(ros):
     solved = [c for c in cmds if c.applied == "filter"]
     changed = [c for c in solved if np.abs([c.a, c.omega] - c.u_ref).max() > 1e-3]
     assert len(solved) > 60 and len(changed) >= 5, (len(solved), len(changed))
+    # the sim's velocities carry the poses' header: where a step had both, the stamps are
+    # one and the same (a step between the two messages has the poses alone, and says so)
+    paired = [c for c in solved if c.stamps.get("velocities") is not None]
+    assert paired and all(c.stamps["velocities"] == c.stamps["humans"] for c in paired)
+    for c in solved:
+        if c.stamps.get("velocities") is None:
+            assert any(w.startswith("humans' velocities missing") for w in c.warnings)
     node.trigger_deactivate()
 
 
@@ -520,14 +527,13 @@ class _Driver:
         from geometry_msgs.msg import PoseArray, Twist, TwistStamped
         from nav_msgs.msg import Odometry
         from rclpy.qos import qos_profile_sensor_data
-        from sensor_msgs.msg import LaserScan
-        from std_msgs.msg import Float64MultiArray
+        from sensor_msgs.msg import LaserScan, MultiDOFJointState
 
         self.node = n = add(rclpy.create_node("driver", context=ctx))
         self.odom = n.create_publisher(Odometry, "odom", 10)
         self.scan = n.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
         self.humans = n.create_publisher(PoseArray, "humans", qos_profile_sensor_data)
-        self.hvel = n.create_publisher(Float64MultiArray, "humans/velocities", 10)
+        self.hvel = n.create_publisher(MultiDOFJointState, "humans/velocities", 10)
         twist = TwistStamped if stamped else Twist
         self.cmd = n.create_publisher(twist, "cmd_vel_smoothed", 10)
         self.out, self.state = [], []
@@ -539,11 +545,12 @@ class _Driver:
         self.markers = []
         n.create_subscription(MarkerArray, "fscbf/markers", self.markers.append, 10)
 
-    def inputs(self, x, ranges, humans, vel, odom_x=None):
-        from geometry_msgs.msg import Pose, PoseArray
+    def inputs(self, x, ranges, humans, vel, odom_x=None, stamp=(0, 0), vel_stamp=None):
+        """Odometry, a scan, the humans' poses stamped `stamp` (sec, nanosec) and their
+        velocities (a MultiDOFJointState stamped `vel_stamp`, default `stamp`)."""
+        from geometry_msgs.msg import Pose, PoseArray, Twist
         from nav_msgs.msg import Odometry
-        from sensor_msgs.msg import LaserScan
-        from std_msgs.msg import Float64MultiArray
+        from sensor_msgs.msg import LaserScan, MultiDOFJointState
 
         o = Odometry()
         o.header.frame_id, o.child_frame_id = "odom", "base_link"
@@ -561,12 +568,20 @@ class _Driver:
         self.scan.publish(s)
         a = PoseArray()
         a.header.frame_id = "odom"
+        a.header.stamp.sec, a.header.stamp.nanosec = stamp
         for hx, hy in humans:
             q = Pose()
             q.position.x, q.position.y = float(hx), float(hy)
             a.poses.append(q)
         self.humans.publish(a)
-        self.hvel.publish(Float64MultiArray(data=vel.reshape(-1).tolist()))
+        m = MultiDOFJointState()
+        m.header.frame_id = "odom"
+        m.header.stamp.sec, m.header.stamp.nanosec = stamp if vel_stamp is None else vel_stamp
+        for vx, vy in vel.reshape(-1, 2):
+            t = Twist()
+            t.linear.x, t.linear.y = float(vx), float(vy)
+            m.twist.append(t)
+        self.hvel.publish(m)
 
     def nominal(self, v, omega):
         from geometry_msgs.msg import Twist
@@ -745,3 +760,91 @@ def test_stamped_commands_answer_with_the_nominal_stamp(ros):
     assert spin(answered, timeout=10.0)
     m = next(m for _, m in drv.out if m.header.stamp.sec == 7 and m.twist.linear.x > 0)
     assert m.header.stamp.nanosec == 42 and m.header.frame_id == "base_link"
+
+
+@pytest.mark.child_only
+def test_the_node_pairs_velocities_by_stamp_and_reports_its_inputs(ros):
+    """On a real graph: a `MultiDOFJointState` with the poses' stamp is used, one of
+    another stamp is missing (said in the state), one in another frame or with a name per
+    twist wrong is rejected by reason; a replayed odometry message is refused; with
+    `report_inputs` the state carries what each step used, exactly."""
+    import json
+
+    from fscbf.ros2._filter_node import INPUT_KEYS, STATE_KEYS
+
+    ctx, add, spin = ros
+    node = _filter_node(ctx, add, controller="cbf-qp", precision="float64", report_inputs=True)
+    node.trigger_configure()
+    node.trigger_activate()
+    drv = _Driver(ctx, add)
+    ranges, x, humans, vel = scene_inputs(np.random.default_rng(3))
+
+    stamps = iter(range(1, 10**6))  # the humans' stamps (s): each one new
+
+    def connected():
+        drv.inputs(x, ranges, humans, vel, stamp=(next(stamps), 0))
+        spin(lambda: False, 0.02)
+        return node.core._odom is not None and node.core.people.latest_velocities is not None
+
+    def answer(stamp, vel_stamp=None):
+        """The state of the step after inputs stamped `stamp` (sec, 0)."""
+        n = len(drv.state)
+        drv.inputs(x, ranges, humans, vel, stamp=(stamp, 0), vel_stamp=vel_stamp)
+        spin(lambda: False, 0.05)
+        drv.nominal(0.2, 0.0)
+
+        def done():
+            return [v for k in range(n, len(drv.state))
+                    if (v := drv.values(k))["applied"] == "filter"]  # fmt: skip
+
+        assert spin(lambda: bool(done()), timeout=5.0)
+        return done()[0]
+
+    assert spin(connected, timeout=10.0)
+    next(stamps)
+    vals = answer(next(stamps))
+    assert list(vals) == [*STATE_KEYS, *INPUT_KEYS]
+    used = json.loads(vals["input_stamps"])
+    assert used["humans"] == used["velocities"] > 0 and vals["warnings"] == ""
+    got_x = json.loads(vals["x"])
+    assert got_x[:2] == [float(x[0]), float(x[1])] and json.loads(vals["dt"]) > 0
+    warm = json.loads(vals["warm_start"])
+    assert set(warm) == {"u", "active", "fs_active", "basis", "status", "steps"}
+    seq = int(vals["seq"])
+    # velocities of another instant: missing, the humans standing still, said so
+    sec = next(stamps)
+    vals = answer(sec, vel_stamp=(sec, 500_000_000))
+    assert json.loads(vals["input_stamps"])["velocities"] is None
+    missing = "humans' velocities missing (none stamped within humans_stamp_tolerance"
+    assert missing in vals["warnings"]
+    assert int(vals["seq"]) > seq
+    # rejected by reason: another frame, a name per twist wrong, a replayed odometry
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import MultiDOFJointState
+
+    m = MultiDOFJointState()
+    m.header.frame_id = "map"
+    m.twist = [Twist()]
+    drv.hvel.publish(m)
+    m = MultiDOFJointState()
+    m.header.frame_id = "odom"
+    m.joint_names, m.twist = ["a", "b"], [Twist()]
+    drv.hvel.publish(m)
+    for sec in (9, 8):
+        o = Odometry()
+        o.header.frame_id, o.child_frame_id = "odom", "base_link"
+        o.header.stamp.sec = sec
+        o.pose.pose.orientation.w = 1.0
+        drv.odom.publish(o)
+        spin(lambda: False, 0.05)
+    drv.nominal(0.2, 0.0)
+    assert spin(lambda: len(json.loads(drv.values()["rejections"])) >= 3, timeout=5.0)
+    assert json.loads(drv.values()["rejections"]) == {
+        "velocities: humans' velocities in frame '…', expected world_frame '…'": 1,
+        "velocities: humans' velocities: # twists for # joint_names (one twist per name, "
+        "or no names)": 1,
+        "odometry: odometry stamped #, not after the last accepted # (late, out of order or "
+        "repeated)": 1,
+    }
+    assert node.rejected == 3

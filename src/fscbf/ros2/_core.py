@@ -38,17 +38,23 @@ collision_monitor has its sources), each filling one scene group:
   :func:`fscbf.navigation.cast_rays` (as the hospital study does).
 
 **Humans** (group `"humans"`, one row per member): a `PoseArray` of positions in the world
-frame and a `Float64MultiArray` of `(vx, vy)` per pose, in the same order (flat
-`[vx0, vy0, vx1, ...]`). The nearest `max_humans` within `sensing_range` get a row; with
-no fresh velocity message of the poses' count the humans are taken as standing still
-(said in the report). Humans move at constant velocity within a step (the FS-CBF-QP's
-`d env / dt`).
+frame and their `(vx, vy)` per pose, in the same order: a `MultiDOFJointState`
+(`twist[i]`) used only when its header stamp is within `humans_stamp_tolerance` of the
+poses' and its count is theirs (`humans_velocity_format: stamped`, the default), or a
+`Float64MultiArray` `[vx0, vy0, vx1, ...]` paired by arrival (`unstamped`). The nearest
+`max_humans` within `sensing_range` get a row; without velocities that belong to the
+poses the humans are taken as standing still (said in the report). Humans move at
+constant velocity within a step (the FS-CBF-QP's `d env / dt`).
 
 **Faults.** A message that is malformed (NaN, the wrong frame, an empty scan, a negative
-range) is rejected (the method returns why) and the previous one stays in use. When
-odometry, the scan or the humans are older than `source_timeout`, or the nominal command
-older than `cmd_timeout`, the command is zero velocity with the reason (ages are taken on
-the receiving clock, `now`, not from header stamps). An infeasible step publishes the
+range) is rejected (the method returns why) and the previous one stays in use; so is one
+stamped at or before the last accepted one of its input while that one is fresh (late,
+out of order or replayed: it must not refresh the input's age). When odometry, the scan
+or the humans are older than `source_timeout`, or the nominal command older than
+`cmd_timeout`, the command is zero velocity with the reason (ages are taken on the
+receiving clock, `now`, not from header stamps; stamps, integer nanoseconds, order each
+input, pair the humans' velocities and name the messages each command used,
+`Command.stamps`). An infeasible step publishes the
 `on_infeasible` fallback, the rollout's policies (:class:`fscbf.sim.Fallback` with
 `hold_timeout = cmd_timeout`): `brake` (full deceleration, `a = -v / dt` clipped to the
 input bounds, no turning: the dynamic unicycle's `brake`) or `hold` (the last solved
@@ -71,7 +77,7 @@ import numpy as np
 
 from ..compiled import compile_step
 from ..constraints import named_rows
-from ..controllers import StepStatus
+from ..controllers import FilterState, StepStatus
 from ..geometry import GeometryStatus, chebyshev_ball, volume_result
 from ..navigation import SafetyFilterSpec
 from ..polytope import Polytope, RowLabel
@@ -85,6 +91,7 @@ from ._sources import (
     NoObstacles,
     Reading,
     ScanSource,
+    out_of_order,
     scan_sectors,
 )
 
@@ -129,7 +136,16 @@ class Command:
       none ran); `points: (P, 2)`: the live obstacle and human centres (world frame);
     - `volume`, `volume_status`, `margin`, `margin_status`: the exact area of `U_c`
       ((m/s^2)(rad/s)) and its signed Chebyshev radius (< 0: empty, by how much), filled in
-      by :meth:`CommandFilter.measure` after the command went out.
+      by :meth:`CommandFilter.measure` after the command went out;
+    - `dt` (s): the period the speed was integrated over (NaN when no step ran);
+    - `stamps`: the header stamps (ns) of the messages the step used, by input
+      (`"odom"`, `"scan"` or `"map"`, `"humans"`, `"velocities"`, `"nominal"`; None
+      where that input was missing, e.g. velocities that did not match the poses);
+    - `warm`: the :class:`~fscbf.FilterState` the step started from (its warm start).
+
+    With `x`, `u_ref`, `dt`, `warm` and the messages named by `stamps`, the command can be
+    recomputed with the library's filter alone (`report_inputs` puts them in the node's
+    state).
     """
 
     v: float
@@ -155,6 +171,9 @@ class Command:
     volume_status: str = ""
     margin: float = math.nan
     margin_status: str = ""
+    dt: float = math.nan
+    stamps: dict[str, int | None] = dataclasses.field(default_factory=dict)
+    warm: FilterState | None = None
 
 
 def yaw_of_quaternion(x: float, y: float, z: float, w: float) -> float | None:
@@ -285,9 +304,9 @@ class CommandFilter:
         N = len(self.row_labels)
         P0 = Polytope(jnp.zeros((N, 2), dt_), jnp.ones(N, dt_))
         self._measure = jax.jit(_measure).lower(P0).compile()
-        # the latest inputs of the robot itself: (receive time, payload)
-        self._odom: tuple[float, np.ndarray] | None = None
-        self._nominal: tuple[float, float, float] | None = None
+        # the latest inputs of the robot itself: (receive time, payload..., header stamp)
+        self._odom: tuple[float, np.ndarray, int] | None = None
+        self._nominal: tuple[float, float, float, int] | None = None
         self._v: float | None = None  # the last published speed (open loop)
         self._now = 0.0  # the time of the step being computed
         self._last: tuple[float, float, float] | None = None  # last solved (t, v, omega)
@@ -296,9 +315,18 @@ class CommandFilter:
     # ------------------------------------------------------------------ inputs
 
     def odometry(
-        self, now: float, frame: str, child: str, x: float, y: float, yaw: float, v: float
+        self,
+        now: float,
+        frame: str,
+        child: str,
+        x: float,
+        y: float,
+        yaw: float,
+        v: float,
+        stamp: int = 0,
     ) -> str | None:
-        """An `Odometry` message: pose `(x, y, yaw)` of `child` in `frame`, speed `v`."""
+        """An `Odometry` message: pose `(x, y, yaw)` of `child` in `frame`, speed `v`,
+        header stamp `stamp` (ns)."""
         p = self.params
         if frame != p.world_frame or child != p.base_frame:
             return (
@@ -308,38 +336,52 @@ class CommandFilter:
         vals = np.array([x, y, yaw, v], dtype=float)
         if not np.all(np.isfinite(vals)):
             return f"odometry is not finite: (x, y, yaw, v) = {vals.tolist()}"
-        self._odom = (now, vals)
+        last = None if self._odom is None else (self._odom[0], self._odom[2])
+        why = out_of_order("odometry", now, stamp, last, p.source_timeout)
+        if why:
+            return why
+        self._odom = (now, vals, int(stamp))
         return None
 
-    def scan(self, now: float, *message: Any) -> str | None:
+    def scan(self, now: float, *message: Any, stamp: int = 0) -> str | None:
         """A `LaserScan` (`frame, ranges, angle_min, angle_increment, range_min,
         range_max`, as :meth:`ScanSource.accept` takes them) in `scan_frame` (default
         `base_frame`), mounted at `scan_offset` in the robot's frame (no tf is looked up)."""
         if not isinstance(self.obstacles, ScanSource):
             return f"a scan arrived, but obstacle_source is {self.params.obstacle_source!r}"
-        return self.obstacles.accept(now, *message)
+        return self.obstacles.accept(now, *message, stamp=stamp)
 
-    def occupancy(self, now: float, *message: Any) -> str | None:
+    def occupancy(self, now: float, *message: Any, stamp: int = 0) -> str | None:
         """An `OccupancyGrid` (`frame, data, width, height, resolution, origin`, as
         :meth:`MapSource.accept` takes them; `data` row-major from the bottom row, -1
         unknown)."""
         if not isinstance(self.obstacles, MapSource):
             return f"a map arrived, but obstacle_source is {self.params.obstacle_source!r}"
-        return self.obstacles.accept(now, *message)
+        return self.obstacles.accept(now, *message, stamp=stamp)
 
-    def humans(self, now: float, frame: str, positions: Any) -> str | None:
-        """A `PoseArray` of the humans' positions `(M, 2)` in the world frame."""
-        return self.people.accept(now, frame, positions)
+    def humans(self, now: float, frame: str, positions: Any, stamp: int = 0) -> str | None:
+        """A `PoseArray` of the humans' positions `(M, 2)` in the world frame, header
+        stamp `stamp` (ns)."""
+        return self.people.accept(now, frame, positions, stamp)
 
-    def human_velocities(self, now: float, values: Any) -> str | None:
-        """The humans' `(vx, vy)` as a flat array, in the order of the latest poses."""
-        return self.people.accept_velocities(now, values)
+    def human_velocities(
+        self, now: float, values: Any, stamp: int = 0, frame: str | None = None
+    ) -> str | None:
+        """The humans' `(vx, vy)` (flat or `(M, 2)`), in the order of the poses they belong
+        to: a `MultiDOFJointState`'s twists (header stamp `stamp` in ns, `frame`) or, with
+        no header (`frame` None), a `Float64MultiArray`'s data. They are used with the
+        poses of the same stamp and count (:class:`~fscbf.ros2._sources.HumansSource`)."""
+        return self.people.accept_velocities(now, values, stamp, frame)
 
-    def nominal(self, now: float, v: float, omega: float) -> str | None:
-        """The nominal `Twist`: `v` (m/s), `omega` (rad/s)."""
+    def nominal(self, now: float, v: float, omega: float, stamp: int = 0) -> str | None:
+        """The nominal `Twist`: `v` (m/s), `omega` (rad/s); a `TwistStamped`'s stamp (ns)."""
         if not (math.isfinite(v) and math.isfinite(omega)):
             return f"nominal command is not finite: (v, omega) = ({v}, {omega})"
-        self._nominal = (now, float(v), float(omega))
+        last = None if self._nominal is None else (self._nominal[0], self._nominal[3])
+        why = out_of_order("nominal command", now, stamp, last, self.params.cmd_timeout)
+        if why:
+            return why
+        self._nominal = (now, float(v), float(omega), int(stamp))
         return None
 
     # ------------------------------------------------------------------ decisions
@@ -447,6 +489,12 @@ class CommandFilter:
         notes = self._notes(readings)
         v_ref, omega_ref = self._nominal[1], self._nominal[2]
         u_ref = np.array([p.nominal_gain * (v_ref - x[3]), omega_ref])
+        assert self._odom is not None
+        stamps: dict[str, int | None] = {"odom": self._odom[2]}
+        for r in readings.values():
+            stamps.update(r.used)
+        stamps["nominal"] = self._nominal[3]
+        warm = self.state
         t0 = time.perf_counter()
         res, state = self.step.call_flat(self._leaves(x, u_ref, readings))
         u = np.asarray(res.u, dtype=float)  # blocks until the step is done
@@ -460,7 +508,7 @@ class CommandFilter:
             A=np.asarray(res.polytope.A, float), b=np.asarray(res.polytope.b, float),
             mask=np.asarray(res.polytope.mask),
             fs_slack=float(res.fs.slack), fs_volume=float(res.fs.volume),
-            fs_row=bool(res.fs.fs_row),
+            fs_row=bool(res.fs.fs_row), dt=dt, stamps=stamps, warm=warm,
         )  # fmt: skip
         if notes:
             cmd.level = Level.WARN

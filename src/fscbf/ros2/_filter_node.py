@@ -17,10 +17,23 @@ from it to the command out is one filter step. After the command, the node publi
 are listed in :data:`STATE_KEYS`) and `markers_topic` (`visualization_msgs/MarkerArray`:
 the feasible polygon of `(a, omega)` drawn around the robot, `marker_scale` metres per
 unit, the chosen and the nominal input, and the live obstacle and human centres).
+
+The state counts what the node published (`seq`, every command out, stops included;
+`cmd_stamp`, the stamp of a stamped one) and rejected (`rejected`, and `rejections`, a JSON
+object of counts by input and reason, numbers and quoted names left out: `{"scan: empty
+scan (no ranges)": 3}`). With `report_inputs` it also carries :data:`INPUT_KEYS`, what the
+step used, in JSON: `x` (the state), `dt`, `input_stamps` (the header stamps, ns, of the
+messages used, by input; null where missing) and `warm_start` (the
+:class:`~fscbf.FilterState` the step started from, by field): with the messages named,
+the command can be recomputed with the library's filter alone
+(`benchmarks/soak_ros2.py` does, for every command).
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
+import json
 import math
 import time
 from typing import Any
@@ -34,24 +47,34 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import LaserScan
+from sensor_msgs.msg import LaserScan, MultiDOFJointState
 from std_msgs.msg import ColorRGBA, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ._core import Command, CommandFilter, polygon_vertices, yaw_of_quaternion
 from ._params import FilterParams
+from ._sources import rejection_kind, stamp_text
 
-__all__ = ["STATE_KEYS", "FilterNode"]
+__all__ = ["INPUT_KEYS", "STATE_KEYS", "FilterNode", "rejection_kind", "stamp_ns"]
 
 #: the `KeyValue` keys of the state message, in order
 STATE_KEYS = (
     "applied", "step_status", "reason", "v", "omega", "a", "a_ref", "omega_ref",
     "volume", "volume_status", "chebyshev_margin", "margin_status", "fs_slack",
     "fs_volume", "fs_row", "conflicts", "warnings", "step_time_us", "rejected",
-    "last_rejection",
+    "last_rejection", "rejections", "seq", "cmd_stamp",
 )  # fmt: skip
+#: the keys `report_inputs` adds after :data:`STATE_KEYS` (JSON values; empty for a stop)
+INPUT_KEYS = ("x", "dt", "input_stamps", "warm_start")
+#: distinct rejection kinds counted by name; more are counted as "other"
+MAX_KINDS = 64
 
 _LEVEL = {0: DiagnosticStatus.OK, 1: DiagnosticStatus.WARN, 2: DiagnosticStatus.ERROR}
+
+
+def stamp_ns(stamp: Any) -> int:
+    """A `builtin_interfaces/Time` as integer nanoseconds."""
+    return int(stamp.sec) * 10**9 + int(stamp.nanosec)
 
 
 def _fmt(v: Any) -> str:
@@ -83,6 +106,11 @@ class FilterNode(LifecycleNode):
         self.params: FilterParams | None = None
         self.rejected = 0
         self.last_rejection = ""
+        #: rejections by `"<input>: <kind>"` (:func:`rejection_kind`)
+        self.rejections: collections.Counter[str] = collections.Counter()
+        #: commands published (stops included)
+        self.seq = 0
+        self._cmd_stamp = ""
         self.last_command: Command | None = None
         self._entities: list[Any] = []
         self._timer: Any = None
@@ -123,8 +151,14 @@ class FilterNode(LifecycleNode):
             (Odometry, p.odom_topic, self._on_odom, latest),
             (twist, p.cmd_vel_in_topic, self._on_cmd, QoSProfile(depth=1)),
             (PoseArray, p.humans_topic, self._on_humans, latest),
-            (Float64MultiArray, p.humans_velocity_topic, self._on_human_vel, latest),
         ]
+        # velocities are kept for pairing by stamp: several, so that a late PoseArray
+        # still finds its own (the source keeps them up to source_timeout)
+        if p.humans_velocity_format == "stamped":
+            vel = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+            subs.append((MultiDOFJointState, p.humans_velocity_topic, self._on_human_vel, vel))
+        else:
+            subs.append((Float64MultiArray, p.humans_velocity_topic, self._on_human_vel, latest))
         if p.obstacle_source == "scan":
             subs.append((LaserScan, p.scan_topic, self._on_scan, latest))
         elif p.obstacle_source == "map":
@@ -172,25 +206,29 @@ class FilterNode(LifecycleNode):
 
     # ------------------------------------------------------------------ inputs
 
-    def _reject(self, why: str | None) -> None:
+    def _reject(self, why: str | None, source: str) -> None:
         if why:
             self.rejected += 1
             self.last_rejection = why
+            kind = f"{source}: {rejection_kind(why)}"
+            if kind not in self.rejections and len(self.rejections) >= MAX_KINDS:
+                kind = f"{source}: other"
+            self.rejections[kind] += 1
             self.get_logger().warning(f"rejected: {why}", throttle_duration_sec=1.0)
 
-    def _yaw(self, q: Any, what: str) -> float | None:
+    def _yaw(self, q: Any, what: str, source: str) -> float | None:
         """The yaw of orientation `q`, or None (and the message rejected) when `q` is not
         a unit quaternion."""
         yaw = yaw_of_quaternion(q.x, q.y, q.z, q.w)
         if yaw is None:
-            self._reject(f"{what} orientation is not a unit quaternion: {q}")
+            self._reject(f"{what} orientation is not a unit quaternion: {q}", source)
         return yaw
 
     def _on_odom(self, msg: Odometry) -> None:
         if self.core is None:
             return
         pos = msg.pose.pose.position
-        yaw = self._yaw(msg.pose.pose.orientation, "odometry")
+        yaw = self._yaw(msg.pose.pose.orientation, "odometry", "odometry")
         if yaw is None:
             return
         why = self.core.odometry(
@@ -201,8 +239,9 @@ class FilterNode(LifecycleNode):
             pos.y,
             yaw,
             msg.twist.twist.linear.x,
+            stamp_ns(msg.header.stamp),
         )
-        self._reject(why)
+        self._reject(why, "odometry")
 
     def _on_scan(self, msg: LaserScan) -> None:
         if self.core is None:
@@ -215,14 +254,15 @@ class FilterNode(LifecycleNode):
             msg.angle_increment,
             msg.range_min,
             msg.range_max,
+            stamp=stamp_ns(msg.header.stamp),
         )
-        self._reject(why)
+        self._reject(why, "scan")
 
     def _on_map(self, msg: OccupancyGrid) -> None:
         if self.core is None:
             return
         info, o = msg.info, msg.info.origin
-        yaw = self._yaw(o.orientation, "map origin")
+        yaw = self._yaw(o.orientation, "map origin", "map")
         if yaw is None:
             return
         why = self.core.occupancy(
@@ -233,27 +273,45 @@ class FilterNode(LifecycleNode):
             info.height,
             info.resolution,
             (o.position.x, o.position.y, yaw),
+            stamp=stamp_ns(msg.header.stamp),
         )
-        self._reject(why)
+        self._reject(why, "map")
 
     def _on_humans(self, msg: PoseArray) -> None:
         if self.core is None:
             return
         pos = np.array([[q.position.x, q.position.y] for q in msg.poses], float).reshape(-1, 2)
-        self._reject(self.core.humans(time.monotonic(), msg.header.frame_id, pos))
+        h = msg.header
+        self._reject(
+            self.core.humans(time.monotonic(), h.frame_id, pos, stamp_ns(h.stamp)), "humans"
+        )
 
-    def _on_human_vel(self, msg: Float64MultiArray) -> None:
+    def _on_human_vel(self, msg: MultiDOFJointState | Float64MultiArray) -> None:
         if self.core is None:
             return
-        self._reject(self.core.human_velocities(time.monotonic(), np.asarray(msg.data, float)))
+        now = time.monotonic()
+        if isinstance(msg, Float64MultiArray):
+            why = self.core.human_velocities(now, np.asarray(msg.data, float))
+        elif msg.joint_names and len(msg.joint_names) != len(msg.twist):
+            why = (
+                f"humans' velocities: {len(msg.twist)} twists for {len(msg.joint_names)} "
+                "joint_names (one twist per name, or no names)"
+            )
+        else:
+            v = np.array([[t.linear.x, t.linear.y] for t in msg.twist], float).reshape(-1, 2)
+            h = msg.header
+            why = self.core.human_velocities(now, v, stamp_ns(h.stamp), h.frame_id)
+        self._reject(why, "velocities")
 
     def _on_cmd(self, msg: Twist | TwistStamped) -> None:
         if self.core is None or not self._active:
             return
-        tw = msg.twist if isinstance(msg, TwistStamped) else msg
-        why = self.core.nominal(time.monotonic(), tw.linear.x, tw.angular.z)
+        stamped = isinstance(msg, TwistStamped)
+        tw = msg.twist if stamped else msg
+        stamp = stamp_ns(msg.header.stamp) if stamped else 0
+        why = self.core.nominal(time.monotonic(), tw.linear.x, tw.angular.z, stamp)
         if why:
-            self._reject(why)
+            self._reject(why, "nominal")
             return
         cmd = self.core.command(time.monotonic())
         stamp = msg.header.stamp if isinstance(msg, TwistStamped) else None
@@ -268,9 +326,11 @@ class FilterNode(LifecycleNode):
             self._stopped_reason = ""
             return
         self._publish_command(0.0, 0.0)
-        if cmd.reason != self._stopped_reason:
+        # once per reason, not per age (`odometry is 0.52 s old`, then 0.53 s, ...)
+        kind = rejection_kind(cmd.reason)
+        if kind != self._stopped_reason:
             self.get_logger().warning(f"stopping: {cmd.reason}")
-            self._stopped_reason = cmd.reason
+            self._stopped_reason = kind
         self._report(cmd)
 
     # ------------------------------------------------------------------ outputs
@@ -281,11 +341,13 @@ class FilterNode(LifecycleNode):
         assert self.params is not None
         tw = Twist()
         tw.linear.x, tw.angular.z = float(v), float(omega)
+        self.seq += 1
         if self.params.enable_stamped_cmd_vel:
             msg = TwistStamped()
             msg.header.stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
             msg.header.frame_id = self.params.base_frame
             msg.twist = tw
+            self._cmd_stamp = stamp_text(stamp_ns(msg.header.stamp))
             self._pub_cmd.publish(msg)
         else:
             self._pub_cmd.publish(tw)
@@ -317,13 +379,20 @@ class FilterNode(LifecycleNode):
             "step_time_us": cmd.step_s * 1e6,
             "rejected": self.rejected,
             "last_rejection": self.last_rejection,
+            "rejections": json.dumps(dict(self.rejections), ensure_ascii=False),
+            "seq": self.seq,
+            "cmd_stamp": self._cmd_stamp,
         }
+        keys = STATE_KEYS
+        if self.params.report_inputs:
+            keys += INPUT_KEYS
+            values.update(_inputs(cmd))
         status = DiagnosticStatus(
             level=_LEVEL[int(cmd.level)],
             name=self.get_name(),
             message=cmd.reason or f"{cmd.status}: {cmd.applied}",
             hardware_id=self.params.controller,
-            values=[KeyValue(key=k, value=_fmt(values[k])) for k in STATE_KEYS],
+            values=[KeyValue(key=k, value=_fmt(values[k])) for k in keys],
         )
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = stamp
@@ -374,6 +443,22 @@ class FilterNode(LifecycleNode):
             obs.action = Marker.DELETE
         out.markers.append(obs)
         return out
+
+
+def _inputs(cmd: Command) -> dict[str, str]:
+    """The :data:`INPUT_KEYS` of `cmd` as JSON (floats exactly, as Python's repr); empty
+    strings for a command no step ran for."""
+    if cmd.x is None or cmd.warm is None:
+        return dict.fromkeys(INPUT_KEYS, "")
+    warm = {
+        f.name: np.asarray(getattr(cmd.warm, f.name)).tolist() for f in dataclasses.fields(cmd.warm)
+    }
+    return {
+        "x": json.dumps(np.asarray(cmd.x, float).tolist()),
+        "dt": json.dumps(cmd.dt),
+        "input_stamps": json.dumps(cmd.stamps),
+        "warm_start": json.dumps(warm),
+    }
 
 
 def _stop_on_sigterm() -> None:

@@ -150,6 +150,7 @@ class FilterParams(_Params):
     POLICIES: ClassVar[tuple[str, ...]] = ("brake", "hold")
     PRECISIONS: ClassVar[tuple[str, ...]] = ("float32", "float64")
     BARRIERS: ClassVar[tuple[str, ...]] = ("linear", "log")
+    VELOCITY_FORMATS: ClassVar[tuple[str, ...]] = ("stamped", "unstamped")
 
     controller: str = _field("fs-cbf-qp", "safety filter: cbf-qp or fs-cbf-qp")
     method: str = _field(
@@ -169,8 +170,8 @@ class FilterParams(_Params):
     )
     source_timeout: float = _field(
         0.5,
-        "odometry, scan or humans (and their velocities) older than this stop the robot "
-        "(the map is static once received)",
+        "odometry, scan or humans older than this stop the robot (humans' velocities "
+        "older count as missing; the map is static once received)",
         "s",
     )
     cmd_timeout: float = _field(0.5, "no nominal command for this long stops the robot", "s")
@@ -238,7 +239,27 @@ class FilterParams(_Params):
     humans_topic: str = _field("humans", "geometry_msgs/PoseArray in: the humans' positions")
     humans_velocity_topic: str = _field(
         "humans/velocities",
-        "std_msgs/Float64MultiArray in: (vx, vy) per pose of humans_topic, in its order",
+        "the humans' velocities in, (vx, vy) per pose of humans_topic in its order: "
+        "sensor_msgs/MultiDOFJointState (its twist array; humans_velocity_format: stamped) or "
+        "std_msgs/Float64MultiArray (unstamped)",
+    )
+    humans_velocity_format: str = _field(
+        "stamped",
+        "stamped: velocities are a MultiDOFJointState in world_frame, used only with the "
+        "poses' header stamp (within humans_stamp_tolerance) and count; unstamped: a "
+        "Float64MultiArray [vx0, vy0, vx1, ...] paired with the latest poses by arrival "
+        "(a tracker that reorders between the two messages mislabels velocities)",
+    )
+    humans_stamp_tolerance: float = _field(
+        0.001,
+        "stamped velocities belong to the poses when their header stamps differ by at most "
+        "this (and the counts agree); else the humans count as standing still",
+        "s",
+    )
+    report_inputs: bool = _field(
+        False,
+        "the state also carries what each command used (the state x, dt, the input "
+        "messages' stamps, the warm start): enough to recompute it",
     )
     state_topic: str = _field("fscbf/state", "diagnostic_msgs/DiagnosticArray out")
     markers_topic: str = _field("fscbf/markers", "visualization_msgs/MarkerArray out")
@@ -273,6 +294,10 @@ class FilterParams(_Params):
         yield from positive(self, "epsilon", "obstacle_margin", "human_margin", allow_zero=True)
         yield from one_of(self, "on_infeasible", self.POLICIES)
         yield from one_of(self, "velocity_feedback", self.FEEDBACK)
+        yield from one_of(self, "humans_velocity_format", self.VELOCITY_FORMATS)
+        # within the time velocity messages are kept for pairing
+        hi = self.source_timeout if self.source_timeout > 0 else None
+        yield from in_range(self, "humans_stamp_tolerance", lo=0, hi=hi)
         yield from one_of(self, "obstacle_source", self.OBSTACLE_SOURCES)
         # lo < 0 < hi in each input (braking needs a < 0)
         yield from in_range(self, "input_lo", hi=0, strict=True)
@@ -325,11 +350,18 @@ class SimParams(_Params):
     map_topic: str = _field("map", "nav_msgs/OccupancyGrid out (transient local)")
     humans_topic: str = _field("humans", "geometry_msgs/PoseArray out")
     humans_velocity_topic: str = _field(
-        "humans/velocities", "std_msgs/Float64MultiArray out: (vx, vy) per human"
+        "humans/velocities",
+        "the humans' velocities out, (vx, vy) per pose of humans_topic: "
+        "sensor_msgs/MultiDOFJointState with the poses' stamp (stamped) or "
+        "std_msgs/Float64MultiArray (unstamped)",
+    )
+    humans_velocity_format: str = _field(
+        "stamped", "stamped (MultiDOFJointState) or unstamped (Float64MultiArray), as the filter"
     )
 
     def validate(self) -> Iterator[Problem]:
         yield from one_of(self, "scene", self.SCENES)
+        yield from one_of(self, "humans_velocity_format", FilterParams.VELOCITY_FORMATS)
         yield from positive(self, "rate", "scan_range")
         yield from in_range(self, "humans", lo=1, hi=200)
         yield from in_range(self, "seed", lo=0)

@@ -7,8 +7,12 @@ would see:
 - `odom_topic` (`nav_msgs/Odometry`, `world_frame` -> `base_frame`, pose and twist);
 - `scan_topic` (`sensor_msgs/LaserScan` in `base_frame`, `beams` beams over 360 deg from
   angle 0, inf for no return);
-- `humans_topic` (`geometry_msgs/PoseArray`, world frame) and `humans_velocity_topic`
-  (`std_msgs/Float64MultiArray`, `[vx0, vy0, vx1, ...]`, the poses' order);
+- `humans_topic` (`geometry_msgs/PoseArray`, world frame) and `humans_velocity_topic`:
+  the velocities in the poses' order, a `sensor_msgs/MultiDOFJointState` with the poses'
+  header (stamp and frame; `joint_names` `human_0`, ..., `twist[i].linear` the velocity of
+  pose `i`; `humans_velocity_format: stamped`, the default; published just before the
+  poses and best effort as they are, so that the filter holds them when the poses arrive) or a
+  `std_msgs/Float64MultiArray` `[vx0, vy0, vx1, ...]` (`unstamped`);
 - `cmd_vel_nominal_topic` (`Twist`): the study's waypoint follower along the planned
   route, in the place of nav2's controller, so `fscbf ros2 filter` runs end to end;
 - `map_topic` (`nav_msgs/OccupancyGrid`, transient local, once).
@@ -28,7 +32,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import LaserScan
+from sensor_msgs.msg import LaserScan, MultiDOFJointState
 from std_msgs.msg import Float64MultiArray
 
 from ._filter_node import _stop_on_sigterm
@@ -70,7 +74,8 @@ class SimNode(Node):
         self._odom = self.create_publisher(Odometry, p.odom_topic, 10)
         self._scan = self.create_publisher(LaserScan, p.scan_topic, qos_profile_sensor_data)
         self._humans = self.create_publisher(PoseArray, p.humans_topic, qos_profile_sensor_data)
-        self._hvel = self.create_publisher(Float64MultiArray, p.humans_velocity_topic, 10)
+        hvel = MultiDOFJointState if p.humans_velocity_format == "stamped" else Float64MultiArray
+        self._hvel = self.create_publisher(hvel, p.humans_velocity_topic, qos_profile_sensor_data)
         self._nominal = self.create_publisher(twist, p.cmd_vel_nominal_topic, 10)
         latched = QoSProfile(
             depth=1,
@@ -119,8 +124,12 @@ class SimNode(Node):
             q = Pose()
             q.position.x, q.position.y, q.orientation.w = float(x), float(y), 1.0
             arr.poses.append(q)
+        # the velocities first, with the poses' QoS (best effort): the filter keeps
+        # velocity messages for their poses, so a step between the two messages still finds
+        # the poses' own (poses first, or reliable velocities, which arrived ~20 ms after
+        # best-effort poses here, and a step in between sees poses without velocities)
+        self._hvel.publish(self.velocities_msg(arr.header, vel))
         self._humans.publish(arr)
-        self._hvel.publish(Float64MultiArray(data=vel.reshape(-1).tolist()))
         tw = Twist()
         tw.linear.x, tw.angular.z = w.nominal_cmd
         if p.enable_stamped_cmd_vel:
@@ -129,6 +138,20 @@ class SimNode(Node):
             self._nominal.publish(msg)
         else:
             self._nominal.publish(tw)
+
+    def velocities_msg(self, header: Any, vel: np.ndarray) -> Any:
+        """The humans' velocities `(M, 2)` as the `humans_velocity_format` message: a
+        `MultiDOFJointState` with the poses' `header`, or a `Float64MultiArray`."""
+        if self.params.humans_velocity_format != "stamped":
+            return Float64MultiArray(data=np.asarray(vel, float).reshape(-1).tolist())
+        msg = MultiDOFJointState()
+        msg.header = header
+        msg.joint_names = [f"human_{i}" for i in range(len(vel))]
+        for vx, vy in vel:
+            tw = Twist()
+            tw.linear.x, tw.linear.y = float(vx), float(vy)
+            msg.twist.append(tw)
+        return msg
 
     def _grid_msg(self) -> OccupancyGrid:
         p, m = self.params, self.world.map

@@ -13,15 +13,22 @@ velocities and the age of the data). It names its members in reports (`row_name`
 - :class:`MapSource`: an `OccupancyGrid`, rays cast from the pose in world-frame
   directions (:func:`fscbf.navigation.cast_rays`, as the hospital study's sensor);
 - :class:`NoObstacles`: no wall rows at all (`obstacle_source: none`);
-- :class:`HumansSource`: a `PoseArray` of positions and a `Float64MultiArray` of their
-  velocities, the nearest `max_humans` within `sensing_range`.
+- :class:`HumansSource`: a `PoseArray` of positions and their velocities, a
+  `MultiDOFJointState` paired with the poses by header stamp (or, `unstamped`, a
+  `Float64MultiArray` paired by arrival), the nearest `max_humans` within `sensing_range`.
 
-Ages are on the receiving clock (`now`), not from header stamps.
+Ages are on the receiving clock (`now`), not from header stamps; stamps (integer
+nanoseconds, `sec * 10**9 + nanosec`; 0 where a caller has none) pair the humans'
+velocities with their poses, refuse a message stamped at or before the last accepted one
+of its input (:func:`out_of_order`: a replayed message must not refresh an input's age)
+and name, in the report, the messages a command used.
 """
 
 from __future__ import annotations
 
+import collections
 import math
+import re
 from typing import Any, NamedTuple
 
 import jax
@@ -38,7 +45,10 @@ __all__ = [
     "NoObstacles",
     "Reading",
     "ScanSource",
+    "out_of_order",
+    "rejection_kind",
     "scan_sectors",
+    "stamp_text",
 ]
 
 #: `OccupancyGrid` cells at or above this value are walls (map_server's 0.65)
@@ -53,7 +63,9 @@ class Reading(NamedTuple):
     - `active: (K,)` bool, which members are live (get a row);
     - `age`: seconds since the data were received (`inf` when none was);
     - `notes`: what the reading could not do as asked (e.g. velocities missing);
-    - `members`: per member, its index in the message (-1: empty), or None.
+    - `members`: per member, its index in the message (-1: empty), or None;
+    - `used`: the messages the reading was made from, `(input, header stamp)` (the stamp
+      None where that input was missing, e.g. `("velocities", None)`).
     """
 
     positions: np.ndarray
@@ -62,10 +74,31 @@ class Reading(NamedTuple):
     age: float
     notes: tuple[str, ...] = ()
     members: tuple[int, ...] | None = None
+    used: tuple[tuple[str, int | None], ...] = ()
 
 
 def _empty(size: int) -> Reading:
     return Reading(np.zeros((size, 2)), np.zeros((size, 2)), np.zeros(size, bool), math.inf)
+
+
+def stamp_text(stamp: int) -> str:
+    """A header stamp in integer nanoseconds as `"sec.nanosec"` (`"12.000000500"`)."""
+    sec, nsec = divmod(int(stamp), 10**9)
+    return f"{sec}.{nsec:09d}"
+
+
+# a quoted name opens after a non-word character (not the apostrophe of "humans' poses")
+_QUOTED = re.compile(r"(?<!\w)'(?:[^'\\]|\\.)*'" + r'|(?<!\w)"(?:[^"\\]|\\.)*"')
+# numbers standing alone (not the 32 of float32), and Python's nan / inf (not prose "NaN")
+_NUMBER = re.compile(
+    r"(?<![\w.])[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?![\w.])|[-+]?\b(?:nan|inf)\b"
+)
+
+
+def rejection_kind(why: str) -> str:
+    """`why` without its numbers and quoted names (frames, reprs): the kind of a
+    rejection, counted in the state's `rejections`."""
+    return _NUMBER.sub("#", _QUOTED.sub("'…'", why))
 
 
 def _age(received: float | None, now: float) -> float:
@@ -80,6 +113,24 @@ def _old(received: float | None, now: float, what: str, limit: float, param: str
     if age > limit:
         return f"{what} is {age:.2f} s old (> {param} {limit:g} s)"
     return ""
+
+
+def out_of_order(
+    what: str, now: float, stamp: int, last: tuple[float, int] | None, timeout: float
+) -> str | None:
+    """Why a message of `what` stamped `stamp` (ns) is refused as late or repeated, or
+    None: its stamp is at or before `last = (receive time, stamp)` of the last accepted
+    one, while that one is younger than `timeout` (a replayed message would otherwise
+    refresh an input's age). Stamp 0 (none) is never refused, nor a message after the last
+    went stale: a restarted source, or a clock that jumped back, is taken again."""
+    if not stamp or last is None or not last[1] or now - last[0] > timeout:
+        return None
+    if stamp <= last[1]:
+        return (
+            f"{what} stamped {stamp_text(stamp)}, not after the last accepted "
+            f"{stamp_text(last[1])} (late, out of order or repeated)"
+        )
+    return None
 
 
 def scan_sectors(
@@ -163,8 +214,9 @@ class ScanSource(_Walls):
 
     def __init__(self, params: FilterParams):
         super().__init__(params)
-        #: the latest accepted scan: (receive time, points in the robot's frame, seen)
-        self.latest: tuple[float, np.ndarray, np.ndarray] | None = None
+        #: the latest accepted scan: (receive time, points in the robot's frame, seen,
+        #: header stamp)
+        self.latest: tuple[float, np.ndarray, np.ndarray, int] | None = None
 
     def accept(
         self,
@@ -175,8 +227,9 @@ class ScanSource(_Walls):
         angle_increment: float,
         range_min: float,
         range_max: float,
+        stamp: int = 0,
     ) -> str | None:
-        """A `LaserScan`: None when accepted, else why not."""
+        """A `LaserScan` (its header stamp `stamp`, ns): None when accepted, else why not."""
         p = self.params
         want = p.scan_frame or p.base_frame
         if frame != want:
@@ -197,10 +250,14 @@ class ScanSource(_Walls):
             return f"scan angles or range_min not finite / zero increment: {head}"
         if not range_max > range_min:
             return f"scan range_max {range_max} <= range_min {range_min}"
+        last = None if self.latest is None else (self.latest[0], self.latest[3])
+        why = out_of_order("scan", now, stamp, last, p.source_timeout)
+        if why:
+            return why
         hi = min(range_max, p.max_range)
         off = tuple(p.scan_offset)
         pts, seen = scan_sectors(r, angle_min, angle_increment, range_min, hi, self.size, off)
-        self.latest = (now, pts, seen)
+        self.latest = (now, pts, seen, int(stamp))
         return None
 
     def stale(self, now: float) -> str:
@@ -212,10 +269,10 @@ class ScanSource(_Walls):
         ...)` (the robot moves at most `v / scan rate` between the scan and the pose)."""
         if self.latest is None:
             return _empty(self.size)
-        t, body, seen = self.latest
+        t, body, seen, stamp = self.latest
         c, s = math.cos(x[2]), math.sin(x[2])
         hits = x[None, :2] + body @ np.array([[c, s], [-s, c]])
-        return Reading(hits, np.zeros(hits.shape), seen, now - t)
+        return Reading(hits, np.zeros(hits.shape), seen, now - t, used=(("scan", stamp),))
 
 
 class MapSource(_Walls):
@@ -229,8 +286,9 @@ class MapSource(_Walls):
     def __init__(self, params: FilterParams, dtype: Any):
         super().__init__(params)
         self.dtype = dtype
-        #: the latest accepted map: (receive time, the map, its compiled ray caster)
-        self.latest: tuple[float, OccupancyMap, Any] | None = None
+        #: the latest accepted map: (receive time, the map, its compiled ray caster,
+        #: header stamp)
+        self.latest: tuple[float, OccupancyMap, Any, int] | None = None
 
     def accept(
         self,
@@ -241,9 +299,10 @@ class MapSource(_Walls):
         height: int,
         resolution: float,
         origin: tuple[float, float, float],
+        stamp: int = 0,
     ) -> str | None:
-        """An `OccupancyGrid` (`data` row-major from the bottom row): None when accepted,
-        else why not."""
+        """An `OccupancyGrid` (`data` row-major from the bottom row; header stamp `stamp`,
+        ns): None when accepted, else why not."""
         p = self.params
         if frame != p.world_frame:
             return f"map in frame {frame!r}, expected world_frame {p.world_frame!r}"
@@ -269,7 +328,7 @@ class MapSource(_Walls):
             return cast_rays(occ_j, res, org, q, angles, rng)
 
         jax.block_until_ready(cast(jnp.zeros(2, self.dtype)))  # a new size compiles here
-        self.latest = (now, m, cast)
+        self.latest = (now, m, cast, int(stamp))
         return None
 
     def stale(self, now: float) -> str:
@@ -279,48 +338,123 @@ class MapSource(_Walls):
         """The rays' hit points from the position of pose `x`."""
         if self.latest is None:
             return _empty(self.size)
-        t, _, cast = self.latest
+        t, _, cast, stamp = self.latest
         rays = cast(jnp.asarray(x[:2], self.dtype))
         hits = np.asarray(rays.points, float)
-        return Reading(hits, np.zeros(hits.shape), np.asarray(rays.hit), now - t)
+        used = (("map", stamp),)
+        return Reading(hits, np.zeros(hits.shape), np.asarray(rays.hit), now - t, used=used)
 
 
 class HumansSource:
-    """Humans from a `PoseArray` of positions in the world frame and a
-    `Float64MultiArray` of `(vx, vy)` per pose, in the same order (flat
-    `[vx0, vy0, vx1, ...]`). The nearest `max_humans` within `sensing_range` of the robot
-    get a member each; with no velocity message of the poses' count younger than
-    `source_timeout` the humans are taken as standing still (said in the reading's
-    notes). The poses are stale after `source_timeout` when `use_humans`."""
+    """Humans from a `PoseArray` of positions in the world frame and their velocities,
+    `(vx, vy)` per pose in the same order; the nearest `max_humans` within
+    `sensing_range` of the robot get a member each.
+
+    Velocities are the poses' only when they say so (`humans_velocity_format`):
+
+    - `stamped` (the default; a `sensor_msgs/MultiDOFJointState` in the world frame,
+      `twist[i]` the velocity of pose `i`): a velocity message received within
+      `source_timeout` whose header stamp is within `humans_stamp_tolerance` of the poses'
+      stamp and whose count is the poses' (of several, the nearest stamp, then the latest
+      received). Velocity messages are kept (up to :attr:`KEEP`, for `source_timeout`), so
+      velocities that arrive before their poses still pair; a tracker that reorders its
+      humans between the two messages, publishes them late or skips one is paired
+      correctly or not at all, never with another instant's order;
+    - `unstamped` (a `std_msgs/Float64MultiArray` `[vx0, vy0, vx1, ...]`, no header): the
+      latest velocity message, when it has the poses' count, paired by arrival (a tracker
+      that reorders its humans between the two messages mislabels velocities).
+
+    Without a match the humans are taken as standing still, said in the reading's notes
+    (`"humans' velocities missing (none stamped within humans_stamp_tolerance 0.001 s of
+    the poses' 12.340000000; nearest 12.330000000): taken as standing still"`). The poses
+    are stale after `source_timeout` when `use_humans`; poses stamped at or before the
+    last accepted ones are rejected (:func:`out_of_order`)."""
 
     group = HUMANS
+    #: velocity messages kept for pairing (a tracker at 100 Hz sends 50 in source_timeout)
+    KEEP = 256
 
     def __init__(self, params: FilterParams):
         self.params = params
         self.size = params.max_humans
-        #: the latest accepted poses: (receive time, positions (M, 2))
-        self.latest: tuple[float, np.ndarray] | None = None
-        #: the latest accepted velocities: (receive time, velocities (M', 2))
-        self.latest_velocities: tuple[float, np.ndarray] | None = None
+        self.stamped = params.humans_velocity_format == "stamped"
+        #: the latest accepted poses: (receive time, positions (M, 2), header stamp)
+        self.latest: tuple[float, np.ndarray, int] | None = None
+        #: the velocity messages received lately: (receive time, stamp, velocities (M', 2))
+        self.velocities: collections.deque[tuple[float, int, np.ndarray]] = collections.deque(
+            maxlen=self.KEEP
+        )
 
-    def accept(self, now: float, frame: str, positions: Any) -> str | None:
-        """A `PoseArray`'s positions `(M, 2)`: None when accepted, else why not."""
+    @property
+    def latest_velocities(self) -> tuple[float, np.ndarray] | None:
+        """The latest accepted velocity message: (receive time, velocities (M', 2))."""
+        return (self.velocities[-1][0], self.velocities[-1][2]) if self.velocities else None
+
+    def accept(self, now: float, frame: str, positions: Any, stamp: int = 0) -> str | None:
+        """A `PoseArray`'s positions `(M, 2)` (its header stamp `stamp`, ns): None when
+        accepted, else why not."""
         p = self.params
         if frame != p.world_frame:
             return f"humans in frame {frame!r}, expected world_frame {p.world_frame!r}"
         pos = np.asarray(positions, dtype=float).reshape(-1, 2)
         if not np.all(np.isfinite(pos)):
             return "humans' positions are not finite"
-        self.latest = (now, pos)
+        last = None if self.latest is None else (self.latest[0], self.latest[2])
+        why = out_of_order("humans", now, stamp, last, p.source_timeout)
+        if why:
+            return why
+        self.latest = (now, pos, int(stamp))
         return None
 
-    def accept_velocities(self, now: float, values: Any) -> str | None:
-        """The humans' `(vx, vy)` as a flat array: None when accepted, else why not."""
+    def accept_velocities(
+        self, now: float, values: Any, stamp: int = 0, frame: str | None = None
+    ) -> str | None:
+        """The humans' `(vx, vy)` (flat `[vx0, vy0, ...]` or `(M, 2)`) of a message stamped
+        `stamp` (ns) in `frame` (None: a message without a header): None when accepted,
+        else why not. Any stamp is taken (no order check): the poses pick theirs."""
+        p = self.params
+        if frame is not None and frame != p.world_frame:
+            return f"humans' velocities in frame {frame!r}, expected world_frame {p.world_frame!r}"
         v = np.asarray(values, dtype=float)
         if v.size % 2 or not np.all(np.isfinite(v)):
             return f"humans' velocities must be finite (vx, vy) pairs; got {v.size} numbers"
-        self.latest_velocities = (now, v.reshape(-1, 2))
+        while self.velocities and now - self.velocities[0][0] > p.source_timeout:
+            self.velocities.popleft()
+        self.velocities.append((now, int(stamp), v.reshape(-1, 2)))
         return None
+
+    def _velocities_for(
+        self, now: float, stamp: int, count: int
+    ) -> tuple[tuple[int, np.ndarray] | None, str]:
+        """The velocity message `(stamp, (count, 2))` of the poses stamped `stamp`, or
+        `(None, why there is none)`."""
+        p = self.params
+        fresh = [e for e in self.velocities if now - e[0] <= p.source_timeout]
+        if not fresh:
+            return None, f"none received within source_timeout {p.source_timeout:g} s"
+        if not self.stamped:  # by arrival: the latest one, if it has the poses' count
+            _, vstamp, vel = fresh[-1]
+            if len(vel) != count:
+                return None, f"{len(vel)} for {count} humans"
+            return (vstamp, vel), ""
+        tol = round(p.humans_stamp_tolerance * 1e9)
+        near = [e for e in fresh if abs(e[1] - stamp) <= tol]
+        if not near:
+            nearest = min(fresh, key=lambda e: abs(e[1] - stamp))[1]
+            return None, (
+                f"none stamped within humans_stamp_tolerance {p.humans_stamp_tolerance:g} s "
+                f"of the poses' {stamp_text(stamp)}; nearest {stamp_text(nearest)}"
+            )
+        fit = [e for e in near if len(e[2]) == count]
+        if not fit:
+            counts = sorted({len(e[2]) for e in near})
+            return None, (
+                f"{' or '.join(map(str, counts))} stamped {stamp_text(near[-1][1])} for "
+                f"{count} humans"
+            )
+        # the nearest stamp; of equal ones, the latest received
+        _, vstamp, vel = min(reversed(fit), key=lambda e: abs(e[1] - stamp))
+        return (vstamp, vel), ""
 
     def row_name(self, k: int, reading: Reading | None = None) -> str:
         """`"human 3"`: the message index of member `k` in `reading` (`"human slot k"`
@@ -344,24 +478,20 @@ class HumansSource:
         active, slots = np.zeros(K, bool), [-1] * K
         if not p.use_humans or self.latest is None:
             return Reading(pos, vel, active, _age(None, now), (), tuple(slots))
-        t, all_pos = self.latest
+        t, all_pos, stamp = self.latest
         all_vel = np.zeros_like(all_pos)
+        used: tuple[tuple[str, int | None], ...] = (("humans", stamp), ("velocities", None))
         if len(all_pos):
-            hv = self.latest_velocities
-            fresh = hv is not None and now - hv[0] <= p.source_timeout
-            if fresh and hv[1].shape == all_pos.shape:
-                all_vel = hv[1]
+            match, why = self._velocities_for(now, stamp, len(all_pos))
+            if match is None:
+                notes.append(f"humans' velocities missing ({why}): taken as standing still")
             else:
-                got = "none" if hv is None else f"{hv[1].shape[0]}"
-                got = got if hv is None or fresh else f"{got} stale"
-                notes.append(
-                    f"humans' velocities missing ({got} for {len(all_pos)} humans): "
-                    "taken as standing still"
-                )
+                used = (("humans", stamp), ("velocities", match[0]))
+                all_vel = match[1]
         dist = np.linalg.norm(all_pos - x[None, :2], axis=1)
         order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= p.sensing_range]
         if len(order) > K:
             notes.append(f"{len(order)} humans in range, rows for the nearest {K}")
         for j, i in enumerate(order[:K]):
             pos[j], vel[j], active[j], slots[j] = all_pos[i], all_vel[i], True, int(i)
-        return Reading(pos, vel, active, now - t, tuple(notes), tuple(slots))
+        return Reading(pos, vel, active, now - t, tuple(notes), tuple(slots), used)
