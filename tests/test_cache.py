@@ -97,6 +97,7 @@ def test_info_counts_what_jax_wrote_and_clear_removes_only_entries(tmp_path):
     assert _cache.info(cache).entries == 0 and _cache.clear(tmp_path / "none") == 0
 
 
+@pytest.mark.slow  # two more child processes; info/clear shows the cap is set
 def test_the_cap_evicts_the_least_recently_read_entries(tmp_path):
     """With a 6 kB cap (a small program's entry is some 2.5 kB) 8 programs leave at most
     the cap's worth on disk, the last one compiled among them."""

@@ -331,13 +331,21 @@ def test_far_redundant_rows_in_both_precisions(m):
         assert np.all(np.asarray(got.volume)[~ok] == 0.0), method
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.slow)])
-def test_a_row_on_its_offset_alone(dtype):
+@pytest.mark.parametrize(
+    ("dtype", "every_method"),
+    [
+        (jnp.float32, False),
+        pytest.param(jnp.float32, True, marks=pytest.mark.slow),
+        pytest.param(jnp.float64, True, marks=pytest.mark.slow),
+    ],
+)
+def test_a_row_on_its_offset_alone(dtype, every_method):
     """A gain below what the dtype resolves beside its offset (`||a||^2` underflows, or
     `b / ||a||` overflows) is a row on its offset alone: beside the triangle `u_1, u_2,
     -u_1 - u_2 <= 0.5` it is vacuous when `b >= 0` (every method gives the triangle's
     answer, status OK) and empties the set when `b < 0` (EMPTY, volume 0, a negative
     Chebyshev radius; the CBF-QP says infeasible) -- never the scale of a row at infinity.
+    The default tier checks exact, the ball and the QP; `every_method` all of them.
     """
     tri = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]])
     inradius = 2 * 1.125 / (3.0 + 1.5 * np.sqrt(2.0))  # 2 area / perimeter
@@ -349,11 +357,13 @@ def test_a_row_on_its_offset_alone(dtype):
         A = jnp.asarray(np.r_[tri, [[g, g]]], dtype)
         P = Polytope(A, jnp.asarray(np.r_[0.5 * np.ones(3), off], dtype))
         expected = GeometryStatus.OK if off >= 0 else GeometryStatus.EMPTY
-        for method, r in _all(P).items():
+        for method, r in (_all(P) if every_method else {}).items():
             assert int(r.status) == expected, (g, off, method)
             if off < 0:
                 assert float(r.volume) == 0.0, (g, off, method)
-        exact = float(fscbf.volume_result(P, "exact").volume)
+        r = fscbf.volume_result(P, "exact")
+        assert int(r.status) == expected, (g, off)
+        exact = float(r.volume)
         assert exact == pytest.approx(1.125 if off >= 0 else 0.0, rel=1e-6)
         ball = fscbf.chebyshev_ball(P)
         assert int(ball.status) == expected

@@ -241,6 +241,7 @@ def _feed(f, now, stamp, vel_stamp, vel=VEL):
     assert f.nominal(now, 0.2, 0.1, stamp) is None
 
 
+@pytest.mark.slow  # a compiled CommandFilter (~12 s); the source logic above is default
 def test_a_command_names_the_messages_it_used_and_what_was_missing(cf):
     f, t0, s0 = cf
     _feed(f, t0, s0, s0)
@@ -266,6 +267,7 @@ def test_a_command_names_the_messages_it_used_and_what_was_missing(cf):
     assert int(cmd.warm.steps) == steps + 1
 
 
+@pytest.mark.slow  # a compiled CommandFilter (~12 s); the source logic above is default
 def test_replayed_inputs_are_rejected_and_do_not_keep_the_robot_going(cf):
     f, t0, s0 = cf
     _feed(f, t0, s0 + 100 * MS, s0 + 100 * MS)
