@@ -89,10 +89,30 @@ def _reference(setup, tr) -> dict:
     def events(hit):
         return int(hit[0].sum() + (hit[1:] & ~hit[:-1]).sum())
 
+    # each contact's first state, classified one by one
+    xs = np.asarray(tr.x)[: k + 1]
+    vel = xs[:, 3:4] * np.column_stack([np.cos(xs[:, 2]), np.sin(xs[:, 2])])
+    active = passive = 0
+    for i, j in zip(*np.nonzero(gap < 0), strict=True):
+        if i > 0 and gap[i - 1, j] < 0:
+            continue  # not a first state
+        d = np.linalg.norm(hp[i, j] - x[i])
+        to_h = (hp[i, j] - x[i]) / d if d > 0 else np.zeros(2)  # on the robot: no direction
+        closed = 0.0
+        if i > 0:
+            closed = np.linalg.norm(x[i - 1] - hp[i - 1, j]) - np.linalg.norm(x[i] - hp[i - 1, j])
+        speed = hospital.ACTIVE_SPEED
+        if vel[i] @ to_h > speed or closed / setup.sc.dt > speed:
+            active += 1
+        else:
+            passive += 1
+
     return {
         "reached_goal": bool(at.any()),
         "collisions_walls": events(wall < r),
         "collisions_humans": events(gap < 0),
+        "collisions_humans_active": active,
+        "collisions_humans_passive": passive,
         "min_wall_clearance": min(wall.min(), hospital.CLEARANCE_CAP) - r,
         "min_human_gap": gap.min(),
         "path_length": np.sum(np.linalg.norm(np.diff(x, axis=0), axis=1)),
@@ -123,7 +143,36 @@ def test_measure_matches_brute_force_geometry() -> None:
     hp[5:9, 0] = np.asarray(tr.x)[5:9, :2]  # human 0 on the robot for 4 states
     tr2 = eqx.tree_at(lambda t: t.env.groups["humans"].positions, tr, jnp.asarray(hp))
     got2 = _numbers(_measure(hospital.batch(setup, ctrl, record=True), tr2))
-    assert got2["collisions_humans"] == _reference(setup, tr2)["collisions_humans"] >= 1
+    ref2 = _reference(setup, tr2)
+    assert got2["collisions_humans"] == ref2["collisions_humans"] >= 1
+    for key in ("collisions_humans_active", "collisions_humans_passive"):
+        assert got2[key] == ref2[key], key
+
+
+def test_the_figure_marks_contacts_by_kind(tmp_path, monkeypatch) -> None:
+    """The made-up contact of the geometry test, drawn: the legend names its kind."""
+    from fscbf import viz
+
+    setup = _setup()
+    ctrl = hospital.controller(setup, "cbf-qp")
+    tr = hospital.simulate(setup, ctrl)
+    hp = np.array(tr.env["humans"].positions)
+    hp[5:9, 0] = np.asarray(tr.x)[5:9, :2]
+    tr = eqx.tree_at(lambda t: t.env.groups["humans"].positions, tr, jnp.asarray(hp))
+    m = hospital.batch(setup, ctrl, record=True)
+    kind = np.asarray(eqx.filter_jit(hospital.contacts)(m, tr).kind)
+    got = _numbers(_measure(m, tr))
+    saved = []
+    real = viz._common._save
+    monkeypatch.setattr(viz._common, "_save", lambda f, p, dpi: (saved.append(f), real(f, p, dpi)))
+    trs = {"cbf-qp": jax.tree_util.tree_map(np.asarray, tr)}
+    snaps = {"cbf-qp": [10]}
+    viz.plot_hospital(str(tmp_path / "h.png"), setup.map, np.asarray(setup.path.points), trs,
+                      snaps, setup.goal, contacts={"cbf-qp": kind})  # fmt: skip
+    labels = {t.get_text() for t in saved[0].legends[0].get_texts()}
+    for key, label in (("active", "human contact, active"), ("passive", "human contact, passive")):
+        assert (got[f"collisions_humans_{key}"] > 0) == any(label in t for t in labels), key
+    assert got["collisions_humans"] >= 1
 
 
 @pytest.mark.slow  # the stacked scenes of several seeds, ~8 s
@@ -171,7 +220,8 @@ def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
                 np.testing.assert_allclose(
                     got[key], one[key], rtol=1e-6, err_msg=f"{name} {i} {key}"
                 )
-        table = res.controllers[name]["table"]
+        assert [b["human_speed"] for b in res.controllers[name]["by_speed"]] == [1.0]
+        table = res.controllers[name]["by_speed"][0]["table"]
         assert table["reached_goal"]["n"] == 2
 
 
@@ -254,3 +304,198 @@ def test_builtin_aws_map_runs_as_its_file(tmp_path) -> None:
     assert out["name"]["start"] == [0.0, -33.0] and out["name"]["goal"] == [-10.0, 18.0]
     assert _numbers(out["name"]) == _numbers(out["file"])
     assert out["name"]["steps"] == 80 and len(out["name"]["controllers"]) == 2
+
+
+# ---------------------------------------------------------------- contacts by fault
+
+#: robot radius + human radius of the scenario (m)
+REACH = SHORT.robot.radius + SHORT.humans.radius
+_classify = jax.jit(hospital.human_contacts)
+
+
+def _scripted(
+    heading: float,
+    robot_speed: float,
+    humans_p0: list[list[float]],
+    humans_v: list[list[float]],
+    steps: int,
+    dt: float = 0.05,
+    stop_in_contact: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A scripted run without a filter: the robot from the origin at a constant heading and
+    `robot_speed` (m/s; 0 from the first state in contact when `stop_in_contact`), the
+    humans from `humans_p0` at constant velocities `humans_v` (m/s), Euler steps of `dt`.
+    Returns the states `x: (T+1, 4)` = (p_x, p_y, psi, v) and the humans `(T+1, N, 2)`."""
+    e = np.array([np.cos(heading), np.sin(heading)])
+    p, hp, v = [np.zeros(2)], [np.asarray(humans_p0, float)], []
+    for k in range(steps + 1):
+        touching = np.any(np.linalg.norm(hp[k] - p[k], axis=1) < REACH)
+        v.append(0.0 if stop_in_contact and touching else robot_speed)
+        if k < steps:
+            p.append(p[k] + dt * v[k] * e)
+            hp.append(hp[k] + dt * np.asarray(humans_v, float))
+    x = np.column_stack([np.array(p), np.full(steps + 1, heading), np.array(v)])
+    return x, np.array(hp)
+
+
+def _contacts(x: np.ndarray, hp: np.ndarray, dt: float = 0.05, **kw: Any):
+    c = _classify(
+        jnp.asarray(x[:, :2]), hospital.robot_velocity(jnp.asarray(x)), jnp.asarray(hp),
+        REACH, dt, **kw,
+    )  # fmt: skip
+    return jax.tree_util.tree_map(np.asarray, c)
+
+
+def _kinds(c) -> tuple[int, int]:
+    """(active, passive) contacts."""
+    return int(c.active.sum()), int(c.start.sum() - c.active.sum())
+
+
+def test_a_human_walking_into_a_stopped_robot_is_passive() -> None:
+    x, hp = _scripted(0.0, 0.0, [[1.5, 0.0]], [[-1.0, 0.0]], steps=40)
+    c = _contacts(x, hp)
+    assert _kinds(c) == (0, 1)
+    k = int(np.argmax(c.start[:, 0]))  # the first state of the contact: the gap just closed
+    assert c.gap[k, 0] < 0 <= c.gap[k - 1, 0]
+    assert c.approach[k, 0] == 0 and c.closing[k, 0] == 0  # the robot did not move
+    assert np.all((c.kind == hospital.PASSIVE) == c.hit) and c.hit.sum() > 1
+
+
+def test_a_robot_driving_into_a_standing_human_is_active() -> None:
+    x, hp = _scripted(0.0, 0.26, [[1.0, 0.0]], [[0.0, 0.0]], steps=60)
+    c = _contacts(x, hp)
+    assert _kinds(c) == (1, 0)
+    k = int(np.argmax(c.start[:, 0]))
+    np.testing.assert_allclose(c.approach[k, 0], 0.26, rtol=1e-12)
+    np.testing.assert_allclose(c.closing[k, 0], 0.26, rtol=1e-12)  # straight at the human
+    assert np.all((c.kind == hospital.ACTIVE) == c.hit)
+    # the robot stops at the contact's first state: its last step closed the gap (active)
+    x, hp = _scripted(0.0, 0.26, [[1.0, 0.0]], [[0.0, 0.0]], steps=60, stop_in_contact=True)
+    c = _contacts(x, hp)
+    k = int(np.argmax(c.start[:, 0]))
+    assert _kinds(c) == (1, 0) and c.approach[k, 0] == 0 < c.closing[k, 0]
+
+
+def test_contacts_when_both_move() -> None:
+    # the robot catches up with a human walking away more slowly: the robot closed the gap
+    c = _contacts(*_scripted(0.0, 0.26, [[1.0, 0.0]], [[0.1, 0.0]], steps=50, dt=0.1), dt=0.1)
+    assert _kinds(c) == (1, 0)
+    # a human faster than the robot walks into it head on: the robot moved in too (active)
+    assert _kinds(_contacts(*_scripted(0.0, 0.26, [[2.0, 0.0]], [[-1.0, 0.0]], 40))) == (1, 0)
+    # the robot backs away and a faster human catches it up (passive)
+    assert _kinds(_contacts(*_scripted(np.pi, 0.2, [[1.5, 0.0]], [[-1.0, 0.0]], 60))) == (0, 1)
+    # a robot creeping in below the threshold is standing; a lower threshold says active
+    creep = _scripted(0.0, 0.01, [[1.5, 0.0]], [[-1.0, 0.0]], steps=40)
+    assert _kinds(_contacts(*creep)) == (0, 1)
+    assert _kinds(_contacts(*creep, threshold=0.005)) == (1, 0)
+    # two humans in one run: one walks into the robot from behind, the robot drives into
+    # the other; states not counted (after the goal, say) have no contacts
+    x, hp = _scripted(0.0, 0.26, [[-1.5, 0.0], [1.2, 0.3]], [[1.0, 0.0], [0.0, 0.0]], 90)
+    c = _contacts(x, hp)
+    assert _kinds(c) == (1, 1)
+    assert not c.active[:, 0].any() and c.active[:, 1].sum() == 1
+    k1 = int(np.argmax(c.start[:, 1]))
+    c = _contacts(x, hp, counted=jnp.arange(91) < k1)
+    assert _kinds(c) == (0, 1) and not c.hit[k1:, 1].any()
+
+
+def test_contacts_vmap_over_runs() -> None:
+    runs = [_scripted(0.0, v, [[1.5, 0.0]], [[-1.0 + v, 0.0]], 40) for v in (0.0, 0.26)]
+    x = jnp.stack([jnp.asarray(r[0]) for r in runs])
+    hp = jnp.stack([jnp.asarray(r[1]) for r in runs])
+    batched = jax.jit(jax.vmap(hospital.human_contacts, in_axes=(0, 0, 0, None, None)))
+    got = batched(x[..., :2], hospital.robot_velocity(x), hp, REACH, 0.05)
+    for i, r in enumerate(runs):
+        one = _contacts(*r)
+        for a, b in zip(got, one, strict=True):
+            np.testing.assert_array_equal(np.asarray(a[i]), b)
+    assert [_kinds(_contacts(*r)) for r in runs] == [(0, 1), (1, 0)]
+
+
+# ---------------------------------------------------------------- human speed, robot limit
+
+
+def test_human_speed_reaches_the_humans() -> None:
+    """A scene at another human speed keeps the routes and starts; its humans walk at that
+    speed (the walkers' own steps, no filter) and the initial scene is the one `build`
+    makes at that speed."""
+    setup = _setup()
+    same = hospital.with_human_speed(setup, SHORT.humans.desired_speed)
+    for name in setup.env.names:
+        np.testing.assert_array_equal(same.env[name].positions, setup.env[name].positions)
+        np.testing.assert_array_equal(same.env[name].velocities, setup.env[name].velocities)
+    mean_speed = {}
+    for v in (0.3, 1.3):
+        s = hospital.with_human_speed(setup, v)
+        assert s.sc.humans.desired_speed == v
+        np.testing.assert_array_equal(s.scene.walkers.routes, setup.scene.walkers.routes)
+        np.testing.assert_array_equal(s.env["humans"].positions, setup.env["humans"].positions)
+        w = s.scene.walkers
+
+        def walk(env, _, w=w):
+            env = w.step(0.0, env, setup.x0, jnp.zeros(2), 0.1)
+            return env, jnp.linalg.norm(env["humans"].velocities, axis=-1)
+
+        _, speeds = jax.lax.scan(walk, s.env, None, length=30)
+        mean_speed[v] = float(jnp.mean(speeds))
+        cap = SHORT.social_force.max_speed_factor * v
+        assert float(jnp.max(speeds)) <= cap + 1e-9
+    assert mean_speed[0.3] < 0.3 * SHORT.social_force.max_speed_factor < mean_speed[1.3]
+    with pytest.raises(ValueError, match="speed"):
+        hospital.with_human_speed(setup, 0.0)
+    for bad in ([], [0.5, 0.5], [0.5, -1.0], [float("nan")], ["fast"]):
+        with pytest.raises(ValueError, match="human_speeds"):
+            hospital_compare.speeds(bad)
+
+
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [
+        (["run", "--max-speed", "0"], "--max-speed"),
+        (["run", "--human-speed", "nan"], "--human-speed"),
+        (["compare", "--max-speed", "-0.1"], "--max-speed"),
+        (["compare", "--human-speed", "0.5,fast"], "--human-speed"),
+        (["compare", "--human-speed", "0.5,0"], "--human-speed"),
+        (["compare", "--human-speed", "0.5,0.5"], "--human-speed"),
+        (["compare", "--human-speed", ""], "--human-speed"),
+    ],
+)
+def test_bad_speeds_are_named_before_computing(tmp_path, args, option) -> None:
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["hospital", *args, "--out", str(out)], env={"COLUMNS": "200"})
+    assert r.exit_code == 2 and option in r.output and "Traceback" not in r.output, r.output
+    assert not out.exists()
+
+
+@pytest.mark.slow  # one batched sweep of 4 short scenes (~12 s)
+def test_compare_by_human_speed(tmp_path) -> None:
+    """2 seeds x 2 human speeds, 10 steps: a summary row per speed and controller, a table
+    per speed, every run tagged with its seed and speed; the speed reaches the humans (a
+    seed's run differs between the speeds) and the robot's limit is the one given."""
+    sc = SHORT.replace(horizon=1.0, robot={"max_speed": 0.2})
+    cbf = ("cbf-qp",)
+    res = hospital_compare.compare(
+        sc, tmp_path, runs=2, seed=0, chunk=4, controllers=cbf, human_speeds=(0.3, 1.3)
+    )
+    on_disk = json.loads((tmp_path / "compare.json").read_text())
+    assert on_disk["human_speeds"] == [0.3, 1.3] and on_disk["max_speed"] == 0.2
+    assert on_disk["active_speed"] == hospital.ACTIVE_SPEED
+    rows = res.rows()
+    assert [(r["human_speed"], r["controller"]) for r in rows] == [(0.3, "cbf-qp"), (1.3, "cbf-qp")]
+    for r in rows:
+        assert r["reached_goal"]["n"] == 2 and r["min_human_gap"]["n"] == 2
+        assert {m for m, _, _ in hospital_compare.SPEED_COLUMNS} <= r.keys()
+    entry = on_disk["controllers"]["cbf-qp"]
+    assert [b["human_speed"] for b in entry["by_speed"]] == [0.3, 1.3]
+    runs = entry["runs"]
+    assert [(r["seed"], r["human_speed"]) for r in runs] == [(0, 0.3), (1, 0.3), (0, 1.3), (1, 1.3)]
+    for r in runs:
+        assert (
+            r["collisions_humans_active"] + r["collisions_humans_passive"]
+            == (r["collisions_humans"])
+        )
+        assert r["path_length"] <= 0.2 * 1.0 + 1e-9  # the robot's limit: 0.2 m/s for 1 s
+    assert runs[1]["min_human_gap"] != runs[3]["min_human_gap"]  # seed 1 at 0.3 vs 1.3 m/s
+    md = (tmp_path / "compare.md").read_text()
+    assert "## By human speed" in md and "## Humans at 0.3 m/s" in md and "## Humans at 1.3" in md
+    assert hospital_compare.HospitalComparison.load(tmp_path) == res

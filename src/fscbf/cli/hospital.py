@@ -12,7 +12,7 @@ from rich.table import Table
 from ..controllers import CONTROLLERS
 from ..navigation import MapError, PlanningError
 from ..studies import HospitalScenario, hospital
-from ..studies.hospital_compare import compare
+from ..studies.hospital_compare import compare, speeds
 from ._common import console, fail, guarded, scenario, x64
 from ._options import Address, Backend, Controllers, Method, Out, Resume, kinds
 
@@ -29,6 +29,8 @@ OPTIONS = {
     "map.start": "--start",
     "map.goal": "--goal",
     "humans.count": "--humans",
+    "humans.desired_speed": "--human-speed",
+    "robot.max_speed": "--max-speed",
     "fs.method": "--method",
 }
 
@@ -54,6 +56,35 @@ Humans = Annotated[
     int | None, typer.Option(help="Number of walking humans.", show_default="the scenario's")
 ]
 Dt = Annotated[float | None, typer.Option(help="Time step (s).", show_default="the scenario's")]
+MaxSpeed = Annotated[
+    float | None,
+    typer.Option(
+        metavar="M/S",
+        help="The robot's speed limit (m/s; the speed CBFs, the nominal's cap and the default"
+        " horizon).",
+        show_default="the scenario's: 0.26, turtlebot3 waffle",
+    ),
+]
+HumanSpeed = Annotated[
+    float | None,
+    typer.Option(
+        metavar="M/S",
+        help="The humans' desired speed (m/s; the social force's v0, capped at"
+        " max_speed_factor times it).",
+        show_default="the scenario's",
+    ),
+]
+HumanSpeeds = Annotated[
+    str | None,
+    typer.Option(
+        "--human-speed",
+        metavar="V1,V2,...",
+        help="The humans' desired speeds (m/s, comma-separated, e.g. 0.3,0.5,0.8,1.0,1.3):"
+        " every seed at every speed, the rest of the scene unchanged; a table per speed and"
+        " a summary by speed.",
+        show_default="the scenario's",
+    ),
+]
 Horizon = Annotated[
     float | None,
     typer.Option(help="Simulated time (s); default 2x the planned length / max speed."),
@@ -77,6 +108,8 @@ def _scenario(
     method: str | None,
     dt: float | None,
     horizon: float | None,
+    max_speed: float | None = None,
+    human_speed: float | None = None,
 ) -> HospitalScenario:
     return scenario(
         HospitalScenario,
@@ -89,9 +122,20 @@ def _scenario(
             "start": None if start is None else list(start),
             "goal": None if goal is None else list(goal),
         },
-        humans={"count": humans},
+        humans={"count": humans, "desired_speed": human_speed},
+        robot={"max_speed": max_speed},
         fs={"method": method},
     )
+
+
+def _speeds(value: str | None) -> tuple[float, ...] | None:
+    """`--human-speed V1,V2,...` as speeds (m/s), a usage error naming the option."""
+    if value is None:
+        return None
+    try:
+        return speeds([v.strip() for v in value.split(",")], "--human-speed")
+    except ValueError as err:
+        raise fail("--human-speed", str(err).replace("`--human-speed`: ", "")) from None
 
 
 def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
@@ -112,6 +156,8 @@ def hospital_run(
     start: Point = None,
     goal: Point = None,
     humans: Humans = None,
+    human_speed: HumanSpeed = None,
+    max_speed: MaxSpeed = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the humans' routes.")] = 0,
     controller: Controllers = "both",
     method: Method = None,
@@ -121,8 +167,12 @@ def hospital_run(
     scenario_file: ScenarioFile = None,
 ) -> None:
     """One scene per controller: Fig. 2b-like figure, volume over time, animations and
-    metrics.json (collisions by true geometry, infeasible steps, time to goal)."""
-    sc = _scenario(scenario_file, map_source, start, goal, humans, method, dt, horizon)
+    metrics.json (collisions by true geometry, active and passive, infeasible steps, time
+    to goal)."""
+    sc = _scenario(
+        scenario_file, map_source, start, goal, humans, method, dt, horizon, max_speed,
+        human_speed,
+    )  # fmt: skip
     x64(True)
     res = _call(
         hospital.run, sc, out, controllers=kinds(controller), seed=seed, animate=animate,
@@ -134,6 +184,8 @@ def hospital_run(
         "infeasible_steps",
         "first_infeasible_time",
         "collisions_humans",
+        "collisions_humans_active",
+        "collisions_humans_passive",
         "collisions_walls",
         "min_human_gap",
         "min_wall_clearance",
@@ -162,6 +214,8 @@ def hospital_compare(
     start: Point = None,
     goal: Point = None,
     humans: Humans = None,
+    human_speed: HumanSpeeds = None,
+    max_speed: MaxSpeed = None,
     method: Method = None,
     dt: Dt = None,
     horizon: Horizon = None,
@@ -173,15 +227,19 @@ def hospital_compare(
     address: Address = None,
     resume: Resume = False,
 ) -> None:
-    """Both controllers over R seeds (the sweep module): the metrics table (mean, spread,
-    counts) as compare.json and compare.md. Finished batches wait in OUT/.chunks/ until
-    then (--resume continues an interrupted run)."""
+    """Both controllers over R seeds (the sweep module), at each --human-speed: the metrics
+    tables (mean, spread, counts; human contacts active and passive) as compare.json and
+    compare.md. Finished batches wait in OUT/.chunks/ until then (--resume continues an
+    interrupted run)."""
     from rich.progress import Progress
 
     from ..sim import check_backend
 
     check_backend(backend, address)
-    sc = _scenario(scenario_file, map_source, start, goal, humans, method, dt, horizon)
+    v_h = _speeds(human_speed)
+    sc = _scenario(
+        scenario_file, map_source, start, goal, humans, method, dt, horizon, max_speed
+    )  # fmt: skip
     x64(True)
     with Progress(console=console) as bar:
         tasks: dict[str, Any] = {}
@@ -194,7 +252,7 @@ def hospital_compare(
 
         res = _call(
             compare, sc, out, runs=runs, seed=seed, chunk=chunk, progress=tick,
-            backend=backend, address=address, resume=resume,
+            backend=backend, address=address, resume=resume, human_speeds=v_h,
         )  # fmt: skip
     console.print(res.to_markdown())
     console.print(f"wrote {out / res.JSON}, {out / res.MARKDOWN}")

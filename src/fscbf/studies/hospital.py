@@ -9,7 +9,11 @@ module wires the library together:
   the :class:`Scene` (the humans walk, the range sensor re-casts the 12 rays, the route
   advances, humans within sensing range switch their rows on);
 - :func:`measure` scores a trajectory by true geometry (robot disc vs occupied cells and
-  human discs, not barrier values);
+  human discs, not barrier values), each human contact classified by fault
+  (:func:`human_contacts`: `active` when the robot moved in, `passive` when the human
+  walked into it);
+- :func:`with_human_speed` is a scene with the humans at another desired speed (the same
+  routes and starts), for the speed sweep of :mod:`fscbf.studies.hospital_compare`;
 - :func:`batch` and :func:`one_run` are one rollout (of one scene, or of run `i` of
   stacked scenes: the :class:`~fscbf.studies.Study` pieces that
   :mod:`fscbf.studies.hospital_compare` sweeps over seeds);
@@ -74,25 +78,38 @@ from ._study import (
 )
 
 __all__ = [
+    "ACTIVE_SPEED",
     "Batch",
+    "Contacts",
     "HospitalRun",
     "Scene",
     "SceneResult",
     "Setup",
     "batch",
     "build",
+    "contacts",
     "controller",
     "header",
+    "human_contacts",
     "load_floor",
     "measure",
     "one_run",
+    "robot_velocity",
     "run",
     "simulate",
+    "with_human_speed",
 ]
 
 #: true-geometry clearances are exact up to this distance (m) and capped there
 CLEARANCE_CAP = 1.0
 HUMANS, HITS = "humans", "hits"
+#: (m/s) a human contact is `active` when the robot approached the human faster than this
+#: at the contact's first state, or its own last step closed the gap at this mean rate
+#: (:func:`human_contacts`); below it the robot counts as standing (a braking robot's
+#: residual creep, round-off)
+ACTIVE_SPEED = 0.02
+#: :attr:`Contacts.kind` values: no contact, a passive one, an active one
+NO_CONTACT, PASSIVE, ACTIVE = 0, 1, 2
 
 
 class Scene(eqx.Module):
@@ -229,6 +246,24 @@ def build(
     return Setup(sc, grid, path, dyn, cbfs, scene, env, x0, nominal, goal_p, horizon, steps, seed)
 
 
+def with_human_speed(setup: Setup, speed: float) -> Setup:
+    """The scene of `setup` with the humans' desired speed (the social force's `v^0`, m/s;
+    their speed cap `max_speed_factor * speed` with it) set to `speed`: the same routes,
+    starts and everything else, the humans starting at `speed` towards their first
+    target as :func:`build` starts them (`build(sc.replace(humans={"desired_speed":
+    speed}), seed=...)` without planning the routes again: the seed's draws do not
+    depend on the speed). The scenario in the result says the new speed."""
+    speed = float(speed)
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"`speed` must be a finite number > 0 (m/s); got {speed!r}.")
+    w = setup.scene.walkers
+    w = eqx.tree_at(lambda a: a.desired_speed, w, jnp.full_like(w.desired_speed, speed))
+    scene = eqx.tree_at(lambda a: a.walkers, setup.scene, w)
+    env = scene.observe(w.initial_env(), setup.x0)
+    sc = setup.sc.replace(humans={"desired_speed": speed})
+    return setup._replace(sc=sc, scene=scene, env=env)
+
+
 def controller(
     setup: Setup, name: str, *, method: str | None = None, alpha_v: float | None = None
 ) -> CBFQP | FSCBFQP:
@@ -266,6 +301,7 @@ class Batch(eqx.Module):
     steps: int = eqx.field(static=True)
     on_infeasible: str = eqx.field(static=True)
     record: bool = eqx.field(static=True)
+    active_speed: float = ACTIVE_SPEED
 
 
 def batch(setup: Setup, ctrl: AbstractFilter, record: bool = False) -> Batch:
@@ -326,10 +362,138 @@ def simulate(setup: Setup, ctrl: AbstractFilter) -> Trajectory:
     return eqx.filter_jit(_simulate)(batch(setup, ctrl, record=True))
 
 
+def _starts(hit: Array) -> Array:
+    """The first states of the contacts along axis 0 (`hit: (T+1, ...)` bool, same shape)."""
+    return jnp.concatenate([hit[:1], hit[1:] & ~hit[:-1]], axis=0)
+
+
 def _events(hit: Array) -> Array:
     """Number of entries into contact along axis 0 (`hit: (T+1, ...)` bool)."""
-    starts = jnp.concatenate([hit[:1], hit[1:] & ~hit[:-1]], axis=0)
-    return jnp.sum(starts)
+    return jnp.sum(_starts(hit))
+
+
+class Contacts(NamedTuple):
+    """The robot's contacts with the humans over one run (:func:`human_contacts`), per
+    state `k` (`T+1`) and human `j` (`N`):
+
+    - `gap: (T+1, N)` (m), disc to disc;
+    - `hit: (T+1, N)` bool, in contact (and counted);
+    - `start: (T+1, N)` bool, the first state of a contact;
+    - `approach: (T+1, N)` (m/s), the robot's velocity along the line to the human;
+    - `closing: (T+1, N)` (m/s), the gap the robot's own last step closed, per second;
+    - `active: (T+1, N)` bool, a contact's first state classified active (`start` and not
+      `active`: passive);
+    - `kind: (T+1, N)` int, every state in contact labelled with its contact's kind
+      (:data:`PASSIVE` or :data:`ACTIVE`; :data:`NO_CONTACT` out of contact).
+    """
+
+    gap: Array
+    hit: Array
+    start: Array
+    approach: Array
+    closing: Array
+    active: Array
+    kind: Array
+
+
+def human_contacts(
+    p: Array,
+    v: Array,
+    hp: Array,
+    reach: float | Array,
+    dt: float | Array,
+    counted: Array | None = None,
+    *,
+    threshold: float | Array = ACTIVE_SPEED,
+) -> Contacts:
+    r"""Each contact between the robot and a human, and whose motion made it.
+
+    **Inputs:** the robot's positions `p: (T+1, 2)` (m) and velocities `v: (T+1, 2)`
+    (m/s) at the states `k = 0..T` (:func:`robot_velocity`), the humans' positions
+    `hp: (T+1, N, 2)` (m) at the same states, `reach` = robot radius + human radius (m),
+    the step `dt` (s), `counted: (T+1,)` bool, the states that count (default all;
+    :func:`measure`: up to the state that reaches the goal) and the speed `threshold`
+    (m/s, default :data:`ACTIVE_SPEED`).
+
+    **Contact** (as :func:`measure` counts `collisions_humans`): the discs overlap,
+    $g_{kj} = \lVert p_k - h_{kj} \rVert - \text{reach} < 0$, at a counted state `k`;
+    one contact is a maximal run of consecutive states in contact with the same human.
+    Its **first step** is the state `k` that enters it: in contact at `k` and not at
+    `k - 1` (or `k = 0`).
+
+    **Fault**, decided at the first step `k` of each contact with human `j`, from the
+    unit vector $e_{kj} = (h_{kj} - p_k) / \lVert h_{kj} - p_k \rVert$ (0 where the
+    centres coincide):
+
+    - the robot's approach speed $a_{kj} = v_k \cdot e_{kj}$ (m/s);
+    - the gap its own last step closed, the human held where it was,
+      $c_{kj} = (\lVert p_{k-1} - h_{k-1,j} \rVert - \lVert p_k - h_{k-1,j} \rVert) /
+      \Delta t$ (m/s; $c_{0j} = 0$: no step before the first state; by the triangle
+      inequality $|c_{kj}| \le \lVert p_k - p_{k-1} \rVert / \Delta t$, the robot's own
+      mean speed over the step);
+    - **active** when $a_{kj} >$ `threshold` or $c_{kj} >$ `threshold` (the robot moves
+      towards the human, or its motion closed the gap), **passive** otherwise (the robot
+      stood, crept below the threshold or moved away, and the human walked in).
+
+    The contacts' first steps are split, `start = active | passive`, so the numbers of
+    active and passive contacts add up to :func:`measure`'s `collisions_humans`.
+    Elementwise array code: jit- and vmap-friendly.
+
+    **Returns:** :class:`Contacts`.
+    """
+    steps = p.shape[0]
+    counted = jnp.ones(steps, dtype=bool) if counted is None else counted
+    d = hp - p[:, None, :]  # (T+1, N, 2), robot to human
+    dist = jnp.sqrt(jnp.sum(d**2, axis=-1))
+    gap = dist - reach
+    hit = (gap < 0) & counted[:, None]
+    start = _starts(hit)
+    safe = jnp.where(dist > 0, dist, 1.0)
+    e = jnp.where((dist > 0)[..., None], d / safe[..., None], 0.0)
+    approach = jnp.sum(v[:, None, :] * e, axis=-1)
+    before = jnp.sqrt(jnp.sum((hp[:-1] - p[:-1, None, :]) ** 2, axis=-1))
+    after = jnp.sqrt(jnp.sum((hp[:-1] - p[1:, None, :]) ** 2, axis=-1))
+    closing = jnp.concatenate([jnp.zeros_like(gap[:1]), (before - after) / dt], axis=0)
+    active = start & ((approach > threshold) | (closing > threshold))
+    # every state in contact takes the kind of its contact's first state (the latest start)
+    k = jnp.arange(steps)[:, None]
+    first = jax.lax.cummax(jnp.where(start, k, 0), axis=0)
+    was_active = jnp.take_along_axis(active, first, axis=0)
+    kind = jnp.where(hit, jnp.where(was_active, ACTIVE, PASSIVE), NO_CONTACT)
+    return Contacts(gap, hit, start, approach, closing, active, kind)
+
+
+def robot_velocity(x: Array) -> Array:
+    r"""`(..., 2)` (m/s): the dynamic unicycle's velocity $v (\cos\psi, \sin\psi)$ at
+    the states `x: (..., 4)` = `(p_x, p_y, psi, v)`."""
+    return x[..., 3:4] * jnp.stack([jnp.cos(x[..., 2]), jnp.sin(x[..., 2])], axis=-1)
+
+
+def _goal_index(m: Batch, p: Array) -> tuple[Array, Array, Array]:
+    """`(distance to the goal (T+1,), reached, k_goal)`: the first state within
+    `goal_tolerance`, else `T`."""
+    steps = p.shape[0] - 1
+    dgoal = jnp.sqrt(jnp.sum((p - m.goal[None]) ** 2, axis=-1))
+    at_goal = dgoal <= m.goal_tolerance
+    reached = jnp.any(at_goal)
+    return dgoal, reached, jnp.where(reached, jnp.argmax(at_goal), steps)
+
+
+def contacts(m: Batch, tr: Trajectory) -> Contacts:
+    """The run's human contacts (:func:`human_contacts`) as :func:`measure` counts them: up
+    to the state that reaches the goal, the threshold `m.active_speed`."""
+    p = tr.x[:, :2]
+    _, _, k_goal = _goal_index(m, p)
+    upto = jnp.arange(p.shape[0]) <= k_goal
+    return human_contacts(
+        p,
+        robot_velocity(tr.x),
+        tr.env[HUMANS].positions,
+        m.robot_radius + m.human_radius,
+        m.dt,
+        upto,
+        threshold=m.active_speed,
+    )
 
 
 def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
@@ -342,7 +506,10 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
       NaN if none), `fallback_steps` (steps that applied the policy's command);
     - `collisions_walls`, `collisions_humans`: entries of the robot disc into an occupied
       cell's square, or into a human's disc (robot radius + human radius), each counted
-      once per contact; `collision_steps_walls`, `collision_steps_humans`: states in contact;
+      once per contact; `collisions_humans_active`, `collisions_humans_passive`: the
+      human contacts by fault at their first state (:func:`human_contacts`, threshold
+      `m.active_speed`; they add up to `collisions_humans`); `collision_steps_walls`,
+      `collision_steps_humans`: states in contact;
     - `min_wall_clearance` (m, robot edge to the nearest occupied cell, exact up to
       `CLEARANCE_CAP` - radius and capped there; negative in contact),
       `min_human_gap` (m, disc to disc);
@@ -350,17 +517,14 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
     """
     p = tr.x[:, :2]
     steps = tr.status.shape[0]
-    dgoal = jnp.sqrt(jnp.sum((p - m.goal[None]) ** 2, axis=-1))
-    at_goal = dgoal <= m.goal_tolerance
-    reached = jnp.any(at_goal)
-    k_goal = jnp.where(reached, jnp.argmax(at_goal), steps)
+    dgoal, reached, k_goal = _goal_index(m, p)
     upto = jnp.arange(steps + 1) <= k_goal
     counted = jnp.arange(steps) < k_goal
     clear = clearance(m.occupied, m.resolution, m.origin, p, max_distance=CLEARANCE_CAP)
     wall_hit = (clear < m.robot_radius) & upto
-    hp = tr.env[HUMANS].positions
-    gap = jnp.sqrt(jnp.sum((p[:, None, :] - hp) ** 2, axis=-1)) - (m.robot_radius + m.human_radius)
-    human_hit = (gap < 0) & upto[:, None]
+    touch = contacts(m, tr)
+    gap, human_hit = touch.gap, touch.hit
+    n_active = jnp.sum(touch.active)
     bad = (tr.status != StepStatus.SOLVED) & counted
     first_bad = jnp.argmax(bad)
     vol = jnp.where(counted & jnp.isfinite(tr.fs.volume), tr.fs.volume, jnp.inf)
@@ -377,6 +541,8 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
         "fallback_steps": jnp.sum((tr.applied != Applied.FILTER) & counted),
         "collisions_walls": _events(wall_hit),
         "collisions_humans": _events(human_hit),
+        "collisions_humans_active": n_active,
+        "collisions_humans_passive": jnp.sum(touch.start) - n_active,
         "collision_steps_walls": jnp.sum(wall_hit),
         "collision_steps_humans": jnp.sum(jnp.any(human_hit, axis=1)),
         "min_wall_clearance": jnp.min(jnp.where(upto, clear, jnp.inf)) - m.robot_radius,
@@ -386,6 +552,7 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
 
 
 _measure = eqx.filter_jit(measure)
+_contacts = eqx.filter_jit(contacts)
 
 
 def _every(values: np.ndarray, t: np.ndarray, n: int = 400) -> dict[str, list]:
@@ -399,7 +566,8 @@ def _every(values: np.ndarray, t: np.ndarray, n: int = 400) -> dict[str, list]:
 
 def header(setup: Setup) -> dict[str, Any]:
     """What every result file says of the scene: the scenario's name, the map, the start
-    and goal (m), the planned length (m) and the number of humans."""
+    and goal (m), the planned length (m), the number of humans, the robot's speed limit
+    (m/s) and the contacts' active-speed threshold (m/s, :data:`ACTIVE_SPEED`)."""
     sc = setup.sc
     return {
         "scenario": sc.name,
@@ -408,13 +576,17 @@ def header(setup: Setup) -> dict[str, Any]:
         "goal": tuple(setup.goal.tolist()),
         "planned_length_m": float(setup.path.length),
         "humans": setup.scene.walkers.size,
+        "max_speed": float(sc.robot.max_speed),
+        "active_speed": ACTIVE_SPEED,
     }
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class SceneResult(Result):
     """A hospital result's scene, as :func:`header` says it: the scenario's name, the
-    map, the `start` and `goal` (m), the planned length (m) and the number of humans."""
+    map, the `start` and `goal` (m), the planned length (m), the number of humans, the
+    robot's speed limit `max_speed` (m/s) and the `active_speed` threshold (m/s) that
+    splits the human contacts into active and passive (:func:`human_contacts`)."""
 
     scenario: str
     map: str
@@ -422,12 +594,15 @@ class SceneResult(Result):
     goal: tuple[float, float]
     planned_length_m: float
     humans: int
+    max_speed: float
+    active_speed: float
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class HospitalRun(SceneResult):
-    """`fscbf hospital run`: the scene (:class:`SceneResult`), the humans' `seed`, the
-    step `dt` (s), `horizon` (s) and `steps`, the infeasible-step policy, and per filter
+    """`fscbf hospital run`: the scene (:class:`SceneResult`), the humans' `seed` and
+    desired speed `human_speed` (m/s), the step `dt` (s), `horizon` (s) and `steps`, the
+    infeasible-step policy, and per filter
     its metrics (those of :func:`measure`, `end`, compile and wall times, wall time per
     simulated second, the FS settings, and the feasible volume over time:
     `volume_exact`, `volume_estimate`); the figures' paths."""
@@ -435,6 +610,7 @@ class HospitalRun(SceneResult):
     JSON = "metrics.json"
 
     seed: int
+    human_speed: float
     dt: float
     horizon: float
     steps: int
@@ -446,6 +622,10 @@ class HospitalRun(SceneResult):
         names = list(self.controllers)
         lines = [
             f"# Hospital run (fscbf): {self.map}, {self.humans} humans, seed {self.seed}",
+            "",
+            f"Humans at {self.human_speed:g} m/s, robot limit {self.max_speed:g} m/s; a human"
+            f" contact is active when the robot approached faster than {self.active_speed:g}"
+            " m/s at its first state, or its own last step closed the gap at that rate.",
             "",
             "| metric | " + " | ".join(CONTROLLERS[n].label for n in names) + " |",
             "|---|" + "---|" * len(names),
@@ -480,6 +660,7 @@ def run(
     say(f"planned {float(setup.path.length):.1f} m, horizon {setup.horizon:.1f} s")
     runs: dict[str, dict[str, Any]] = {}
     trajs: dict[str, Any] = {}
+    touches: dict[str, Contacts] = {}
     for name in controllers:
         checkpoint(setup)  # a Ctrl-C under the CLI stops between rollouts
         ctrl = controller(setup, name)
@@ -491,6 +672,7 @@ def run(
         jax.block_until_ready(tr.x)
         t2 = time.perf_counter()
         d = scalars(_measure(m, tr))
+        touches[name] = jax.tree_util.tree_map(np.asarray, _contacts(m, tr))
         d["end"] = (
             "horizon"
             if int(tr.steps_run) == setup.steps
@@ -511,6 +693,8 @@ def run(
         say(
             f"{name}: reached_goal={d['reached_goal']} infeasible_steps={d['infeasible_steps']}"
             f" collisions humans/walls={d['collisions_humans']}/{d['collisions_walls']}"
+            f" (humans active/passive {d['collisions_humans_active']}/"
+            f"{d['collisions_humans_passive']})"
             f" ({d['wall_s_per_sim_s']:.3f} s wall per s simulated)"
         )
     planned = np.asarray(setup.path.points)
@@ -532,6 +716,7 @@ def run(
     result = HospitalRun(
         **header(setup),
         seed=setup.seed,
+        human_speed=float(sc.humans.desired_speed),
         dt=sc.dt,
         horizon=setup.horizon,
         steps=setup.steps,
@@ -549,6 +734,7 @@ def run(
             snaps,
             setup.goal,
             robot_radius=sc.robot.radius,
+            contacts={n: c.kind for n, c in touches.items()},
         )
         failures = {
             n: float(d["first_infeasible_time"])
@@ -564,6 +750,7 @@ def run(
         viz.animate_hospital(
             path, setup.map, planned, tr, setup.goal, title=CONTROLLERS[name].label,
             controller=name, robot_radius=sc.robot.radius, human_radius=sc.humans.radius,
+            contacts=touches[name].kind,
         )  # fmt: skip
 
     result.write(out, figures)

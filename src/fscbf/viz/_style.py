@@ -34,6 +34,24 @@ SYMBOL: dict[str, dict[str, Any]] = {
     "input_row": {"color": "0.15", "ls": "-", "lw": 0.7},
     "conflict_row": {"color": "tab:red", "ls": "-", "lw": 2.0},
     "time_mark": {"marker": "o", "ms": 3.5, "ls": "none"},
+    # the first state of a human contact, by fault (fscbf.studies.hospital.human_contacts)
+    "contact_active": {
+        "marker": "^",
+        "color": "tab:red",
+        "mec": "k",
+        "ms": 8,
+        "ls": "none",
+        "zorder": 7,
+    },
+    "contact_passive": {
+        "marker": "o",
+        "mfc": "none",
+        "mec": "tab:purple",
+        "mew": 1.8,
+        "ms": 8,
+        "ls": "none",
+        "zorder": 7,
+    },
 }
 
 #: axis labels, with units
@@ -86,7 +104,8 @@ def time_marks(
 
 def proxies(*kinds: str) -> list[Any]:
     """Legend handles for the scene's symbols (`"start"`, `"goal"`, `"failure"`,
-    `"human"`, `"zone"`, `"time"`), so every legend names them the same way."""
+    `"human"`, `"zone"`, `"time"`, `"contact_active"`, `"contact_passive"`), so every
+    legend names them the same way."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -97,6 +116,8 @@ def proxies(*kinds: str) -> list[Any]:
         "human": "humans (start dot, path)",
         "zone": "prohibited zone",
         "time": "every 1 s along a path",
+        "contact_active": "human contact, active (the robot moved in)",
+        "contact_passive": "human contact, passive (the human walked in)",
     }
     out = []
     for k in kinds:

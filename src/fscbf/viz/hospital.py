@@ -22,6 +22,17 @@ from ._style import SYMBOL, controller_style, label_axes, proxies
 
 __all__ = ["animate_hospital", "plot_hospital"]
 
+#: the contact kinds of :attr:`fscbf.studies.hospital.Contacts.kind`
+NO_CONTACT, PASSIVE, ACTIVE = 0, 1, 2
+
+
+def _first_states(kind: np.ndarray) -> np.ndarray:
+    """`kind: (T+1, N)` contact kinds -> the same, kept only at each contact's first state
+    (a contact is a maximal run of states in contact with one human)."""
+    kind = np.asarray(kind)
+    prev = np.concatenate([np.zeros_like(kind[:1]), kind[:-1]], axis=0)
+    return np.where(prev == NO_CONTACT, kind, NO_CONTACT)
+
 
 def _map_image(ax: Any, grid: Any) -> None:
     """An occupancy map as the background: free white, occupied black, unknown grey."""
@@ -50,17 +61,22 @@ def plot_hospital(
     goal: Sequence[float],
     *,
     robot_radius: float = 0.18,
+    contacts: dict[str, np.ndarray] | None = None,
 ) -> None:
     """Paper Fig. 2b-like: one panel per controller (`{registry name: Trajectory}` with
     `env` recorded: groups `"humans"` and `"hits"`), each with the map, the planned path
     (green), the driven path, the humans' tracks (blue) and, at the step indices
     `snapshots[name]`, the robot and its active ray hits, the nearest obstacle points (red).
-    Orange crosses mark steps where the filter was infeasible."""
+    Orange crosses mark steps where the filter was infeasible. `contacts[name]: (T+1, N)`
+    int, the human contacts' kinds per state and human
+    (:attr:`fscbf.studies.hospital.Contacts.kind`): the robot's position at each contact's
+    first state is marked by kind (active: red triangle, passive: purple ring)."""
     plt = _plt()
     n = len(trajs)
     occ = np.asarray(grid.occupied)
     aspect = occ.shape[0] / occ.shape[1]
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, min(4.2 * aspect, 9) + 0.6), squeeze=False)
+    marked: set[str] = set()
     for ax, (name, tr) in zip(axes[0], trajs.items(), strict=True):
         _map_image(ax, grid)
         ax.plot(planned[:, 0], planned[:, 1], "-", color="tab:green", lw=1.2, label="planned")
@@ -74,6 +90,12 @@ def plot_hospital(
         if len(bad):
             ax.plot(x[bad, 0], x[bad, 1], "x", color="tab:orange", ms=4, label="infeasible steps")
             ax.plot(*x[bad[0], :2], color=col, **SYMBOL["failure"])
+        if contacts is not None and name in contacts:
+            for kind, label in ((ACTIVE, "contact_active"), (PASSIVE, "contact_passive")):
+                k = np.unique(np.nonzero(_first_states(contacts[name]) == kind)[0])
+                if len(k):
+                    ax.plot(x[k, 0], x[k, 1], **SYMBOL[label])
+                    marked.add(label)
         hits = np.asarray(tr.env["hits"].positions)
         act = np.asarray(tr.env["hits"].active)
         for i, k in enumerate(snapshots[name]):
@@ -103,7 +125,8 @@ def plot_hospital(
             seen.setdefault(key, h)
     for key, h in seen.items():
         h.set_label(key)
-    handles = [*seen.values(), humans, *proxies("failure")]
+    kinds = [k for k in ("contact_active", "contact_passive") if k in marked]
+    handles = [*seen.values(), humans, *proxies("failure", *kinds)]
     fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=4, frameon=False)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     _common._save(fig, path, dpi=130)
@@ -124,13 +147,17 @@ def animate_hospital(
     fps: int = 10,
     hold: float = 2.0,
     controller: str = "",
+    contacts: np.ndarray | None = None,
 ) -> None:
     """A GIF following the robot (a `2 view` m square window): the map, planned path, the
     robot disc and heading, the humans' discs (active rows dark), the ray hits (red) and,
     on the right, the feasible polygon with `u_ref` and `u` (the symbols of
     :func:`plot_hospital` and :func:`plot_polygon_grid`). At most `max_frames` frames,
     evenly spaced, the last held `hold` s; an infeasible step is titled so, the robot
-    crossed out and the conflicting rows highlighted."""
+    crossed out and the conflicting rows highlighted. With `contacts: (T+1, N)` (the
+    contacts' kinds, :attr:`fscbf.studies.hospital.Contacts.kind`) a human in contact is
+    ringed by kind (active red, passive purple) and the title counts the contacts so far
+    (frames are thinned: the count sees every state)."""
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -150,6 +177,10 @@ def animate_hospital(
     hits = np.asarray(tr.env["hits"].positions)
     act = np.asarray(tr.env["hits"].active)
     status = np.asarray(tr.status)
+    kind = np.zeros(hp.shape[:2], dtype=int) if contacts is None else np.asarray(contacts)
+    first = _first_states(kind)
+    so_far = {c: np.cumsum(np.sum(first == c, axis=1)) for c in (ACTIVE, PASSIVE)}
+    ring = {ACTIVE: SYMBOL["contact_active"]["color"], PASSIVE: SYMBOL["contact_passive"]["mec"]}
     fig, (ax, axu) = plt.subplots(1, 2, figsize=(9, 4.3))
     ulim = max(4.0, 1.15 * float(np.nanmax(np.abs(np.asarray(tr.u_ref)[frames]))))
 
@@ -165,6 +196,10 @@ def animate_hospital(
                     hp[k, j], human_radius, color="tab:blue", alpha=0.7 if ha[k, j] else 0.25
                 )
             )
+            if kind[k, j] != NO_CONTACT:
+                ax.add_patch(
+                    plt.Circle(hp[k, j], human_radius, fill=False, lw=2.2, ec=ring[kind[k, j]])
+                )
         pts = hits[k][act[k]]
         ax.plot(pts[:, 0], pts[:, 1], "o", color="red", ms=3)
         robot = controller_style(controller)["color"]
@@ -179,8 +214,11 @@ def animate_hospital(
         ax.set_aspect("equal")
         label_axes(ax, "x", "y")
         flag = f"  {_status_name(status[k])}: fallback" if bad else ""
-        ax.set_title(f"{title}  t = {k * dt:.1f} s  v = {x[k, 3]:.2f} m/s{flag}", fontsize=9,
-                     color="tab:red" if bad else "k")  # fmt: skip
+        touched = ""
+        if contacts is not None:
+            touched = f"\ncontacts so far: {so_far[ACTIVE][k]} active, {so_far[PASSIVE][k]} passive"
+        ax.set_title(f"{title}  t = {k * dt:.1f} s  v = {x[k, 3]:.2f} m/s{flag}{touched}",
+                     fontsize=9, color="tab:red" if bad else "k")  # fmt: skip
         conflict = _conflict(tr.A[k], tr.b[k], tr.mask[k]) if bad else None
         plot_feasible_polygon(
             axu, tr.A[k], tr.b[k], tr.mask[k], tr.u_ref[k], None if bad else tr.u[k],
