@@ -195,6 +195,11 @@ def test_bad_parameters_are_named() -> None:
         SocialForce(tau=0.0)
     with pytest.raises(ValueError, match="fov_deg"):
         SocialForce(fov_deg=400.0)
+    # built inside an outer `jit` (a scene made in a traced function): the Python numbers
+    # are concrete leaves, so the checks run, and pass or name the field, there too
+    assert jax.jit(lambda: SocialForce(fov_deg=200.0).fov_deg)() == 200.0
+    with pytest.raises(ValueError, match="fov_deg"):
+        jax.jit(lambda: SocialForce(fov_deg=400.0).fov_deg)()
     with pytest.raises(ValueError, match="goals"):
         Crowd(jnp.zeros((3,)), DynamicUnicycle(), jnp.zeros(2))
     crowd, _, _ = _crowd()

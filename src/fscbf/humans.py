@@ -74,7 +74,11 @@ class SocialForce(eqx.Module):
             val = getattr(self, name)
             if not isinstance(val, jax.core.Tracer) and not np.asarray(val) >= 0:
                 raise ValueError(f"SocialForce `{name}` must be >= 0; got {val}.")
-        if not isinstance(self.fov_deg, jax.core.Tracer) and not 0 < self.fov_deg <= 360:
+        # numpy, not jnp: a comparison of arrays under an outer `jit` would be staged
+        if (
+            not isinstance(self.fov_deg, jax.core.Tracer)
+            and not 0 < np.asarray(self.fov_deg) <= 360
+        ):
             raise ValueError(f"SocialForce `fov_deg` must be in (0, 360]; got {self.fov_deg}.")
 
     def potential(self, r_ab: Array, speed_b: Array, e_b: Array) -> Array:
