@@ -21,8 +21,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -43,6 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import fscbf  # noqa: E402
 from fscbf.barriers import Circle, GroupCircle  # noqa: E402
+from fscbf.bench import machine  # noqa: E402
 from fscbf.nominal import UnicycleToGoal  # noqa: E402
 
 
@@ -57,17 +56,6 @@ def maps() -> int:
     """The process's memory mappings: lines of /proc/self/maps."""
     with open("/proc/self/maps", "rb") as f:
         return sum(1 for _ in f)
-
-
-def machine() -> dict[str, object]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "x64": bool(jax.config.jax_enable_x64)}  # fmt: skip
 
 
 def scene() -> dict[str, object]:
@@ -130,7 +118,12 @@ def main() -> None:
                   f"{row['compiles']:>9} {row['block_s']:>8.2f}", flush=True)  # fmt: skip
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        report = {"machine": machine(), "n": args.n, "start": start, "rows": rows}
+        report = {
+            "machine": machine("float64" if args.x64 else "float32"),
+            "n": args.n,
+            "start": start,
+            "rows": rows,
+        }
         args.json.write_text(json.dumps(report, indent=2) + "\n")
 
 
