@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from fscbf import StepStatus
 from fscbf.cli import app
 from fscbf.navigation import PlanningError
+from fscbf.sim import Applied
 from fscbf.studies import HospitalRun, HospitalScenario, hospital, hospital_compare
 
 # out of the south-west ward through its door into the main corridor (about 10 m)
@@ -92,7 +94,10 @@ def _reference(setup, tr) -> dict:
     # each contact's first state, classified one by one
     xs = np.asarray(tr.x)[: k + 1]
     vel = xs[:, 3:4] * np.column_stack([np.cos(xs[:, 2]), np.sin(xs[:, 2])])
+    status, applied = np.asarray(tr.status), np.asarray(tr.applied)
+    window = int(np.ceil(hospital.WARN_TIME / setup.sc.dt - 1e-9))
     active = passive = 0
+    before = {"passive_foreseen": 0, "passive_in_fallback": 0, "passive_at_rest": 0}
     for i, j in zip(*np.nonzero(gap < 0), strict=True):
         if i > 0 and gap[i - 1, j] < 0:
             continue  # not a first state
@@ -106,6 +111,10 @@ def _reference(setup, tr) -> dict:
             active += 1
         else:
             passive += 1
+            steps = status[max(0, i - window) : i]  # the steps into states i-w+1 .. i
+            before["passive_foreseen"] += bool(np.any(steps != StepStatus.SOLVED))
+            before["passive_in_fallback"] += i > 0 and applied[i - 1] != Applied.FILTER
+            before["passive_at_rest"] += abs(xs[i, 3]) <= speed
 
     return {
         "reached_goal": bool(at.any()),
@@ -116,6 +125,7 @@ def _reference(setup, tr) -> dict:
         "min_wall_clearance": min(wall.min(), hospital.CLEARANCE_CAP) - r,
         "min_human_gap": gap.min(),
         "path_length": np.sum(np.linalg.norm(np.diff(x, axis=0), axis=1)),
+        **before,
     }
 
 
@@ -141,12 +151,44 @@ def test_measure_matches_brute_force_geometry() -> None:
     # humans drive into the robot sometimes (they ignore it): a made-up contact is counted
     hp = np.array(tr.env["humans"].positions)
     hp[5:9, 0] = np.asarray(tr.x)[5:9, :2]  # human 0 on the robot for 4 states
-    tr2 = eqx.tree_at(lambda t: t.env.groups["humans"].positions, tr, jnp.asarray(hp))
+    # and human 1 walks into the robot, standing after braking since an infeasible step
+    xs = np.array(tr.x)
+    hp[30:34, 1] = xs[30, :2] + np.array([[0.6, 0.0], [0.5, 0.0], [0.4, 0.0], [0.3, 0.0]])
+    xs[30:34, :2], xs[30:34, 3] = xs[30, :2], 0.0
+    status, applied = np.array(tr.status), np.array(tr.applied)
+    status[25], applied[25:32] = StepStatus.INFEASIBLE, Applied.BRAKE
+    tr2 = eqx.tree_at(
+        lambda t: (t.env.groups["humans"].positions, t.x, t.status, t.applied),
+        tr,
+        (jnp.asarray(hp), jnp.asarray(xs), jnp.asarray(status), jnp.asarray(applied)),
+    )
     got2 = _numbers(_measure(hospital.batch(setup, ctrl, record=True), tr2))
     ref2 = _reference(setup, tr2)
-    assert got2["collisions_humans"] == ref2["collisions_humans"] >= 1
-    for key in ("collisions_humans_active", "collisions_humans_passive"):
+    assert got2["collisions_humans"] == ref2["collisions_humans"] >= 2
+    assert ref2["passive_foreseen"] >= 1 and ref2["passive_in_fallback"] >= 1
+    assert ref2["passive_at_rest"] >= 1
+    for key in (
+        "collisions_humans_active",
+        "collisions_humans_passive",
+        "passive_foreseen",
+        "passive_in_fallback",
+        "passive_at_rest",
+    ):
         assert got2[key] == ref2[key], key
+
+
+def test_foreseen_looks_back_warn_time() -> None:
+    """State k is foreseen when a step in [k - w, k) did not solve, w = ceil(warn / dt)."""
+    status = np.full(60, int(StepStatus.SOLVED))
+    status[10] = StepStatus.INFEASIBLE  # step 10 moves state 10 to 11
+    status[50] = StepStatus.NOT_CONVERGED
+    got = np.asarray(jax.jit(hospital.foreseen)(jnp.asarray(status), 0.05, 1.0))
+    want = np.zeros(61, bool)
+    want[11:31] = True  # 20 steps of 0.05 s after step 10
+    want[51:61] = True
+    np.testing.assert_array_equal(got, want)
+    coarse = np.asarray(hospital.foreseen(jnp.asarray(status), 0.1))  # default 1 s: 10 steps
+    np.testing.assert_array_equal(coarse, np.isin(np.arange(61), [*range(11, 21), *range(51, 61)]))
 
 
 def test_the_figure_marks_contacts_by_kind(tmp_path, monkeypatch) -> None:
@@ -223,6 +265,26 @@ def test_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
         assert [b["human_speed"] for b in res.controllers[name]["by_speed"]] == [1.0]
         table = res.controllers[name]["by_speed"][0]["table"]
         assert table["reached_goal"]["n"] == 2
+
+
+@pytest.mark.slow  # a yielding run and a comparison of two yielding scenes, ~30 s
+def test_yielding_compare_runs_each_seed_as_a_single_run_would(tmp_path, ran) -> None:
+    """The stacked yielding scenes carry the robot into each run's humans (and the FS row's
+    scene rate): seed 1 of a comparison equals its single run; the humans' reaction
+    changes the run."""
+    _, agnostic0 = ran
+    fs = ("fs-cbf-qp",)
+    sc = SHORT.replace(humans={"yield_to_robot": True})
+    single1 = hospital.run(sc, tmp_path / "one", seed=1, animate=False, controllers=fs)
+    res = hospital_compare.compare(sc, tmp_path / "cmp", runs=2, seed=0, chunk=2, controllers=fs)
+    assert json.loads((tmp_path / "cmp" / "compare.json").read_text())["humans_yield"] is True
+    got, one = res.controllers["fs-cbf-qp"]["runs"][1], single1.controllers["fs-cbf-qp"]
+    for key in ("reached_goal", "infeasible_steps", "collisions_humans", "collisions_walls"):
+        assert got[key] == one[key], key
+    for key in ("time_to_goal", "path_length", "min_human_gap", "min_wall_clearance"):
+        np.testing.assert_allclose(got[key], one[key], rtol=1e-6, err_msg=key)
+    seed0 = res.controllers["fs-cbf-qp"]["runs"][0]
+    assert seed0["min_human_gap"] != agnostic0.controllers["fs-cbf-qp"]["min_human_gap"]
 
 
 def test_bad_input_is_named_before_computing(tmp_path) -> None:
@@ -458,6 +520,8 @@ def test_human_speed_reaches_the_humans() -> None:
         (["compare", "--human-speed", "0.5,0"], "--human-speed"),
         (["compare", "--human-speed", "0.5,0.5"], "--human-speed"),
         (["compare", "--human-speed", ""], "--human-speed"),
+        (["run", "--on-infeasible", "stop"], "--on-infeasible"),
+        (["compare", "--on-infeasible", "ignore"], "--on-infeasible"),
     ],
 )
 def test_bad_speeds_are_named_before_computing(tmp_path, args, option) -> None:
@@ -465,6 +529,29 @@ def test_bad_speeds_are_named_before_computing(tmp_path, args, option) -> None:
     r = CliRunner().invoke(app, ["hospital", *args, "--out", str(out)], env={"COLUMNS": "200"})
     assert r.exit_code == 2 and option in r.output and "Traceback" not in r.output, r.output
     assert not out.exists()
+
+
+def test_yielding_humans_are_a_named_variant() -> None:
+    """`humans.yield_to_robot` (`--humans-yield`) gives the walkers the robot's dynamics,
+    kept by the stacked scenes of a comparison and said in every result's header; the
+    default is the paper's robot-agnostic humans."""
+    setup = _setup()
+    assert setup.scene.walkers.robot is None and not hospital.header(setup)["humans_yield"]
+    sc = SHORT.replace(humans={"yield_to_robot": True})
+    y = hospital.build(sc, seed=0, grid=setup.map, route=setup.path)
+    assert y.scene.walkers.robot == y.dynamics and hospital.header(y)["humans_yield"]
+    walkers, _ = hospital_compare.stack_scenes([y, y])  # every leaf with a run axis
+    assert type(walkers.robot) is type(y.dynamics)
+    # the same routes; the humans near the robot feel it (the FS row's scene rate too)
+    np.testing.assert_array_equal(y.scene.walkers.routes, setup.scene.walkers.routes)
+    x = jnp.concatenate(
+        [y.env["humans"].positions[0] + jnp.array([0.3, 0.0]), jnp.array([0.0, 0.2])]
+    )
+    a0 = setup.scene.rate(0.0, setup.env, x)["humans"].velocities
+    a1 = y.scene.rate(0.0, y.env, x)["humans"].velocities
+    assert not np.allclose(a0[0], a1[0])
+    r = CliRunner().invoke(app, ["scenarios", "hospital"])
+    assert "yield_to_robot = false" in r.output
 
 
 @pytest.mark.slow  # one batched sweep of 4 short scenes (~12 s)

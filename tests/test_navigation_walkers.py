@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fscbf.dynamics import DynamicUnicycle
+from fscbf.humans import Crowd
 from fscbf.navigation import floor_plan
 from fscbf.navigation._walkers import WALL_R, WALL_U0, Walkers, wall_field
 from fscbf.scene import Group
@@ -181,3 +183,76 @@ def test_route_end_stops_and_validation() -> None:
     assert bool(jnp.all(d < 0.5))
     with pytest.raises(ValueError, match="repeats a waypoint"):
         Walkers(walls, jnp.array([[[1.0, 1.0], [2.0, 2.0], [1.0, 1.0]]]))
+
+
+# ---------------------------------------------------------------- yielding humans
+
+
+def _corridor(robot=None, speed: float = 0.5) -> tuple[Walkers, object]:
+    """One human walking north along x = 10 m of the floor plan, the scenario's wall field."""
+    m = floor_plan()
+    walls = wall_field(m, 5.0, 0.1)
+    w = Walkers(walls, jnp.array([[[10.0, 4.0], [10.0, 8.0]]]), desired_speed=speed, robot=robot)
+    return w, w.initial_env()
+
+
+def test_yielding_humans_feel_the_robot_as_the_crowd_does() -> None:
+    """With `robot`, the humans' force is the crowd's (`fscbf.Crowd`, the robot one more
+    agent heading along its velocity) plus the walls; without it the robot is not read."""
+    dyn = DynamicUnicycle()
+    walkers, env = _walkers(0)
+    yielding = Walkers(
+        walkers.walls, walkers.routes, walkers.lengths, walkers.desired_speed, walkers.model,
+        walkers.reach, robot=dyn,
+    )  # fmt: skip
+    h = env["humans"]
+    x = jnp.concatenate([h.positions[0] + jnp.array([0.4, 0.3]), jnp.array([0.7, 0.2])])
+    u = jnp.array([1.5, -0.5])
+    p, v = x[:2], x[3] * jnp.array([jnp.cos(x[2]), jnp.sin(x[2])])  # drift: the velocity
+    crowd = Crowd(
+        env["humans_target"].positions, dyn, p + v / jnp.linalg.norm(v),
+        walkers.desired_speed, walkers.model,
+    )  # fmt: skip
+    walls = walkers.walls.repulsion(h.positions)
+    want = crowd.accelerations(env, x) + walls
+    np.testing.assert_allclose(yielding.accelerations(env, x), want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(yielding.rate(env.time, env, x)["humans"].velocities, want)
+    # a step reads u: the crowd's force at (x, u) (the unicycle's position rate is the
+    # drift's, so the same heading)
+    dt = 0.01
+    nxt = yielding.step(env.time, env, x, u, dt)
+    want_v = h.velocities + dt * (crowd.accelerations(env, x, u) + walls)
+    cap = walkers.model.max_speed_factor * walkers.desired_speed[:, None]
+    s = jnp.linalg.norm(want_v, axis=1, keepdims=True)
+    want_v = want_v * jnp.minimum(1.0, cap / s)
+    np.testing.assert_allclose(nxt["humans"].velocities, want_v, rtol=1e-12, atol=1e-12)
+    agnostic = walkers.step(env.time, env, x, u, dt)["humans"].velocities
+    assert not np.allclose(nxt["humans"].velocities[0], agnostic[0])  # human 0 is near
+    with pytest.raises(TypeError, match="robot"):
+        Walkers(walkers.walls, walkers.routes, robot="unicycle")
+
+
+def test_a_yielding_human_stops_short_of_a_standing_robot() -> None:
+    """Head on at a robot standing in its way, an agnostic human walks through it; a
+    yielding one comes to rest where the drive balances the pedestrian potential,
+    `(V0 / sigma) exp(-r / sigma) = v0 / tau` (circular at speed 0): r = sigma ln(V0 tau /
+    (sigma v0)) = 0.584 m at v0 = 0.5 m/s, beyond the robot + human discs (0.43 m)."""
+    x = jnp.array([10.0, 6.0, -np.pi / 2, 0.0])  # standing, facing the human
+    reach = 0.18 + 0.25
+    for robot in (None, DynamicUnicycle()):
+        w, env = _corridor(robot)
+        step = jax.jit(lambda e, w=w: w.step(e.time, e, x, jnp.zeros(2), 0.02))
+        dist = []
+        for _ in range(1500):
+            env = step(env)
+            dist.append(float(jnp.linalg.norm(env["humans"].positions[0] - x[:2])))
+        if robot is None:
+            assert min(dist) < 0.05  # straight through the robot
+            continue
+        sf = w.model
+        r_star = sf.sigma * np.log(sf.v0 * sf.tau / (sf.sigma * 0.5))
+        assert min(dist) > reach
+        np.testing.assert_allclose(dist[-1], r_star, atol=5e-3)
+        assert float(jnp.linalg.norm(env["humans"].velocities)) < 1e-3
+        wall = w.walls.repulsion(env["humans"].positions)
+        assert float(jnp.linalg.norm(wall)) < 1e-3  # the walls play no part

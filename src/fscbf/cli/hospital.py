@@ -32,6 +32,8 @@ OPTIONS = {
     "humans.desired_speed": "--human-speed",
     "robot.max_speed": "--max-speed",
     "fs.method": "--method",
+    "humans.yield_to_robot": "--humans-yield",
+    "on_infeasible": "--on-infeasible",
 }
 
 MapSource = Annotated[
@@ -85,6 +87,24 @@ HumanSpeeds = Annotated[
         show_default="the scenario's",
     ),
 ]
+Yielding = Annotated[
+    bool | None,
+    typer.Option(
+        "--humans-yield/--humans-agnostic",
+        help="Yielding humans (the variant: the robot is one more pedestrian of their social"
+        " force) or robot-agnostic ones (the paper).",
+        show_default="the scenario's: agnostic",
+    ),
+]
+Policy = Annotated[
+    str | None,
+    typer.Option(
+        "--on-infeasible",
+        metavar="brake|hold",
+        help="What an infeasible step applies: brake, or hold the last command (the authors').",
+        show_default="the scenario's: brake",
+    ),
+]
 Horizon = Annotated[
     float | None,
     typer.Option(help="Simulated time (s); default 2x the planned length / max speed."),
@@ -110,6 +130,8 @@ def _scenario(
     horizon: float | None,
     max_speed: float | None = None,
     human_speed: float | None = None,
+    humans_yield: bool | None = None,
+    on_infeasible: str | None = None,
 ) -> HospitalScenario:
     return scenario(
         HospitalScenario,
@@ -117,12 +139,13 @@ def _scenario(
         OPTIONS,
         dt=dt,
         horizon=horizon,
+        on_infeasible=on_infeasible,
         map={
             "source": map_source,
             "start": None if start is None else list(start),
             "goal": None if goal is None else list(goal),
         },
-        humans={"count": humans, "desired_speed": human_speed},
+        humans={"count": humans, "desired_speed": human_speed, "yield_to_robot": humans_yield},
         robot={"max_speed": max_speed},
         fs={"method": method},
     )
@@ -163,6 +186,8 @@ def hospital_run(
     method: Method = None,
     dt: Dt = None,
     horizon: Horizon = None,
+    humans_yield: Yielding = None,
+    on_infeasible: Policy = None,
     animate: Annotated[bool, typer.Option(help="Also write GIF animations.")] = True,
     scenario_file: ScenarioFile = None,
 ) -> None:
@@ -171,7 +196,7 @@ def hospital_run(
     to goal)."""
     sc = _scenario(
         scenario_file, map_source, start, goal, humans, method, dt, horizon, max_speed,
-        human_speed,
+        human_speed, humans_yield, on_infeasible,
     )  # fmt: skip
     x64(True)
     res = _call(
@@ -186,6 +211,9 @@ def hospital_run(
         "collisions_humans",
         "collisions_humans_active",
         "collisions_humans_passive",
+        "passive_foreseen",
+        "passive_in_fallback",
+        "passive_at_rest",
         "collisions_walls",
         "min_human_gap",
         "min_wall_clearance",
@@ -219,6 +247,8 @@ def hospital_compare(
     method: Method = None,
     dt: Dt = None,
     horizon: Horizon = None,
+    humans_yield: Yielding = None,
+    on_infeasible: Policy = None,
     chunk: Annotated[
         int, typer.Option(min=1, help="Runs per vmapped batch (Ctrl-C stops between batches).")
     ] = 4,
@@ -238,7 +268,8 @@ def hospital_compare(
     check_backend(backend, address)
     v_h = _speeds(human_speed)
     sc = _scenario(
-        scenario_file, map_source, start, goal, humans, method, dt, horizon, max_speed
+        scenario_file, map_source, start, goal, humans, method, dt, horizon, max_speed,
+        None, humans_yield, on_infeasible,
     )  # fmt: skip
     x64(True)
     with Progress(console=console) as bar:

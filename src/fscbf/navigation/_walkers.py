@@ -1,5 +1,5 @@
 r"""Humans walking on a map (case study 3): social force among themselves, wall repulsion,
-pre-planned routes, agnostic to the robot.
+pre-planned routes, agnostic to the robot (or, as a variant, yielding to it).
 
 **Wall repulsion.** Helbing & Molnár (1995) repel a pedestrian from a border (wall) by a
 monotonically decreasing potential of the distance $d$ (m) to the nearest border point,
@@ -16,8 +16,10 @@ one table look-up in JAX.
 **Walkers.** :class:`Walkers` moves `N` humans along fixed routes of waypoints with the
 :class:`~fscbf.humans.SocialForce` model among themselves plus the wall force. Unlike
 :class:`~fscbf.humans.Crowd`, the robot is **not** an agent of the crowd: the humans do not
-see it (the robot-agnostic case of the paper). It has the scene-dynamics interface of
-`Crowd` (`step(t, env, x, u, dt) -> env`, `rate(t, env, x) -> env`).
+see it (the robot-agnostic case of the paper), unless `Walkers(robot=dynamics)`: then the
+robot is one more pedestrian of the humans' social force, as in `Crowd` (humans that yield,
+as Gazebo's social force plugins push actors off the robot). It has the scene-dynamics
+interface of `Crowd` (`step(t, env, x, u, dt) -> env`, `rate(t, env, x) -> env`).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from scipy import ndimage
 
 from .._interrupt import checkpoint
 from .._linalg import unit_and_norm
+from ..dynamics import AbstractDynamics
 from ..humans import SocialForce, desired_speeds
 from ..scene import Env, Group
 from ._map import OccupancyMap
@@ -177,6 +180,12 @@ class Walkers(eqx.Module):
     waypoint by the :class:`~fscbf.humans.SocialForce` model among the `N` humans only
     (the robot is ignored: `x` and `u` are not read), plus :class:`WallField` repulsion.
 
+    **Yielding humans** (`robot`, a dynamics with a `position`): the robot at `x` joins
+    the social force as one more agent, as in :class:`~fscbf.humans.Crowd`: the humans are
+    repelled by its position with its velocity (`u`'s in :meth:`step`, the drift's in
+    :meth:`rate`, as `Crowd`) and heading along that velocity; the robot itself is moved
+    by its controller, not by the force. `robot=None` (the default): robot-agnostic.
+
     **Route progress (the design).** The scene (:class:`~fscbf.Env`) carries the
     progress, so that `step` stays a pure function of `(env, x, u, dt)` like
     :class:`~fscbf.humans.Crowd`: next to the humans' group `group` the Env holds a group
@@ -202,7 +211,8 @@ class Walkers(eqx.Module):
     **Fields:** `model`; `walls` (:class:`WallField`); `routes: (N, L, 2)` (m);
     `lengths: (N,)` int, the number of real waypoints; `desired_speed: (N,)` (m/s);
     `reach` (m); `group` (static); `seed` (the seed of :meth:`random`, else `None`);
-    `loop` (static).
+    `loop` (static); `robot` (the robot's dynamics when the humans yield to it, else
+    `None`).
     """
 
     model: SocialForce
@@ -214,6 +224,7 @@ class Walkers(eqx.Module):
     group: str = eqx.field(static=True)
     seed: int | None = eqx.field(static=True)
     loop: bool = eqx.field(static=True)
+    robot: AbstractDynamics | None
 
     def __init__(
         self,
@@ -226,7 +237,13 @@ class Walkers(eqx.Module):
         group: str = "humans",
         seed: int | None = None,
         loop: bool = False,
+        robot: AbstractDynamics | None = None,
     ):
+        if robot is not None and not isinstance(robot, AbstractDynamics):
+            raise TypeError(
+                f"`robot` must be the robot's dynamics (an AbstractDynamics) or None; got "
+                f"{type(robot).__name__}."
+            )
         routes = jnp.asarray(routes, dtype=jnp.result_type(float))
         if routes.ndim != 3 or routes.shape[2] != 2 or routes.shape[1] < 1:
             raise ValueError(f"`routes` must have shape (N, L, 2), L >= 1; got {routes.shape}.")
@@ -264,6 +281,7 @@ class Walkers(eqx.Module):
         self.group = group
         self.seed = seed
         self.loop = bool(loop)
+        self.robot = robot
 
     @property
     def size(self) -> int:
@@ -313,22 +331,44 @@ class Walkers(eqx.Module):
 
     # ------------------------------------------------------------------ dynamics
 
-    def accelerations(self, env: Env) -> Array:
-        """The force on each human, social (among the humans) plus walls: `(N, 2)` (m/s^2),
-        towards the current targets (no advance; see :meth:`step`)."""
+    def _social(
+        self, pos: Array, vel: Array, target: Array, x: Array | None, u: Array | None
+    ) -> Array:
+        """The social force on each human `(N, 2)`: among the humans, and from the robot at
+        `x` (velocity of `u`, or of the drift when `u` is None) when they yield to it."""
+        if self.robot is None or x is None:
+            return self.model.forces(pos, vel, target, self.desired_speed)
+        dyn = self.robot
+        xdot = dyn.f(x) if u is None else dyn(x, u)
+        p, v = jax.jvp(dyn.position, (x,), (xdot,))
+        e, _ = unit_and_norm(v)
+        # the robot heads along its velocity; its own force (the last row) is dropped
+        f = self.model.forces(
+            jnp.concatenate([pos, p[None]]),
+            jnp.concatenate([vel, v[None]]),
+            jnp.concatenate([target, (p + e)[None]]),
+            jnp.concatenate([self.desired_speed, jnp.ones((1,), dtype=pos.dtype)]),
+        )
+        return f[:-1]
+
+    def accelerations(self, env: Env, x: Array | None = None) -> Array:
+        """The force on each human, social (among the humans, and from the robot at `x`
+        moving with its drift when they yield to it) plus walls: `(N, 2)` (m/s^2), towards
+        the current targets (no advance; see :meth:`step`)."""
         humans = env[self.group]
         target = env[self.target_group].positions
-        f = self.model.forces(humans.positions, humans.velocities, target, self.desired_speed)
+        f = self._social(humans.positions, humans.velocities, target, x, None)
         return f + self.walls.repulsion(humans.positions)
 
     def step(self, t: Array, env: Env, x: Array, u: Array, dt: Array) -> Env:
-        """One step of length `dt` (s) (see the class doc); `x`, `u` (the robot) unused."""
-        del t, x, u
+        """One step of length `dt` (s) (see the class doc); the robot `x`, `u` are read
+        only when the humans yield to it."""
+        del t
         humans = env[self.group]
         pos, vel = humans.positions, humans.velocities
         index, walking = self._advance(pos, self.target_index(env))
         target = self._targets(index)
-        force = self.model.forces(pos, vel, target, self.desired_speed)
+        force = self._social(pos, vel, target, x, u)
         w = vel + dt * (force + self.walls.repulsion(pos))
         cap = self.model.max_speed_factor * self.desired_speed
         _, speed = unit_and_norm(w)
@@ -350,12 +390,13 @@ class Walkers(eqx.Module):
         social + wall force` (stopped humans: 0); the target group is constant (0);
         every other group at constant velocity (`positions: velocities`, `velocities: 0`).
         The speed cap and the waypoint advances are events of the discrete step, not part
-        of this rate. `x` (the robot) is unused."""
-        del t, x
+        of this rate. `x` (the robot) is read only when the humans yield to it (its
+        drift's velocity, as :class:`~fscbf.humans.Crowd`)."""
+        del t
         humans = env[self.group]
         tg = env[self.target_group]
         walking = tg.active[:, None]
-        acc = jnp.where(walking, self.accelerations(env), 0.0)
+        acc = jnp.where(walking, self.accelerations(env, x), 0.0)
         vel = jnp.where(walking, humans.velocities, 0.0)
         new = {
             self.group: Group(vel, acc, humans.active),
@@ -387,6 +428,7 @@ class Walkers(eqx.Module):
         group: str = "humans",
         avoid: tuple[tuple[tuple[float, float], float], ...] = (),
         loop: bool = False,
+        robot: AbstractDynamics | None = None,
     ) -> tuple[Walkers, Env]:
         """`n` humans with random routes on `map`, and their initial scene.
 
@@ -401,7 +443,8 @@ class Walkers(eqx.Module):
         (m/s) towards their first target. `avoid`: `((point, radius), ...)` (m), discs no
         human starts in (e.g. the robot's start). With `loop`, a last leg is planned back
         to the start (its final point dropped: it is waypoint 0) and the humans walk their
-        closed routes for ever.
+        closed routes for ever. `robot`: the robot's dynamics when the humans yield to it
+        (see the class doc; it draws nothing).
 
         **Returns:** `(walkers, env)`; `walkers.seed == seed`.
         """
@@ -477,5 +520,6 @@ class Walkers(eqx.Module):
             group=group,
             seed=seed,
             loop=loop,
+            robot=robot,
         )
         return walkers, walkers.initial_env()

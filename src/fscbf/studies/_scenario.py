@@ -509,7 +509,9 @@ class WalkerParams(Section):
     row, HOCBF `alphas`, `desired_speed` (m/s), random route `legs`, waypoint `clearance`
     from walls (m) and `start_clearance` from the robot's start (m); the wall repulsion
     `wall_u0 exp(-d / wall_range)` (:func:`fscbf.navigation.wall_field`: strength in
-    m^2/s^2, range in m)."""
+    m^2/s^2, range in m); `yield_to_robot` (default false, the paper's robot-agnostic
+    humans): the robot is one more pedestrian of the humans' social force (the variant
+    "yielding humans", :class:`fscbf.navigation.Walkers` with `robot`)."""
 
     count: int
     radius: float
@@ -522,6 +524,7 @@ class WalkerParams(Section):
     start_clearance: float
     wall_u0: float
     wall_range: float
+    yield_to_robot: bool = False
 
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "wall_u0", "wall_range")

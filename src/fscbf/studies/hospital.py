@@ -79,6 +79,7 @@ from ._study import (
 
 __all__ = [
     "ACTIVE_SPEED",
+    "WARN_TIME",
     "Batch",
     "Contacts",
     "HospitalRun",
@@ -89,6 +90,7 @@ __all__ = [
     "build",
     "contacts",
     "controller",
+    "foreseen",
     "header",
     "human_contacts",
     "load_floor",
@@ -108,6 +110,9 @@ HUMANS, HITS = "humans", "hits"
 #: (:func:`human_contacts`); below it the robot counts as standing (a braking robot's
 #: residual creep, round-off)
 ACTIVE_SPEED = 0.02
+#: (s) a passive contact was foreseen when a filter step within this time before its first
+#: state was infeasible: the feasible set was empty, the filter knew (:func:`foreseen`)
+WARN_TIME = 1.0
 #: :attr:`Contacts.kind` values: no contact, a passive one, an active one
 NO_CONTACT, PASSIVE, ACTIVE = 0, 1, 2
 
@@ -184,7 +189,12 @@ def _route(sc: HospitalScenario, grid: OccupancyMap, start: Any, goal: Any) -> P
 
 
 def _walkers(
-    sc: HospitalScenario, grid: OccupancyMap, n: int, seed: int, start: np.ndarray
+    sc: HospitalScenario,
+    grid: OccupancyMap,
+    n: int,
+    seed: int,
+    start: np.ndarray,
+    robot: DynamicUnicycle,
 ) -> tuple[Walkers, Env]:
     h = sc.humans
     return Walkers.random(
@@ -198,6 +208,7 @@ def _walkers(
         avoid=(((float(start[0]), float(start[1])), h.start_clearance),),
         walls=wall_field(grid, h.wall_u0, h.wall_range),
         loop=True,  # the humans walk for the whole run, as the paper's Gazebo actors
+        robot=robot if h.yield_to_robot else None,
     )
 
 
@@ -232,7 +243,7 @@ def build(
     aim = wps[np.argmax(ahead)] if ahead.any() else goal_p
     heading = math.atan2(aim[1] - start_p[1], aim[0] - start_p[0]) if ahead.any() else 0.0
     x0 = jnp.asarray([start_p[0], start_p[1], heading, 0.0], dtype=float)
-    walkers, env = _walkers(sc, grid, n, seed, start_p)
+    walkers, env = _walkers(sc, grid, n, seed, start_p, dyn)
     sensor = RangeSensor.on(
         grid, dyn, num_rays=sc.walls.num_rays, max_range=sc.walls.max_range, group=HITS
     )
@@ -463,6 +474,20 @@ def human_contacts(
     return Contacts(gap, hit, start, approach, closing, active, kind)
 
 
+def foreseen(status: Array, dt: float | Array, warn_time: float | Array = WARN_TIME) -> Array:
+    r"""`(T+1,)` bool: whether a filter step within `warn_time` (s) before each state was
+    infeasible. `status: (T,)` are the steps' :class:`~fscbf.StepStatus` (step `i` moves
+    state `i` to `i + 1`); state `k` is *foreseen* when a step `i` in
+    $[k - w, k)$, $w = \lceil$ `warn_time` / `dt` $\rceil$, did not solve: the feasible
+    set $U_c$ was empty (or the QP failed) shortly before, so the filter knew. State 0
+    has no step before it. Elementwise array code (jit, vmap)."""
+    bad = (status != StepStatus.SOLVED).astype(jnp.int32)
+    done = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(bad)])  # bad steps < k
+    w = jnp.ceil(warn_time / dt - 1e-9).astype(jnp.int32)
+    k = jnp.arange(done.shape[0])
+    return (done - done[jnp.maximum(k - w, 0)]) > 0
+
+
 def robot_velocity(x: Array) -> Array:
     r"""`(..., 2)` (m/s): the dynamic unicycle's velocity $v (\cos\psi, \sin\psi)$ at
     the states `x: (..., 4)` = `(p_x, p_y, psi, v)`."""
@@ -510,6 +535,12 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
       human contacts by fault at their first state (:func:`human_contacts`, threshold
       `m.active_speed`; they add up to `collisions_humans`); `collision_steps_walls`,
       `collision_steps_humans`: states in contact;
+    - what came before the passive contacts, each counted at its first state `k`:
+      `passive_foreseen` (a step in the :data:`WARN_TIME` before `k` was infeasible:
+      the filter knew, :func:`foreseen`), `passive_in_fallback` (the step into `k`
+      applied the fallback policy's command: braking or holding, not the filter's),
+      `passive_at_rest` (the robot's speed at `k` at most `m.active_speed`: it had
+      stopped);
     - `min_wall_clearance` (m, robot edge to the nearest occupied cell, exact up to
       `CLEARANCE_CAP` - radius and capped there; negative in contact),
       `min_human_gap` (m, disc to disc);
@@ -525,6 +556,10 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
     touch = contacts(m, tr)
     gap, human_hit = touch.gap, touch.hit
     n_active = jnp.sum(touch.active)
+    passive = touch.start & ~touch.active  # (T+1, N)
+    knew = foreseen(tr.status, m.dt)
+    fallback = jnp.concatenate([jnp.zeros((1,), bool), tr.applied != Applied.FILTER])
+    rest = jnp.abs(tr.x[:, 3]) <= m.active_speed
     bad = (tr.status != StepStatus.SOLVED) & counted
     first_bad = jnp.argmax(bad)
     vol = jnp.where(counted & jnp.isfinite(tr.fs.volume), tr.fs.volume, jnp.inf)
@@ -543,6 +578,9 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, Array]:
         "collisions_humans": _events(human_hit),
         "collisions_humans_active": n_active,
         "collisions_humans_passive": jnp.sum(touch.start) - n_active,
+        "passive_foreseen": jnp.sum(passive & knew[:, None]),
+        "passive_in_fallback": jnp.sum(passive & fallback[:, None]),
+        "passive_at_rest": jnp.sum(passive & rest[:, None]),
         "collision_steps_walls": jnp.sum(wall_hit),
         "collision_steps_humans": jnp.sum(jnp.any(human_hit, axis=1)),
         "min_wall_clearance": jnp.min(jnp.where(upto, clear, jnp.inf)) - m.robot_radius,
@@ -567,7 +605,9 @@ def _every(values: np.ndarray, t: np.ndarray, n: int = 400) -> dict[str, list]:
 def header(setup: Setup) -> dict[str, Any]:
     """What every result file says of the scene: the scenario's name, the map, the start
     and goal (m), the planned length (m), the number of humans, the robot's speed limit
-    (m/s) and the contacts' active-speed threshold (m/s, :data:`ACTIVE_SPEED`)."""
+    (m/s), the contacts' active-speed threshold (m/s, :data:`ACTIVE_SPEED`), the warning
+    time of the passive contacts (s, :data:`WARN_TIME`) and whether the humans yield to the
+    robot (the variant) or ignore it (the paper)."""
     sc = setup.sc
     return {
         "scenario": sc.name,
@@ -578,6 +618,8 @@ def header(setup: Setup) -> dict[str, Any]:
         "humans": setup.scene.walkers.size,
         "max_speed": float(sc.robot.max_speed),
         "active_speed": ACTIVE_SPEED,
+        "warn_time": WARN_TIME,
+        "humans_yield": bool(sc.humans.yield_to_robot),
     }
 
 
@@ -585,8 +627,9 @@ def header(setup: Setup) -> dict[str, Any]:
 class SceneResult(Result):
     """A hospital result's scene, as :func:`header` says it: the scenario's name, the
     map, the `start` and `goal` (m), the planned length (m), the number of humans, the
-    robot's speed limit `max_speed` (m/s) and the `active_speed` threshold (m/s) that
-    splits the human contacts into active and passive (:func:`human_contacts`)."""
+    robot's speed limit `max_speed` (m/s), the `active_speed` threshold (m/s) that
+    splits the human contacts into active and passive (:func:`human_contacts`), the
+    `warn_time` (s) of :func:`foreseen` and `humans_yield` (the yielding-humans variant)."""
 
     scenario: str
     map: str
@@ -596,6 +639,8 @@ class SceneResult(Result):
     humans: int
     max_speed: float
     active_speed: float
+    warn_time: float = WARN_TIME
+    humans_yield: bool = False
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

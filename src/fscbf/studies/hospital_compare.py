@@ -71,6 +71,7 @@ def stack_scenes(setups: Sequence[Setup]) -> tuple[Walkers, Env]:
                 reach=w.reach,
                 group=w.group,
                 loop=w.loop,
+                robot=w.robot,
             )
         )
     stack = lambda *a: jnp.stack([jnp.asarray(v) for v in a])  # noqa: E731
@@ -92,6 +93,9 @@ COMPARE_ROWS = (
     ("collisions_humans_active", "mean"),
     ("runs_with_active_human_collision", "count"),
     ("collisions_humans_passive", "mean"),
+    ("passive_foreseen", "mean"),
+    ("passive_in_fallback", "mean"),
+    ("passive_at_rest", "mean"),
     ("collisions_walls", "mean"),
     ("runs_with_wall_collision", "count"),
     ("min_human_gap", "mean"),
@@ -109,6 +113,8 @@ SPEED_COLUMNS = (
     ("infeasible_steps", "infeasible steps", "mean"),
     ("collisions_humans_active", "human contacts, active", "mean"),
     ("collisions_humans_passive", "human contacts, passive", "mean"),
+    ("passive_foreseen", "passive, foreseen", "mean"),
+    ("passive_at_rest", "passive, at rest", "mean"),
     ("min_human_gap", "smallest human gap (m)", "min"),
     ("min_wall_clearance", "smallest wall clearance (m)", "min"),
 )
@@ -208,7 +214,14 @@ def _compare_markdown(res: dict[str, Any]) -> str:
         f"Humans' desired speed: {v_h} m/s; the robot's speed limit: {res['max_speed']:g} m/s. "
         f"A human contact is active when the robot approached the human faster than "
         f"{res['active_speed']:g} m/s at its first state, or its own last step closed the gap "
-        "at that rate; passive otherwise.",
+        "at that rate; passive otherwise. A passive contact was foreseen when a filter step in "
+        f"the {res.get('warn_time', 1.0):g} s before it was infeasible; in fallback when the "
+        "step into it applied the policy's command; at rest when the robot had stopped. "
+        + (
+            "Humans: yielding (the robot is one more pedestrian of their social force)."
+            if res.get("humans_yield")
+            else "Humans: robot-agnostic (the paper)."
+        ),
         "Counts are runs out of all; other cells: mean ± std [min, max] over the runs where the "
         "metric is defined (n given when fewer).",
     ]
