@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.table import Table
@@ -266,3 +266,85 @@ def crowd_kv_sweep(
         table.add_row(CONTROLLERS[r.controller].label, f"{r.k_v:g}", f"{r.run_time_s:.2f}", r.end)
     console.print(table)
     console.print(f"figure: {res.figure}")
+
+
+@app.command("tune")
+@guarded
+def crowd_tune(
+    out: Out = Path("results/tune"),
+    controller: Annotated[
+        Literal[tuple(CONTROLLERS)],  # type: ignore[valid-type]
+        typer.Option(help="The filter whose gains are tuned."),
+    ] = "fs-cbf-qp",
+    method: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="grad (Adam through the rollout), cmaes or random; repeat for several.",
+            show_default="grad",
+        ),
+    ] = None,
+    budget: Annotated[
+        float, typer.Option(min=1, help="Rollout-equivalents per method (a value rollout: 1).")
+    ] = 400.0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the draws and the optimiser.")] = 0,
+    train: Annotated[int, typer.Option(min=1, help="Training draws.")] = 8,
+    heldout: Annotated[int, typer.Option(min=2, help="Held-out draws.")] = 32,
+    table_scene: Annotated[int, typer.Option(help="The Table 1 scene the draws come from.")] = 3,
+    progress_weight: Annotated[
+        float, typer.Option(min=0, help="s/m: the final distance's weight in the objective.")
+    ] = 1.0,
+    cvar: Annotated[
+        float,
+        typer.Option(min=0, max=1, help="T as the mean of the worst fraction (1: the mean)."),
+    ] = 1.0,
+    compare: Annotated[
+        bool,
+        typer.Option(
+            "--compare", help="Every method for both controllers over --seeds optimiser seeds."
+        ),
+    ] = False,
+    seeds: Annotated[int, typer.Option(min=1, help="Optimiser seeds of --compare.")] = 5,
+    dt: Dt = None,
+    scenario_file: ScenarioFile = None,
+) -> None:
+    """Tune the class-K gains (and the FS-CBF-QP's alpha_V) against CMA-ES and random
+    search on one budget: tune.json, tune.md and tune.png (--compare: compare.json,
+    compare.md, tune.png) in --out, with the held-out time to infeasibility, intrusions
+    and time to goal of the paper's gains and every method's."""
+    from rich.progress import Progress
+
+    from ..studies import crowd_tune
+
+    methods = method or ["grad"]
+    for m in methods:
+        if m not in crowd_tune.METHODS:
+            raise fail("--method", f"one of {', '.join(crowd_tune.METHODS)}; got {m!r}")
+    if compare and method:
+        raise fail("--method", "--compare runs every method; leave --method out")
+    if budget < train:
+        raise fail("--budget", f"at least the training draws ({train}); got {budget:g}")
+    sc = scenario(CrowdScenario, scenario_file, OPTIONS, dt=dt)
+    if table_scene not in {s.scene for s in sc.table1.scenes}:
+        scenes = ", ".join(str(s.scene) for s in sc.table1.scenes)
+        raise fail("--table-scene", f"one of {scenes}; got {table_scene}")
+    x64(True)
+    with Progress(console=console) as bar:
+        tasks: dict[str, int] = {}
+
+        def tick(what: str, spent: float, total: float) -> None:
+            if what not in tasks:
+                tasks[what] = bar.add_task(what, total=total)
+            bar.update(tasks[what], completed=spent)
+
+        common = dict(
+            train=train, heldout=heldout, scene=table_scene, progress_weight=progress_weight,
+            cvar=cvar, budget=budget, progress=tick,
+        )  # fmt: skip
+        if compare:
+            res = crowd_tune.compare(sc, out, seeds=seeds, seed=seed, **common)
+        else:
+            res = crowd_tune.tune(
+                sc, out, controller=controller, methods=methods, seed=seed, **common
+            )
+    console.print(res.to_markdown())
+    console.print(f"wrote {out / res.JSON}, {out / res.MARKDOWN}, {out / 'tune.png'}")

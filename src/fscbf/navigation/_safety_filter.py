@@ -89,7 +89,8 @@ class SafetyFilterSpec:
     - `controller`: a name of :data:`fscbf.CONTROLLERS` (`"cbf-qp"`, `"fs-cbf-qp"`);
     - `method`, `alpha_v`, `epsilon`, `penalty`, `barrier`: the FS-CBF-QP's settings
       (:class:`fscbf.FSCBFQP`; unused by the CBF-QP);
-    - `on_infeasible`: the fallback policy (:data:`fscbf.sim.POLICIES`);
+    - `on_infeasible`: the fallback policy (:data:`fscbf.sim.POLICIES` but `"relax"`,
+      which is for simulations: a robot brakes or holds);
     - `extra`: more HOCBF families, after the speed limits' rows.
     """
 
@@ -115,9 +116,15 @@ class SafetyFilterSpec:
 
     def __post_init__(self) -> None:
         controller_class(self.controller)  # an unknown name raises, listing the registry
-        if self.on_infeasible not in POLICIES:
+        robot = tuple(p for p in POLICIES if p != "relax")
+        if self.on_infeasible not in robot:
             raise ValueError(
-                f"`on_infeasible` must be one of {POLICIES}; got {self.on_infeasible!r}."
+                f"`on_infeasible` must be one of {robot}; got {self.on_infeasible!r}"
+                + (
+                    " (a simulation-only policy of `fscbf.rollout`)."
+                    if self.on_infeasible == "relax"
+                    else "."
+                )
             )
         if len(self.input_lo) != 2 or len(self.input_hi) != 2:
             raise ValueError(

@@ -3,9 +3,11 @@ infeasible-step policies) and sweeps (seeded parameter tables -> chunked vmapped
 rollouts -> typed results; local or Ray backends, checkpointed chunks and resume)."""
 
 from ._rollout import POLICIES as POLICIES
+from ._rollout import RELAX_PENALTY as RELAX_PENALTY
 from ._rollout import Applied as Applied
 from ._rollout import Fallback as Fallback
 from ._rollout import Trajectory as Trajectory
+from ._rollout import relaxed_command as relaxed_command
 from ._rollout import rollout as rollout
 from ._sweep import BACKENDS as BACKENDS
 from ._sweep import CHUNK_FAILED as CHUNK_FAILED
@@ -20,6 +22,7 @@ __all__ = [
     "BACKENDS",
     "CHUNK_FAILED",
     "POLICIES",
+    "RELAX_PENALTY",
     "Applied",
     "ChunkError",
     "Fallback",
@@ -28,6 +31,7 @@ __all__ = [
     "Trajectory",
     "check_backend",
     "fingerprint",
+    "relaxed_command",
     "rollout",
     "sweep",
 ]

@@ -18,7 +18,12 @@ Infeasible-step policies (a step whose filter does not return `SOLVED`), defined
   for acceleration inputs) and go on;
 - `"hold"`: re-apply the last command the filter solved for (the authors' prototype);
   before the filter has solved once, brake. A rollout holds for as long as it takes
-  (`Fallback.hold_timeout = inf`).
+  (`Fallback.hold_timeout = inf`);
+- `"relax"`: apply the least-violating command (:func:`relaxed_command`): the QP over
+  the step's `U_c` with one shared, penalised slack on its barrier rows and the input
+  bounds kept, so the rollout goes on through infeasible steps, differentiably (gain
+  tuning, :mod:`fscbf.tune`). The step's status still says it failed. Simulation only:
+  the ROS 2 node and the studies' scenarios offer `"brake"` and `"hold"`.
 
 A non-finite robot state always stops the rollout (status `BAD_INPUT`); a `BAD_INPUT` step
 from the scene or the nominal controller follows the policy like any failed step. What was
@@ -43,11 +48,24 @@ from jax import Array
 
 from .._leaves import leaf
 from ..controllers import NOT_COMPUTED, FSInfo, StepStatus
+from ..polytope import Polytope, input_polytope
+from ..qp import QPStatus, solve_qp
 
-__all__ = ["POLICIES", "Applied", "Fallback", "Trajectory", "rollout"]
+__all__ = [
+    "POLICIES",
+    "RELAX_PENALTY",
+    "Applied",
+    "Fallback",
+    "Trajectory",
+    "relaxed_command",
+    "rollout",
+]
 
 #: the infeasible-step policies of :func:`rollout`
-POLICIES = ("stop", "brake", "hold")
+POLICIES = ("stop", "brake", "hold", "relax")
+#: the default weight of the shared slack in `"relax"`'s QP (:func:`relaxed_command`), the
+#: FS-CBF-QP's default penalty on its own slack
+RELAX_PENALTY = 1000.0
 
 EnvStep = Callable[[Array, Any, Array, Array, Array], Any]
 Nominal = Callable[[Array, Array, Any], Array]
@@ -64,6 +82,42 @@ class Applied(enum.IntEnum):
     HOLD = 2
     #: nothing: the rollout was stopped (policy `"stop"`, or a non-finite state)
     NONE = 3
+    #: the least-violating command of the relaxed QP (policy `"relax"`)
+    RELAXED = 4
+
+
+def relaxed_command(
+    P: Polytope, u_ref: Array, num_barrier_rows: int, penalty: float | Array = RELAX_PENALTY
+) -> tuple[Array, Array, Array]:
+    r"""The least-violating command of an infeasible step (policy `"relax"`):
+
+    $$\min_{u, s}\ \lVert u - u_{ref} \rVert^2 + \rho s^2 \quad\text{s.t.}\quad
+    a_i u \le b_i + s\ (\text{barrier rows}),\ a_j u \le b_j\ (\text{input bounds}),
+    \ s \ge 0,$$
+
+    one slack shared by the barrier rows, so that the worst violation is what is paid for.
+    It is feasible whenever the input bounds are. `P: A (N, m)` is the step's `U_c`,
+    barrier rows first (its first `num_barrier_rows`, static), then the input bounds;
+    `u_ref: (m,)`; `penalty` $\rho > 0$.
+
+    **Returns:** `(u: (m,), s: (), ok: ())`: the command, the slack (how far the barrier
+    rows are violated, in their own units) and whether the relaxed QP solved.
+    Differentiable through its final active set (:func:`fscbf.solve_qp`)."""
+    A, b, mask = P.A, P.b, P.mask
+    n, m = A.shape
+    dtype = A.dtype
+    col = jnp.where(jnp.arange(n) < num_barrier_rows, -1.0, 0.0).astype(dtype)
+    lifted = Polytope(
+        jnp.concatenate(
+            [jnp.concatenate([A, col[:, None]], 1), -jnp.eye(1, m + 1, m, dtype=dtype)]
+        ),
+        jnp.concatenate([b, jnp.zeros(1, dtype)]),
+        jnp.concatenate([mask, jnp.ones(1, bool)]),
+    )
+    H = jnp.diag(jnp.concatenate([jnp.ones(m, dtype), jnp.full(1, penalty, dtype)]))
+    c = jnp.concatenate([-u_ref.astype(dtype), jnp.zeros(1, dtype)])
+    qp = solve_qp(H, c, lifted)
+    return qp.u[:m], qp.u[m], qp.status == QPStatus.SOLVED
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +132,9 @@ class Fallback:
       unicycle's is `a = -v / dt` within the input bounds, no turning);
     - `"hold"`: the last command the filter solved (:attr:`Applied.HOLD`) while it is at
       most `hold_timeout` seconds old; before the filter has solved once, and after
-      `hold_timeout`, the brake command.
+      `hold_timeout`, the brake command;
+    - `"relax"`: the relaxed QP's command (:attr:`Applied.RELAXED`,
+      :func:`relaxed_command`), or the brake command where that QP did not solve.
 
     **Arguments:**
 
@@ -114,6 +170,8 @@ class Fallback:
         remembered; `age`: how long ago it was solved (s)."""
         if self.policy == "stop":
             return xp.where(ok, Applied.FILTER, Applied.NONE)
+        if self.policy == "relax":
+            return xp.where(ok, Applied.FILTER, xp.where(has_held, Applied.RELAXED, Applied.BRAKE))
         why = xp.where(self._can_hold(has_held, age, xp), Applied.HOLD, Applied.BRAKE)
         return xp.where(ok, Applied.FILTER, why)
 
@@ -130,10 +188,13 @@ class Fallback:
     ) -> tuple[Any, Any]:
         """`(u_cmd, applied)`: the filter's `u: (m,)` where `ok`, else the policy's
         command, `brake: (m,)` or the `held: (m,)` solved command (see :meth:`choose`);
-        under `"stop"` the command is `u` (the host applies nothing)."""
+        under `"stop"` the command is `u` (the host applies nothing). Under `"relax"`,
+        `held` is the relaxed QP's command and `has_held` whether that QP solved."""
         how = self.choose(ok, has_held, age, xp=xp)
         if self.policy == "stop":
             return u, how
+        if self.policy == "relax":
+            return xp.where(ok, u, xp.where(has_held, held, brake)), how
         can_hold = self._can_hold(has_held, age, xp)
         fallback = brake if can_hold is False else xp.where(can_hold, held, brake)
         return xp.where(ok, u, fallback), how
@@ -242,6 +303,7 @@ def rollout(
     record_polytope: bool = False,
     record_env: bool = False,
     checkpoint: int | None = None,
+    relax_penalty: float | Array = RELAX_PENALTY,
 ) -> Trajectory:
     """Simulate `steps` closed-loop Euler steps from `x0`.
 
@@ -253,7 +315,8 @@ def rollout(
     - `nominal`: `nominal(t, x, env) -> u_ref: (m,)`.
     - `x0: (n,)` initial state; `dt > 0` step (s); `steps` (static int).
     - `env`: the scene pytree (or `None`); `env_step(t, env, x, u, dt) -> env` advances it.
-    - `on_infeasible`: `"stop"` (default), `"brake"` or `"hold"` (module docstring).
+    - `on_infeasible`: `"stop"` (default), `"brake"`, `"hold"` or `"relax"` (module
+      docstring); `relax_penalty`: the slack's weight of `"relax"` (:func:`relaxed_command`).
     - `record_polytope`: also return every step's `A, b, mask` (memory `T * N * m`).
     - `record_env`: also return the scene at every step (e.g. the humans' positions).
     - `checkpoint`: rematerialisation for reverse mode (`jax.grad` of a function of the
@@ -304,6 +367,7 @@ def rollout(
         record_polytope,
         record_env,
         checkpoint,
+        leaf(relax_penalty),
     )
     if not _has_tracer(tr.fs.fs_row):
         _warn_dropped(controller, tr)
@@ -373,14 +437,17 @@ def _rollout(
     record_polytope: bool,
     record_env: bool,
     checkpoint: int | None = None,
+    relax_penalty: Any = RELAX_PENALTY,
 ) -> Trajectory:
     dyn = controller.dynamics
     dtype = x0.dtype if jnp.issubdtype(x0.dtype, jnp.floating) else jnp.result_type(float)
     x0 = x0.astype(dtype)
     dt = jnp.asarray(dt, dtype=dtype)
     t0 = jnp.asarray(t0, dtype=dtype)
-    stop = on_infeasible == "stop"
+    stop, relax = on_infeasible == "stop", on_infeasible == "relax"
     fallback = Fallback(on_infeasible)
+    # the barrier rows of U_c come first, then the input bounds'
+    k_rows = controller.init(t0, x0, env).active.shape[0] - input_polytope(dyn.input_set).A.shape[0]
 
     def step(carry: tuple, k: Array) -> tuple[tuple, dict]:
         x, env_k, state, u_last, has_last, running = carry
@@ -392,6 +459,11 @@ def _rollout(
         ok = status == StepStatus.SOLVED
         if stop:
             move, u_cmd, how = running & ok, res.u, jnp.asarray(Applied.FILTER)
+        elif relax:
+            brake = dyn.brake(x, dt).astype(dtype)
+            move = running & finite
+            u_rel, _, solved = relaxed_command(res.polytope, u_ref, k_rows, relax_penalty)
+            u_cmd, how = fallback.command(ok, res.u, brake, u_rel, solved)
         else:
             brake = dyn.brake(x, dt).astype(dtype)
             move = running & finite

@@ -6,7 +6,7 @@ Each study module is a :class:`Study` (``build``, ``batch``, ``one_run``, ``meas
 (``Scenario.load(path).replace(**overrides)``) and return a typed :class:`Result`
 (``to_json``, ``to_markdown``, ``write``, ``load``)."""
 
-from . import crowd, dubins, hospital, hospital_compare, table1, three_circles
+from . import crowd, crowd_tune, dubins, hospital, hospital_compare, table1, three_circles
 from ._prototype import RowChoices as RowChoices
 from ._results import check_out as check_out
 from ._scenario import CrowdScenario as CrowdScenario
@@ -20,6 +20,8 @@ from ._study import Result as Result
 from ._study import Study as Study
 from .crowd import CrowdRun as CrowdRun
 from .crowd import KvSweep as KvSweep
+from .crowd_tune import TuneComparison as TuneComparison
+from .crowd_tune import TuneResult as TuneResult
 from .dubins import DubinsResult as DubinsResult
 from .hospital import HospitalRun as HospitalRun
 from .hospital_compare import HospitalComparison as HospitalComparison
@@ -47,8 +49,11 @@ __all__ = [
     "Table1Result",
     "ThreeCirclesRun",
     "ThreeCirclesScenario",
+    "TuneComparison",
+    "TuneResult",
     "check_out",
     "crowd",
+    "crowd_tune",
     "dubins",
     "hospital",
     "hospital_compare",
