@@ -28,6 +28,7 @@ nav:
       - fscbf.dynamics: api/dynamics.md
       - fscbf.nominal: api/nominal.md
       - fscbf.sim: api/sim.md
+      - fscbf.tune: api/tune.md
       - fscbf.humans: api/humans.md
       - fscbf.navigation: api/navigation.md
       - fscbf.reachability: api/reachability.md

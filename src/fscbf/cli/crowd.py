@@ -279,6 +279,7 @@ def crowd_tune(
     method: Annotated[
         list[str] | None,
         typer.Option(
+            metavar="grad|cmaes|random",
             help="grad (Adam through the rollout), cmaes or random; repeat for several.",
             show_default="grad",
         ),
