@@ -2,7 +2,7 @@ r"""Tuning a filter's parameters: a differentiable surrogate of survival, and th
 optimisers on one budget (gradient ascent through the rollout, CMA-ES, random search).
 
 **The parameters.** A :class:`Space` names the tuned leaves of a pytree (a filter: class-K
-gains, `alpha_v`, any array leaf) as :class:`Param`\ s, each with a box `[lo, hi]` and,
+gains, `alpha_v`, any array leaf) as :class:`Param` entries, each with a box `[lo, hi]` and,
 for positive parameters, log coordinates: the optimisers work on
 $\theta_i = \log p_i$ (or $p_i$), inside the box.
 
