@@ -83,7 +83,9 @@ def test_the_relax_policy_goes_on_through_infeasible_steps() -> None:
     sc = CrowdScenario.load().replace(dt=0.05, horizon=3.0, snapshot_times=[1.0, 2.0])
     s = crowd.build(sc)
     f = crowd.controller(s, "cbf-qp")
-    kw = dict(dt=0.05, steps=60, env=s.env, env_step=s.crowd.step, record_polytope=True)
+    kw = dict(
+        dt=0.05, steps=60, env=s.env, env_step=s.crowd.step, record_polytope=True, record_env=True
+    )
     tr = fscbf.rollout(f, s.nominal, s.x0, on_infeasible="relax", **kw)
     bad = np.asarray(tr.status) != StepStatus.SOLVED
     assert bad.any() and np.all(np.asarray(tr.status)[bad] != StepStatus.NOT_RUN)
@@ -94,6 +96,29 @@ def test_the_relax_policy_goes_on_through_infeasible_steps() -> None:
     P = Polytope(tr.A[k], tr.b[k], tr.mask[k])
     u, _, _ = relaxed_command(P, tr.u_ref[k], len(tr.h[k]))
     np.testing.assert_allclose(np.asarray(tr.u_applied[k]), np.asarray(u), atol=1e-12)
+    # the tuning's safety metrics cover every state of the run (past the first failure)
+    m = crowd_tune.problem(sc, "cbf-qp", seed=0, train=1, heldout=2).model(
+        np.zeros((1, 5)), "relax"
+    )
+    got = {k: float(v) for k, v in crowd_tune.measure(m, tr).items()}
+    x = np.asarray(tr.x)[:, :2]
+    hp = np.asarray(tr.env["humans"].positions)
+    zones = np.asarray(sc.obstacles.centers)
+    d_h = np.linalg.norm(x[:, None] - hp, axis=2).min(axis=1)
+    d_z = np.linalg.norm(x[:, None] - zones[None], axis=2).min(axis=1)
+    gap = np.minimum(d_h - sc.humans.safe_distance, d_z - sc.obstacles.safe_distance)
+    np.testing.assert_allclose(got["min_distance_humans"], d_h.min(), rtol=1e-12)
+    np.testing.assert_allclose(got["min_distance_zones"], d_z.min(), rtol=1e-12)
+    np.testing.assert_allclose(got["margin"], gap.min(), rtol=1e-12)
+    assert got["intrusion"] == float((gap < 0).any())
+    to_goal = np.linalg.norm(x - np.asarray(sc.goal)[None], axis=1)
+    np.testing.assert_allclose(got["final_distance"], to_goal[-1], rtol=1e-12)
+    with pytest.raises(ValueError, match="relaxed_ok"):  # a host has no relaxed QP to apply
+        fscbf.sim.Fallback("relax").command(
+            False, np.zeros(2), np.zeros(2), np.ones(2), True, xp=np
+        )
+    with pytest.raises(ValueError, match="relax_penalty"):
+        fscbf.rollout(f, s.nominal, s.x0, on_infeasible="relax", relax_penalty=0.0, **kw)
     with pytest.raises(ValueError, match="simulation-only"):
         fscbf.navigation.SafetyFilterSpec(
             robot_radius=0.2,
@@ -206,6 +231,56 @@ def test_the_surrogates_gradient_is_its_finite_difference(controller) -> None:
     np.testing.assert_allclose(float(true), p.evaluate(theta[None])[0], rtol=1e-12)
 
 
+def _entry(T: float, intrusion: float) -> dict:
+    return {
+        "params": {"alpha_1": 2.0},
+        "train_value": 1.0,
+        "curve": [[8.0, 1.0]],
+        "rollouts": 8.0,
+        "wall_s": 1.0,
+        "heldout_T": {"mean": T, "std": 0.1},
+        "heldout_intrusion_rate": intrusion,
+        "heldout_time_to_goal": {"mean": 5.0, "reached": 3, "n": 4},
+    }
+
+
+def test_the_comparison_table_says_where_tuning_costs_safety() -> None:
+    """A method whose held-out intrusion rate is above the paper gains' is flagged in the
+    table, and the table answers the question in one line."""
+
+    def methods(T: float, intrusion: float) -> dict:
+        runs = [_entry(T, intrusion), _entry(T + 0.2, intrusion)]
+        return {
+            m: {
+                "runs": runs,
+                "heldout_T": {"mean": T + 0.1, "std": 0.14},
+                "heldout_intrusion_rate": {"mean": intrusion, "std": 0.0},
+                "reached": {"mean": 3.0, "std": 0.0},
+            }
+            for m in crowd_tune.METHODS
+        }
+
+    res = TuneComparison(
+        seeds=(0, 1),
+        train=2,
+        heldout=4,
+        budget=16.0,
+        scene=3,
+        dt=0.05,
+        progress_weight=1.0,
+        cvar=1.0,
+        wall_s=1.0,
+        controllers={
+            "cbf-qp": {"paper": _entry(0.6, 0.0), "methods": methods(1.0, 0.25)},
+            "fs-cbf-qp": {"paper": _entry(5.0, 0.0), "methods": methods(5.5, 0.0)},
+        },
+    )
+    md = res.to_markdown()
+    assert md.count("more than the paper's gains") == 3  # the CBF-QP's three methods
+    assert "the tuned CBF-QP's best method by it (grad) 1.1 ± 0.14 s" in md
+    assert "the FS-CBF-QP with the paper's gains 5 s" in md
+
+
 def test_bad_tune_options_are_named_before_computing(tmp_path) -> None:
     out = tmp_path / "out"
     for args, option in (
@@ -214,6 +289,8 @@ def test_bad_tune_options_are_named_before_computing(tmp_path) -> None:
         (["--table-scene", "9"], "--table-scene"),
         (["--compare", "--method", "grad"], "--method"),
         (["--cvar", "0"], "--cvar"),
+        (["--method", "grad", "--method", "grad"], "--method"),
+        (["--safety-weight", "-1"], "--safety-weight"),
     ):
         r = CliRunner().invoke(
             app, ["crowd", "tune", *args, "--out", str(out)], env={"COLUMNS": "200"}
@@ -251,7 +328,7 @@ def test_tune_writes_the_issue_files(tmp_path) -> None:
     assert set(d["methods"]) == {"grad", "cmaes", "random"}
     for e in d["methods"].values():
         assert keys | {"curve", "rollouts", "wall_s"} <= e.keys()
-        assert e["rollouts"] <= 24 or e["iterations"] == 1
+        assert e["rollouts"] <= 24
         assert {"mean", "std"} <= e["heldout_T"].keys()
     assert (tmp_path / "one" / "tune.png").stat().st_size > 0
     assert TuneResult.load(tmp_path / "one").methods.keys() == d["methods"].keys()
@@ -270,3 +347,4 @@ def test_tune_writes_the_issue_files(tmp_path) -> None:
             assert len(e["runs"]) == 2 and {"mean", "std"} <= e["heldout_T"].keys()
     md = (tmp_path / "cmp" / "compare.md").read_text()
     assert "| CBF-QP | paper |" in md and "| FS-CBF-QP | grad |" in md
+    assert "Held-out T: the tuned CBF-QP's best method by it" in md

@@ -287,8 +287,12 @@ def tune_grad(
     """
     import optax
 
+    if not budget >= per_iteration > 0:
+        raise ValueError(
+            f"`budget` {budget:g} is below one iteration ({per_iteration:g} rollout-equivalents)."
+        )
     t0 = time.perf_counter()
-    n_it = max(1, int(budget // per_iteration))
+    n_it = int(budget // per_iteration)
     width = space.upper - space.lower
     rng = np.random.default_rng([int(seed), 17])
     theta = space.clip(jnp.asarray(theta0) + jitter * width * rng.standard_normal(len(width)))
@@ -307,7 +311,7 @@ def tune_grad(
         curve.append((spent, best[0]))
         if progress is not None:
             progress(spent, budget)
-        g = jnp.where(jnp.isfinite(g), g, 0.0)  # a NaN gradient of one step must not poison Adam
+        g = jnp.where(jnp.isfinite(g), g, 0.0)  # a non-finite component is dropped, not followed
         upd, state = opt.update(-g, state, theta)  # ascent
         theta = space.clip(optax.apply_updates(theta, upd))
     extra = {
@@ -337,7 +341,8 @@ def tune_cmaes(
     - `evaluate(thetas: (K, P)) -> (K,)`: the true objective of each candidate (a batch:
       one generation);
     - `per_candidate`: rollout-equivalents per candidate (the training draws);
-      generations until the budget is spent (at least 1);
+      `floor(budget / (population * per_candidate))` generations (a `ValueError` below
+      one);
     - the start: mean `theta0`, step size `sigma` times the box's mean width, `seed`;
       `population` (default the package's, 4 + 3 ln P); `progress(spent, budget)` after
       each generation."""
@@ -354,7 +359,11 @@ def tune_cmaes(
         population_size=population,
     )
     k = es.population_size
-    gens = max(1, int(budget // (k * per_candidate)))
+    gens = int(budget // (k * per_candidate))
+    if gens < 1:
+        raise ValueError(
+            f"`budget` {budget:g} is below one generation ({k} x {per_candidate:g} rollouts)."
+        )
     best: tuple[float, np.ndarray] = (-math.inf, np.asarray(theta0, float))
     curve: list[tuple[float, float]] = []
     spent = 0.0
@@ -387,11 +396,13 @@ def tune_random(
     progress: Callable[[float, float], None] | None = None,
 ) -> TuneRun:
     """Uniform random search in the box (:meth:`Space.uniform`, `seed`): `floor(budget /
-    per_candidate)` candidates (at least 1), evaluated `batch` at a time with
+    per_candidate)` candidates (a `ValueError` below one), evaluated `batch` at a time with
     `evaluate(thetas: (K, P)) -> (K,)`; the best by the true objective;
     `progress(spent, budget)` after each batch."""
+    n = int(budget // per_candidate)
+    if n < 1:
+        raise ValueError(f"`budget` {budget:g} is below one candidate ({per_candidate:g}).")
     t0 = time.perf_counter()
-    n = max(1, int(budget // per_candidate))
     table = space.uniform(n, seed, stream=(23,))
     best: tuple[float, np.ndarray] = (-math.inf, table.values[0])
     curve: list[tuple[float, float]] = []

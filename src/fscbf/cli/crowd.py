@@ -294,6 +294,12 @@ def crowd_tune(
     progress_weight: Annotated[
         float, typer.Option(min=0, help="s/m: the final distance's weight in the objective.")
     ] = 1.0,
+    safety_weight: Annotated[
+        float,
+        typer.Option(
+            min=0, help="s per intrusion: the intrusion rate's weight (0: survival and progress)."
+        ),
+    ] = 0.0,
     cvar: Annotated[
         float,
         typer.Option(min=0, max=1, help="T as the mean of the worst fraction (1: the mean)."),
@@ -322,6 +328,8 @@ def crowd_tune(
             raise fail("--method", f"one of {', '.join(crowd_tune.METHODS)}; got {m!r}")
     if compare and method:
         raise fail("--method", "--compare runs every method; leave --method out")
+    if len(set(methods)) != len(methods):
+        raise fail("--method", f"each method once; got {', '.join(methods)}")
     if budget < train:
         raise fail("--budget", f"at least the training draws ({train}); got {budget:g}")
     sc = scenario(CrowdScenario, scenario_file, OPTIONS, dt=dt)
@@ -339,7 +347,7 @@ def crowd_tune(
 
         common = dict(
             train=train, heldout=heldout, scene=table_scene, progress_weight=progress_weight,
-            cvar=cvar, budget=budget, progress=tick,
+            safety_weight=safety_weight, cvar=cvar, budget=budget, progress=tick,
         )  # fmt: skip
         if compare:
             res = crowd_tune.compare(sc, out, seeds=seeds, seed=seed, **common)

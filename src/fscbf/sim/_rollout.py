@@ -164,14 +164,24 @@ class Fallback:
             return has_held
         return xp.logical_and(has_held, xp.asarray(age) <= self.hold_timeout)
 
-    def choose(self, ok: Any, has_held: Any, age: Any = 0.0, *, xp: Any = jnp) -> Any:
+    def choose(
+        self, ok: Any, has_held: Any, age: Any = 0.0, *, relaxed_ok: Any = None, xp: Any = jnp
+    ) -> Any:
         """Which command a step applies, an :class:`Applied` code: `FILTER` where `ok`
         (the step solved), else by the policy. `has_held`: whether a solved command is
-        remembered; `age`: how long ago it was solved (s)."""
+        remembered; `age`: how long ago it was solved (s); `relaxed_ok` (policy `"relax"`,
+        required there): whether the relaxed QP solved."""
         if self.policy == "stop":
             return xp.where(ok, Applied.FILTER, Applied.NONE)
         if self.policy == "relax":
-            return xp.where(ok, Applied.FILTER, xp.where(has_held, Applied.RELAXED, Applied.BRAKE))
+            if relaxed_ok is None:
+                raise ValueError(
+                    "policy 'relax' needs the relaxed QP's outcome (`relaxed_ok`); it is a "
+                    "rollout's policy (fscbf.rollout), not a host's."
+                )
+            return xp.where(
+                ok, Applied.FILTER, xp.where(relaxed_ok, Applied.RELAXED, Applied.BRAKE)
+            )
         why = xp.where(self._can_hold(has_held, age, xp), Applied.HOLD, Applied.BRAKE)
         return xp.where(ok, Applied.FILTER, why)
 
@@ -184,17 +194,20 @@ class Fallback:
         has_held: Any,
         age: Any = 0.0,
         *,
+        relaxed: Any = None,
+        relaxed_ok: Any = None,
         xp: Any = jnp,
     ) -> tuple[Any, Any]:
         """`(u_cmd, applied)`: the filter's `u: (m,)` where `ok`, else the policy's
         command, `brake: (m,)` or the `held: (m,)` solved command (see :meth:`choose`);
-        under `"stop"` the command is `u` (the host applies nothing). Under `"relax"`,
-        `held` is the relaxed QP's command and `has_held` whether that QP solved."""
-        how = self.choose(ok, has_held, age, xp=xp)
+        under `"stop"` the command is `u` (the host applies nothing). Under `"relax"`, the
+        relaxed QP's command `relaxed: (m,)` where it solved (`relaxed_ok`), else `brake`
+        (both required there)."""
+        how = self.choose(ok, has_held, age, relaxed_ok=relaxed_ok, xp=xp)
         if self.policy == "stop":
             return u, how
         if self.policy == "relax":
-            return xp.where(ok, u, xp.where(has_held, held, brake)), how
+            return xp.where(ok, u, xp.where(relaxed_ok, relaxed, brake)), how
         can_hold = self._can_hold(has_held, age, xp)
         fallback = brake if can_hold is False else xp.where(can_hold, held, brake)
         return xp.where(ok, u, fallback), how
@@ -269,7 +282,9 @@ class Trajectory(eqx.Module):
         return self.steps_run * self.dt
 
 
-def _check_args(dt: Any, steps: Any, on_infeasible: Any, checkpoint: Any = None) -> None:
+def _check_args(
+    dt: Any, steps: Any, on_infeasible: Any, checkpoint: Any = None, relax_penalty: Any = 1.0
+) -> None:
     if not isinstance(steps, int | np.integer) or steps < 1:
         raise ValueError(f"`steps` must be a positive int; got {steps!r}.")
     if checkpoint is not None and (
@@ -287,6 +302,8 @@ def _check_args(dt: Any, steps: Any, on_infeasible: Any, checkpoint: Any = None)
             raise ValueError(f"`dt` must be a positive finite scalar; got {dt!r}.")
     if on_infeasible not in POLICIES:
         raise ValueError(f"`on_infeasible` must be one of {POLICIES}; got {on_infeasible!r}.")
+    if not isinstance(relax_penalty, jax.core.Tracer) and not np.all(np.asarray(relax_penalty) > 0):
+        raise ValueError(f"`relax_penalty` must be > 0; got {relax_penalty!r}.")
 
 
 def rollout(
@@ -341,7 +358,7 @@ def rollout(
     no gradient through its `u` (under `"stop"` the held state then depends on the
     earlier steps only).
     """
-    _check_args(dt, steps, on_infeasible, checkpoint)
+    _check_args(dt, steps, on_infeasible, checkpoint, relax_penalty)
     # a Python `dt` or `t0` would be static to the compiled rollout: one program per value
     dt, t0 = leaf(dt), leaf(t0)
     x0 = jnp.asarray(x0)
@@ -446,8 +463,9 @@ def _rollout(
     t0 = jnp.asarray(t0, dtype=dtype)
     stop, relax = on_infeasible == "stop", on_infeasible == "relax"
     fallback = Fallback(on_infeasible)
-    # the barrier rows of U_c come first, then the input bounds'
-    k_rows = controller.init(t0, x0, env).active.shape[0] - input_polytope(dyn.input_set).A.shape[0]
+    if relax:  # the barrier rows of U_c come first, then the input bounds'
+        n_rows = controller.init(t0, x0, env).active.shape[0]
+        k_rows = n_rows - input_polytope(dyn.input_set).A.shape[0]
 
     def step(carry: tuple, k: Array) -> tuple[tuple, dict]:
         x, env_k, state, u_last, has_last, running = carry
@@ -463,7 +481,9 @@ def _rollout(
             brake = dyn.brake(x, dt).astype(dtype)
             move = running & finite
             u_rel, _, solved = relaxed_command(res.polytope, u_ref, k_rows, relax_penalty)
-            u_cmd, how = fallback.command(ok, res.u, brake, u_rel, solved)
+            u_cmd, how = fallback.command(
+                ok, res.u, brake, u_last, has_last, relaxed=u_rel, relaxed_ok=solved
+            )
         else:
             brake = dyn.brake(x, dt).astype(dtype)
             move = running & finite

@@ -14,18 +14,21 @@ in [0.6, 60] (1/s, shared by the zones' and the humans' families, as the paper's
 that goes on past infeasible steps on the relaxed QP (`on_infeasible="relax"`):
 
 - true (CMA-ES, random search, and the curves of all methods): $J = \overline{T} -
-  \lambda\, \overline{d}$, $T$ the time to the first infeasible step (clipped to the
-  horizon), $d$ the final distance to the goal (m), $\lambda$ = `progress_weight` (s/m);
-  with `cvar < 1`, $\overline{T}$ is the mean of the worst `cvar` fraction of the draws;
+  \lambda\, \overline{d} - \mu\, \overline{I}$, $T$ the time to the first infeasible
+  step (clipped to the horizon), $d$ the final distance to the goal (m), $I$ whether the
+  robot entered a safe disc (true geometry, every state), $\lambda$ = `progress_weight`
+  (s/m), $\mu$ = `safety_weight` (s; default 0: the issue's objective, safety left to the
+  held-out check); with `cvar < 1`, $\overline{T}$ is the mean of the worst `cvar`
+  fraction of the draws (:class:`Objective`);
 - surrogate (the gradient method): $T$ replaced by the soft survival time
   :func:`fscbf.tune.soft_survival` of the signed Chebyshev margins of $U_c$ (inputs
-  scaled by the input box's half widths).
+  scaled by the input box's half widths), $I$ by $\sigma(-g / $ :data:`SAFETY_TAU` $)$,
+  $g$ the smallest gap to a safe disc (m).
 
 **Held-out evaluation** (the same for the paper's gains and every method's): the held-out
-draws under the scenario's brake fallback (`on_infeasible="brake"`, what a robot would
-do): $T$, the intrusion rate and the smallest distances by true geometry
-(:func:`~fscbf.studies.crowd.measure`), the time to reach the goal (within
-:data:`GOAL_TOLERANCE`).
+draws under the brake fallback (`on_infeasible="brake"`, what a robot would do): $T$, the
+intrusion rate and the smallest distances by true geometry over every state of the run
+(:func:`measure`), the time to reach the goal (within :data:`GOAL_TOLERANCE`).
 """
 
 from __future__ import annotations
@@ -129,10 +132,34 @@ def one_run(m: Model, p: dict[str, jax.Array]) -> Trajectory:
     return _rollout(m, theta, m.draws[p["draw"].astype(jnp.int32)])
 
 
+#: (m) the softness of the surrogate's intrusion term: sigmoid(-margin / SAFETY_TAU)
+SAFETY_TAU = 0.02
+
+
+def _safety(m: Model, tr: Trajectory) -> dict[str, jax.Array]:
+    """True geometry over every state of the run (the run goes on past infeasible steps
+    under `"relax"` and `"brake"`): the smallest distances (m) from the robot to a human's
+    and a zone's centre, `margin` (m) the smallest of those minus the safe radius (< 0: an
+    intrusion), `intrusion` (1.0 if the robot entered a safe disc) and its first time (s)."""
+    b = m.base
+    p = tr.x[:, :2]
+    d_h = jnp.sqrt(jnp.sum((p[:, None, :] - tr.env["humans"].positions) ** 2, axis=-1))
+    d_z = jnp.sqrt(jnp.sum((p[:, None, :] - b.zones[None]) ** 2, axis=-1))
+    gap = jnp.minimum(jnp.min(d_h, axis=1) - b.human_radius, jnp.min(d_z, axis=1) - b.zone_radius)
+    inside = gap < 0
+    return {
+        "min_distance_humans": jnp.min(d_h),
+        "min_distance_zones": jnp.min(d_z),
+        "margin": jnp.min(gap),
+        "intrusion": jnp.any(inside).astype(p.dtype),
+        "intrusion_time": jnp.where(jnp.any(inside), jnp.argmax(inside) * b.dt, jnp.nan),
+    }
+
+
 def measure(m: Model, tr: Trajectory) -> dict[str, jax.Array]:
-    """The crowd's true-geometry safety (:func:`~fscbf.studies.crowd.measure`), the final
+    """The run's true-geometry safety over all its states (:func:`_safety`), the final
     distance to the goal (m) and the time to reach it (s; NaN if not reached)."""
-    out = crowd.measure(m.base, tr)
+    out = _safety(m, tr)
     d = jnp.sqrt(jnp.sum((tr.x[:, :2] - m.goal[None]) ** 2, axis=-1))
     at = d <= GOAL_TOLERANCE
     out["final_distance"] = d[-1]
@@ -140,37 +167,53 @@ def measure(m: Model, tr: Trajectory) -> dict[str, jax.Array]:
     return out
 
 
-def _surrogate(
-    m: Model, theta: jax.Array, tau: jax.Array, weight: float, cvar: float, horizon: float
-) -> tuple[jax.Array, jax.Array]:
-    """`(surrogate, true)` objectives of `theta` over the model's draws (see module doc)."""
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """The training objective's settings: `progress` (s/m, the final distance's weight),
+    `safety` (s per intrusion: the intrusion rate's weight; 0, the default, leaves safety
+    out as the issue's objective does), `cvar` (T as the mean of the worst fraction) and
+    the `horizon` (s) that clips T."""
 
-    def one(d: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    progress: float = 1.0
+    safety: float = 0.0
+    cvar: float = 1.0
+    horizon: float = 7.0
+
+    def __call__(self, t: jax.Array, dist: jax.Array, intrusion: jax.Array) -> jax.Array:
+        """`mean(T)` (or of its worst `cvar` fraction) `- progress mean(d) - safety
+        mean(intrusion)` over the draws."""
+        k = max(1, math.ceil(self.cvar * t.shape[0]))
+        worst = jnp.sort(t)[:k]
+        return jnp.mean(worst) - self.progress * jnp.mean(dist) - self.safety * jnp.mean(intrusion)
+
+
+def _surrogate(
+    m: Model, theta: jax.Array, tau: jax.Array, obj: Objective
+) -> tuple[jax.Array, jax.Array]:
+    """`(surrogate, true)` objectives of `theta` over the model's draws (see module doc):
+    the surrogate takes the soft survival time for T and `sigmoid(-margin / SAFETY_TAU)`
+    for an intrusion."""
+
+    def one(d: jax.Array) -> tuple[jax.Array, ...]:
         tr = _rollout(m, theta, d)
         r = margins(tr.A, tr.b, tr.mask, m.scale)
         dist = jnp.sqrt(jnp.sum((tr.x[-1, :2] - m.goal) ** 2))
-        return soft_survival(r, tr.dt, tau), jnp.minimum(tr.run_time, horizon), dist
+        safe = _safety(m, tr)
+        soft_in = jax.nn.sigmoid(-safe["margin"] / SAFETY_TAU)
+        t_true = jnp.minimum(tr.run_time, obj.horizon)
+        return soft_survival(r, tr.dt, tau), t_true, dist, soft_in, safe["intrusion"]
 
-    soft, t_true, dist = jax.vmap(one)(m.draws)
-    return _aggregate(soft, dist, weight, cvar), _aggregate(t_true, dist, weight, cvar)
+    soft, t_true, dist, soft_in, intr = jax.vmap(one)(m.draws)
+    return obj(soft, dist, soft_in), obj(t_true, dist, intr)
 
 
 @eqx.filter_jit
 def _value_and_grad(
-    theta: jax.Array, tau: jax.Array, m: Model, weight: float, cvar: float, horizon: float
+    theta: jax.Array, tau: jax.Array, m: Model, obj: Objective
 ) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
     """`((surrogate, true), d surrogate / d theta)`: one program per model structure, so
     every run of a comparison shares it."""
-    return jax.value_and_grad(
-        lambda th: _surrogate(m, th, tau, weight, cvar, horizon), has_aux=True
-    )(theta)
-
-
-def _aggregate(t: jax.Array, dist: jax.Array, weight: float, cvar: float) -> jax.Array:
-    """`mean(T)` (or the mean of the worst `cvar` fraction) `- weight * mean(dist)`."""
-    k = max(1, math.ceil(cvar * t.shape[0]))
-    worst = jnp.sort(t)[:k]
-    return jnp.mean(worst) - weight * jnp.mean(dist)
+    return jax.value_and_grad(lambda th: _surrogate(m, th, tau, obj), has_aux=True)(theta)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,9 +225,7 @@ class Problem:
     space: Space
     train: np.ndarray
     heldout: np.ndarray
-    weight: float
-    cvar: float
-    horizon: float
+    objective: Objective
     #: measured once per problem: a value-and-gradient call's cost per draw (rollouts)
     cache: dict[str, float] = dataclasses.field(default_factory=dict, compare=False)
 
@@ -219,7 +260,7 @@ class Problem:
             one_run,
             self.model(draws, policy),
             table,
-            horizon=self.horizon,
+            horizon=self.objective.horizon,
             measure=measure,
             chunk=k * d,
         )
@@ -234,9 +275,13 @@ class Problem:
             r = self.sweep(pad, self.train, "relax")
             t = np.asarray(r.T).reshape(BATCH, -1)
             dist = np.asarray(r.metrics["final_distance"]).reshape(BATCH, -1)
+            intr = np.asarray(r.metrics["intrusion"]).reshape(BATCH, -1)
+            failed = np.asarray(r.failed).reshape(BATCH, -1).any(axis=1)
             vals = [
-                float(_aggregate(jnp.asarray(a), jnp.asarray(b), self.weight, self.cvar))
-                for a, b in zip(t, dist, strict=True)
+                math.nan
+                if bad
+                else float(self.objective(jnp.asarray(a), jnp.asarray(b), jnp.asarray(c)))
+                for a, b, c, bad in zip(t, dist, intr, failed, strict=True)
             ]
             out += vals[: len(part)]
             checkpoint(out)
@@ -245,18 +290,21 @@ class Problem:
     def heldout_metrics(self, theta: np.ndarray) -> dict[str, Any]:
         """The held-out numbers of one parameter vector (brake fallback)."""
         r = self.sweep(np.asarray(theta)[None], self.heldout, "brake")
-        T = np.asarray(r.T)
-        intr = np.asarray(r.metrics["intrusion"])
-        ttg = np.asarray(r.metrics["time_to_goal"])
+        ok = ~np.asarray(r.failed)  # a chunk that failed twice has no numbers
+        T = np.asarray(r.T)[ok]
+        intr = np.asarray(r.metrics["intrusion"])[ok]
+        ttg = np.asarray(r.metrics["time_to_goal"])[ok]
         reached = np.isfinite(ttg)
+        if not ok.any():
+            raise RuntimeError("every held-out run failed; see the sweep's errors")
         return {
             "heldout_T": {
                 "mean": float(T.mean()),
                 "std": float(T.std(ddof=1)) if len(T) > 1 else 0.0,
             },
             "heldout_intrusion_rate": float(intr.mean()),
-            "heldout_min_distance_humans": float(np.min(r.metrics["min_distance_humans"])),
-            "heldout_min_distance_zones": float(np.min(r.metrics["min_distance_zones"])),
+            "heldout_min_distance_humans": float(np.min(r.metrics["min_distance_humans"][ok])),
+            "heldout_min_distance_zones": float(np.min(r.metrics["min_distance_zones"][ok])),
             "heldout_time_to_goal": {
                 "mean": float(ttg[reached].mean()) if reached.any() else None,
                 "reached": int(reached.sum()),
@@ -274,6 +322,7 @@ def problem(
     heldout: int,
     scene: int = 3,
     progress_weight: float = 1.0,
+    safety_weight: float = 0.0,
     cvar: float = 1.0,
 ) -> Problem:
     """The tuning problem of `controller` on Table 1 scene `scene` of `sc` (see the module
@@ -286,6 +335,11 @@ def problem(
     if not (math.isfinite(progress_weight) and progress_weight >= 0):
         raise ValueError(
             f"`progress_weight` must be a finite number >= 0 (s/m); got {progress_weight!r}."
+        )
+    if not (math.isfinite(safety_weight) and safety_weight >= 0):
+        raise ValueError(
+            f"`safety_weight` must be a finite number >= 0 (s per intrusion); "
+            f"got {safety_weight!r}."
         )
     if not 0 < cvar <= 1:
         raise ValueError(f"`cvar` must be in (0, 1]; got {cvar!r}.")
@@ -305,9 +359,7 @@ def problem(
         space(controller),
         draws[0],
         draws[1],
-        float(progress_weight),
-        float(cvar),
-        float(sc.horizon),
+        Objective(float(progress_weight), float(safety_weight), float(cvar), float(sc.horizon)),
     )
 
 
@@ -329,6 +381,11 @@ def run_method(
             f"`budget` must be at least the training draws ({len(p.train)}); got {budget!r}."
         )
     d = len(p.train)
+    if method == "cmaes" and budget < BATCH * d:
+        raise ValueError(
+            f"`budget` {budget:g} is below one CMA-ES generation ({BATCH} candidates x {d} "
+            f"training draws = {BATCH * d} rollouts)."
+        )
     if method == "random":
         return tune_random(
             p.evaluate, p.space, budget=budget, per_candidate=d, seed=seed, batch=BATCH
@@ -347,7 +404,7 @@ def run_method(
     m = p.model(p.train, "relax", record=True)
 
     def vg(theta: jax.Array, tau: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
-        return _value_and_grad(theta, tau, m, p.weight, p.cvar, p.horizon)
+        return _value_and_grad(theta, tau, m, p.objective)
 
     theta0 = jnp.asarray(p.paper)
     if "grad" not in p.cache:
@@ -357,6 +414,11 @@ def run_method(
         # baselines' batched evaluation (BATCH candidates x D draws per call)
         p.cache["grad"] = cost_ratio(lambda: vg(theta0, tau0), lambda: p.evaluate(batch)) * BATCH
     ratio = p.cache["grad"]
+    if budget < ratio * d:
+        raise ValueError(
+            f"`budget` {budget:g} is below one gradient iteration ({ratio * d:.0f} "
+            f"rollout-equivalents: {d} training draws x {ratio:.1f}, measured)."
+        )
     run = tune_grad(
         vg,
         p.space,
@@ -374,12 +436,17 @@ def run_method(
 # ---------------------------------------------------------------- results
 
 
+def _finite(v: float) -> float | None:
+    """`v`, or None (JSON null) where no candidate had a finite value yet."""
+    return float(v) if math.isfinite(v) else None
+
+
 def _method_entry(p: Problem, run: TuneRun) -> dict[str, Any]:
     """A method's entry of `tune.json`: its run and its held-out numbers."""
     return {
         "params": run.params,
-        "train_value": run.value,
-        "curve": [list(c) for c in run.curve],
+        "train_value": _finite(run.value),
+        "curve": [[float(a), _finite(b)] for a, b in run.curve],
         "rollouts": run.rollouts,
         "iterations": run.iterations,
         "wall_s": run.wall_s,
@@ -413,6 +480,7 @@ class TuneResult(Result):
     cvar: float
     paper: dict[str, Any]
     methods: dict[str, dict[str, Any]]
+    safety_weight: float = 0.0
 
     def to_markdown(self) -> str:
         label = CONTROLLERS[self.controller].label
@@ -422,6 +490,7 @@ class TuneResult(Result):
             f"Budget {self.budget:g} rollout-equivalents; {self.train} training draws, "
             f"{self.heldout} held-out draws (seed {self.seed}); objective mean T - "
             f"{self.progress_weight:g} s/m x final distance to the goal"
+            + (f" - {self.safety_weight:g} s x intrusion rate" if self.safety_weight else "")
             + (f" (T: CVaR of the worst {self.cvar:g})" if self.cvar < 1 else "")
             + ". Held-out runs brake after an infeasible step.",
             "",
@@ -531,6 +600,8 @@ def _check(methods: Sequence[str], budget: float) -> None:
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}; got {m!r}.")
+    if len(set(methods)) != len(methods):
+        raise ValueError(f"`method`: each method once; got {list(methods)}.")
     if not (math.isfinite(budget) and budget > 0):
         raise ValueError(
             f"`budget` must be a finite number > 0 (rollout-equivalents); got {budget!r}."
@@ -549,6 +620,7 @@ def tune(
     heldout: int = 32,
     scene: int = 3,
     progress_weight: float = 1.0,
+    safety_weight: float = 0.0,
     cvar: float = 1.0,
     progress: Callable[[str, float, float], None] | None = None,
 ) -> TuneResult:
@@ -565,6 +637,7 @@ def tune(
         heldout=heldout,
         scene=scene,
         progress_weight=progress_weight,
+        safety_weight=safety_weight,
         cvar=cvar,
     )
     if budget < train:
@@ -584,6 +657,7 @@ def tune(
         scene=scene,
         dt=float(sc.dt),
         progress_weight=float(progress_weight),
+        safety_weight=float(safety_weight),
         cvar=float(cvar),
         paper=_paper_entry(p),
         methods=entries,
@@ -614,6 +688,7 @@ class TuneComparison(Result):
     cvar: float
     controllers: dict[str, dict[str, Any]]
     wall_s: float
+    safety_weight: float = 0.0
 
     def to_markdown(self) -> str:
         lines = [
@@ -621,7 +696,9 @@ class TuneComparison(Result):
             "",
             f"Budget {self.budget:g} rollout-equivalents per run; optimiser seeds "
             f"{', '.join(map(str, self.seeds))}; {self.train} training and {self.heldout} "
-            f"held-out draws; objective mean T - {self.progress_weight:g} s/m x final distance. "
+            f"held-out draws; objective mean T - {self.progress_weight:g} s/m x final distance"
+            + (f" - {self.safety_weight:g} s x intrusion rate" if self.safety_weight else "")
+            + ". "
             "Held-out cells: mean ± std over the seeds of each run's held-out mean; held-out "
             "runs brake after an infeasible step.",
             "",
@@ -637,11 +714,14 @@ class TuneComparison(Result):
                 f"{_cell(pe['heldout_intrusion_rate'])} | {g['reached']} / {g['n']} |"
             )
             for m, e in c["methods"].items():
+                worse = e["heldout_intrusion_rate"]["mean"] > pe["heldout_intrusion_rate"]
+                flag = " (**more than the paper's gains**)" if worse else ""
                 lines.append(
                     f"| {label} | {m} | {_cell(e['heldout_T'])} | "
-                    f"{_cell(e['heldout_intrusion_rate'])} | "
+                    f"{_cell(e['heldout_intrusion_rate'])}{flag} | "
                     f"{_cell(e['reached'])} / {self.heldout} |"
                 )
+        lines += ["", *self._verdict()]
         for ctrl, c in self.controllers.items():
             lines += ["", f"## {CONTROLLERS[ctrl].label}: every run", ""]
             rows = [("paper", c["paper"])]
@@ -650,6 +730,26 @@ class TuneComparison(Result):
             lines.append(_table(rows))
         lines += ["", f"Wall time of the comparison: {self.wall_s:.0f} s."]
         return "\n".join(lines) + "\n"
+
+    def _verdict(self) -> list[str]:
+        """The question's answer in numbers: the best tuned CBF-QP's held-out T against the
+        paper-gain FS-CBF-QP's and the best tuned FS-CBF-QP's."""
+        c, f = self.controllers.get("cbf-qp"), self.controllers.get("fs-cbf-qp")
+        if c is None or f is None:
+            return []
+
+        def best(entry: dict[str, Any]) -> tuple[str, dict[str, float]]:
+            m = max(entry["methods"], key=lambda k: entry["methods"][k]["heldout_T"]["mean"])
+            return m, entry["methods"][m]["heldout_T"]
+
+        mc, tc = best(c)
+        mf, tf = best(f)
+        return [
+            f"Held-out T: the tuned CBF-QP's best method by it ({mc}) {_cell(tc)} s; the "
+            f"FS-CBF-QP with the paper's gains {_cell(f['paper']['heldout_T']['mean'])} s; the "
+            f"tuned FS-CBF-QP's best method ({mf}) {_cell(tf)} s; the CBF-QP with the paper's "
+            f"gains {_cell(c['paper']['heldout_T']['mean'])} s."
+        ]
 
     def write(self, out: str | os.PathLike, figures: Callable[[Path], None] | None = None) -> Path:
         def draw(stage: Path) -> None:
@@ -679,6 +779,7 @@ def compare(
     heldout: int = 32,
     scene: int = 3,
     progress_weight: float = 1.0,
+    safety_weight: float = 0.0,
     cvar: float = 1.0,
     progress: Callable[[str, float, float], None] | None = None,
 ) -> TuneComparison:
@@ -699,6 +800,7 @@ def compare(
             heldout=heldout,
             scene=scene,
             progress_weight=progress_weight,
+            safety_weight=safety_weight,
             cvar=cvar,
         )
         for c in controllers
@@ -735,6 +837,7 @@ def compare(
         scene=scene,
         dt=float(sc.dt),
         progress_weight=float(progress_weight),
+        safety_weight=float(safety_weight),
         cvar=float(cvar),
         controllers=entries,
         wall_s=time.perf_counter() - t0,
