@@ -196,6 +196,7 @@ def _corridor(robot=None, speed: float = 0.5) -> tuple[Walkers, object]:
     return w, w.initial_env()
 
 
+@pytest.mark.slow  # the floor plan's eight walkers (~6 s); the balance test below stays
 def test_yielding_humans_feel_the_robot_as_the_crowd_does() -> None:
     """With `robot`, the humans' force is the crowd's (`fscbf.Crowd`, the robot one more
     agent heading along its velocity) plus the walls; without it the robot is not read."""

@@ -215,15 +215,17 @@ TINY = CrowdScenario.load().replace(dt=0.05, horizon=1.5, snapshot_times=[0.5, 1
 @pytest.mark.slow  # two compiled value-and-gradient rollouts per filter, ~60 s
 @pytest.mark.parametrize("controller", ["cbf-qp", "fs-cbf-qp"])
 def test_the_surrogates_gradient_is_its_finite_difference(controller) -> None:
-    p = crowd_tune.problem(TINY, controller, seed=0, train=2, heldout=2)
+    # the safety term too: an intrusion costs 10 s (its soft form enters the gradient)
+    p = crowd_tune.problem(TINY, controller, seed=0, train=2, heldout=2, safety_weight=10.0)
     m = p.model(p.train, "relax", record=True)
-    tau = jnp.asarray(0.05)
+    tau, obj = jnp.asarray(0.05), p.objective
+    assert obj == crowd_tune.Objective(1.0, 10.0, 1.0, 1.5)
 
     def f(th):
-        return float(crowd_tune._value_and_grad(jnp.asarray(th), tau, m, 1.0, 1.0, 1.5)[0][0])
+        return float(crowd_tune._value_and_grad(jnp.asarray(th), tau, m, obj)[0][0])
 
     theta = p.paper + 0.01
-    (_, true), grad = crowd_tune._value_and_grad(jnp.asarray(theta), tau, m, 1.0, 1.0, 1.5)
+    (_, true), grad = crowd_tune._value_and_grad(jnp.asarray(theta), tau, m, obj)
     fd = central_diff(f, np.asarray(theta), eps=1e-5)
     assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.abs(fd) > 1e-4)
     np.testing.assert_allclose(np.asarray(grad), fd, rtol=1e-4, atol=1e-6)

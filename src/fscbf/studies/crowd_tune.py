@@ -67,9 +67,16 @@ from ._study import Result, count
 __all__ = [
     "GOAL_TOLERANCE",
     "METHODS",
+    "SAFETY_TAU",
+    "Objective",
+    "Problem",
     "TuneComparison",
     "TuneResult",
     "compare",
+    "measure",
+    "one_run",
+    "problem",
+    "run_method",
     "space",
     "tune",
 ]
