@@ -10,7 +10,7 @@ from rich.table import Table
 
 from ..controllers import CONTROLLERS
 from ..studies import CrowdRun, CrowdScenario, RowChoices, crowd, table1
-from ._common import console, fail, guarded, scenario, x64
+from ._common import USAGE, console, error, fail, guarded, scenario, x64
 from ._options import Address, Backend, Chunk, Controllers, Method, Out, Resume, kinds
 
 app = typer.Typer(
@@ -142,9 +142,14 @@ def crowd_run(
     )
     x64(True)
     res = crowd.run(
-        sc, out, controllers=kinds(controller), table_scene=table_scene, seed=seed,
-        animate=animate, rows=rows,
-    )  # fmt: skip
+        sc,
+        out,
+        controllers=kinds(controller),
+        table_scene=table_scene,
+        seed=seed,
+        animate=animate,
+        rows=rows,
+    )
     print_run("crowd run", res)
 
 
@@ -182,9 +187,17 @@ def crowd_table1(
             bar.update(task, description=f"Table 1: {msg}", advance=1)
 
         res = table1.table1(
-            sc, out, samples=samples, seed=seed, chunk=chunk, rows=rows, progress=tick,
-            backend=backend, address=address, resume=resume,
-        )  # fmt: skip
+            sc,
+            out,
+            samples=samples,
+            seed=seed,
+            chunk=chunk,
+            rows=rows,
+            progress=tick,
+            backend=backend,
+            address=address,
+            resume=resume,
+        )
         bar.update(task, completed=len(sc.table1.scenes))
     console.print(res.to_markdown())
     console.print(
@@ -224,9 +237,14 @@ def crowd_ablation(
     variants = tuple(variant) if variant else table1.ablation_variants()
     with console.status("ablation") as status:
         res = table1.ablation(
-            sc, out, samples=samples, seed=seed, chunk=chunk, variants=variants,
+            sc,
+            out,
+            samples=samples,
+            seed=seed,
+            chunk=chunk,
+            variants=variants,
             progress=lambda msg: status.update(f"ablation: {msg}"),
-        )  # fmt: skip
+        )
     console.print(res.to_markdown())
     console.print(f"wrote {out / res.JSON}, {out / res.MARKDOWN} in {res.wall_s:.1f} s")
 
@@ -318,11 +336,21 @@ def crowd_tune(
     search on one budget: tune.json, tune.md and tune.png (--compare: compare.json,
     compare.md, tune.png) in --out, with the held-out time to infeasibility, intrusions
     and time to goal of the paper's gains and every method's."""
+    import importlib.util
+
     from rich.progress import Progress
 
     from ..studies import crowd_tune
 
     methods = method or ["grad"]
+    used = set(crowd_tune.METHODS) if compare else set(methods)
+    missing = [
+        p
+        for m, p in (("grad", "optax"), ("cmaes", "cmaes"))
+        if m in used and importlib.util.find_spec(p) is None
+    ]
+    if missing:
+        raise error(f"needs {', '.join(missing)}: pip install 'fscbf[tune]'", USAGE)
     for m in methods:
         if m not in crowd_tune.METHODS:
             raise fail("--method", f"one of {', '.join(crowd_tune.METHODS)}; got {m!r}")
@@ -346,9 +374,15 @@ def crowd_tune(
             bar.update(tasks[what], completed=spent)
 
         common = dict(
-            train=train, heldout=heldout, scene=table_scene, progress_weight=progress_weight,
-            safety_weight=safety_weight, cvar=cvar, budget=budget, progress=tick,
-        )  # fmt: skip
+            train=train,
+            heldout=heldout,
+            scene=table_scene,
+            progress_weight=progress_weight,
+            safety_weight=safety_weight,
+            cvar=cvar,
+            budget=budget,
+            progress=tick,
+        )
         if compare:
             res = crowd_tune.compare(sc, out, seeds=seeds, seed=seed, **common)
         else:

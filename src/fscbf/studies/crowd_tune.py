@@ -604,6 +604,17 @@ def _paper_entry(p: Problem) -> dict[str, Any]:
 
 
 def _check(methods: Sequence[str], budget: float) -> None:
+    import importlib.util
+
+    need = {"grad": "optax", "cmaes": "cmaes"}
+    missing = sorted(
+        {need[m] for m in methods if m in need and not importlib.util.find_spec(need[m])}
+    )
+    if missing:
+        raise ImportError(
+            f"tuning with {', '.join(methods)} needs {', '.join(missing)}: "
+            "pip install 'fscbf[tune]'"
+        )
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}; got {m!r}.")
