@@ -73,6 +73,16 @@ def test_relaxed_command_is_the_least_violating_command() -> None:
         assert bool(ok)
         np.testing.assert_allclose(np.asarray(u), want_u, atol=1e-7)
         np.testing.assert_allclose(float(s), max(want_s, 0.0), atol=1e-7)
+        # float32 (JAX's default): the same command to its round-off, also solved
+        u32, s32, ok32 = run(
+            Polytope(jnp.asarray(AA, jnp.float32), jnp.asarray(bb, jnp.float32)),
+            jnp.asarray(u_ref, jnp.float32),
+            k,
+            rho,
+        )
+        assert bool(ok32) and u32.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(u32), want_u, atol=2e-4)
+        np.testing.assert_allclose(float(s32), max(want_s, 0.0), atol=2e-4)
         if trial >= 10:  # feasible: the plain CBF-QP's answer
             assert float(s) < 1e-9
             qp = fscbf.cbf_qp(Polytope(jnp.asarray(AA), jnp.asarray(bb)), jnp.asarray(u_ref))

@@ -61,6 +61,7 @@ __all__ = [
     "batch",
     "build",
     "controller",
+    "distances",
     "kv_sweep",
     "measure",
     "one_run",
@@ -251,6 +252,19 @@ SAFETY = (
 )
 
 
+def distances(m: Batch, tr: Trajectory) -> tuple[jax.Array, jax.Array]:
+    """`(d_h: (T+1, K), d_z: (T+1, Z))`: the distances (m) from the robot at every state of
+    a recorded rollout (`record_env`) to each human, where it was at that state, and to
+    each zone's centre."""
+    p = tr.x[:, :2]  # (T + 1, 2): every state, with the humans of that instant
+    humans = tr.env["humans"].positions  # (T + 1, K, 2)
+    if m.humans_first:  # the recorded scene is one step ahead of the robot
+        humans = jnp.concatenate([m.env["humans"].positions[None], humans[:-1]])
+    d_h = jnp.sqrt(jnp.sum((p[:, None, :] - humans) ** 2, axis=-1))
+    d_z = jnp.sqrt(jnp.sum((p[:, None, :] - m.zones[None]) ** 2, axis=-1))
+    return d_h, d_z
+
+
 def measure(m: Batch, tr: Trajectory) -> dict[str, jax.Array]:
     """Safety by true geometry along a recorded rollout (`record_env`), over the states it
     reached (`x_0 .. x_k`, `k = steps_run`, each with the humans where they were then):
@@ -262,13 +276,9 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, jax.Array]:
       none.
 
     The barrier rows never enter: this is the geometry the rows are meant to protect."""
-    p = tr.x[:, :2]  # (T + 1, 2): every state, with the humans of that instant
-    humans = tr.env["humans"].positions  # (T + 1, K, 2)
-    if m.humans_first:  # the recorded scene is one step ahead of the robot
-        humans = jnp.concatenate([m.env["humans"].positions[None], humans[:-1]])
+    p = tr.x[:, :2]
     reached = jnp.arange(p.shape[0]) <= tr.steps_run
-    d_h = jnp.sqrt(jnp.sum((p[:, None, :] - humans) ** 2, axis=-1))  # (T + 1, K)
-    d_z = jnp.sqrt(jnp.sum((p[:, None, :] - m.zones[None]) ** 2, axis=-1))  # (T + 1, Z)
+    d_h, d_z = distances(m, tr)
     inside = (jnp.min(d_h, axis=1) < m.human_radius) | (jnp.min(d_z, axis=1) < m.zone_radius)
     inside = inside & reached
     first = jnp.argmax(inside)

@@ -149,16 +149,14 @@ def _safety(m: Model, tr: Trajectory) -> dict[str, jax.Array]:
     and a zone's centre, `margin` (m) the smallest of those minus the safe radius (< 0: an
     intrusion), `intrusion` (1.0 if the robot entered a safe disc) and its first time (s)."""
     b = m.base
-    p = tr.x[:, :2]
-    d_h = jnp.sqrt(jnp.sum((p[:, None, :] - tr.env["humans"].positions) ** 2, axis=-1))
-    d_z = jnp.sqrt(jnp.sum((p[:, None, :] - b.zones[None]) ** 2, axis=-1))
+    d_h, d_z = crowd.distances(b, tr)
     gap = jnp.minimum(jnp.min(d_h, axis=1) - b.human_radius, jnp.min(d_z, axis=1) - b.zone_radius)
     inside = gap < 0
     return {
         "min_distance_humans": jnp.min(d_h),
         "min_distance_zones": jnp.min(d_z),
         "margin": jnp.min(gap),
-        "intrusion": jnp.any(inside).astype(p.dtype),
+        "intrusion": jnp.any(inside).astype(d_h.dtype),
         "intrusion_time": jnp.where(jnp.any(inside), jnp.argmax(inside) * b.dt, jnp.nan),
     }
 
