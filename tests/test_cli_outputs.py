@@ -31,6 +31,7 @@ TIMES = {
     "solver_s",
     "solve_s",
     "rollout_wall_s_incl_compile",
+    "ms_per_step",
 }
 
 

@@ -4,16 +4,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fscbf import CBFQP, CONTROLLERS, FSCBFQP, HOCBF, StepStatus
+from fscbf import CBFMPC, CBFQP, CONTROLLERS, FSCBFMPC, FSCBFQP, HOCBF, StepStatus
 from fscbf.barriers import Circle
 from fscbf.controllers import NOT_COMPUTED, controller_class
 from fscbf.dynamics import SingleIntegrator2D
 
 
 def test_registry_has_one_spelling_per_filter():
-    assert CONTROLLERS == {"cbf-qp": CBFQP, "fs-cbf-qp": FSCBFQP}
-    assert [c.label for c in CONTROLLERS.values()] == ["CBF-QP", "FS-CBF-QP"]
-    with pytest.raises(ValueError, match=r"'cbf'.*'cbf-qp', 'fs-cbf-qp'"):
+    assert CONTROLLERS == {
+        "cbf-qp": CBFQP,
+        "fs-cbf-qp": FSCBFQP,
+        "cbf-mpc": CBFMPC,
+        "fs-cbf-mpc": FSCBFMPC,
+    }
+    labels = ["CBF-QP", "FS-CBF-QP", "CBF-MPC", "FS-CBF-MPC"]
+    assert [c.label for c in CONTROLLERS.values()] == labels
+    with pytest.raises(ValueError, match=r"'cbf'.*'cbf-mpc', 'cbf-qp', 'fs-cbf-mpc'"):
         controller_class("cbf")
 
 

@@ -27,6 +27,7 @@ from .controllers import AbstractFilter as AbstractFilter
 from .controllers import FilterResult as FilterResult
 from .controllers import FilterState as FilterState
 from .controllers import FSInfo as FSInfo
+from .controllers import MPCInfo as MPCInfo
 from .controllers import StepStatus as StepStatus
 from .geometry import GeometryStatus as GeometryStatus
 from .geometry import chebyshev_ball as chebyshev_ball
@@ -34,6 +35,9 @@ from .geometry import diagnose as diagnose
 from .geometry import inscribed_ellipsoid as inscribed_ellipsoid
 from .geometry import volume as volume
 from .geometry import volume_result as volume_result
+from .mpc import CBFMPC as CBFMPC
+from .mpc import FSCBFMPC as FSCBFMPC
+from .mpc import MPCState as MPCState
 from .polytope import Box as Box
 from .polytope import Polytope as Polytope
 from .qp import QPResult as QPResult
@@ -47,8 +51,10 @@ from .sim import Trajectory as Trajectory
 from .sim import rollout as rollout
 
 __all__ = [
+    "CBFMPC",
     "CBFQP",
     "CONTROLLERS",
+    "FSCBFMPC",
     "FSCBFQP",
     "HOCBF",
     "AbstractFilter",
@@ -61,6 +67,8 @@ __all__ = [
     "FilterState",
     "GeometryStatus",
     "Group",
+    "MPCInfo",
+    "MPCState",
     "Polytope",
     "QPResult",
     "QPStatus",

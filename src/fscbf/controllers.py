@@ -61,6 +61,7 @@ __all__ = [
     "FilterResult",
     "FilterState",
     "GivenVolume",
+    "MPCInfo",
     "StepStatus",
     "controller_class",
 ]
@@ -125,6 +126,33 @@ class FSInfo(eqx.Module):
         return cls(nan, nan, nan, nan, jnp.asarray(NOT_COMPUTED, jnp.int32), no, no, nan, nan)
 
 
+class MPCInfo(eqx.Module):
+    r"""The predictive part of a step (unbatched: every field `()`), NaN /
+    :data:`NOT_COMPUTED` for a filter without a horizon (the QP filters):
+
+    - `relaxation`: the largest slack $\sigma_k \ge 0$ the MPC's QP gave a knot's barrier
+      rows (their own units; 0 where every predicted knot's rows could hold): how close
+      the plan came to infeasible;
+    - `fs_slack`: the shared slack $\delta$ of the feasible-space rows (FS-CBF-MPC; NaN
+      without them), < 0 where the plan could not keep the volume's decay;
+    - `iterations`: int32, the dual active-set iterations of the step's MPC QPs together;
+    - `status`: int32 :class:`~fscbf.QPStatus` of the last MPC QP (not `SOLVED`: the plan
+      was not updated and the first knot tracked `u_ref` instead).
+    """
+
+    relaxation: Array
+    fs_slack: Array
+    iterations: Array
+    status: Array
+
+    @classmethod
+    def none(cls, dtype: Any) -> MPCInfo:
+        """The record of a step without a horizon."""
+        nan = jnp.asarray(jnp.nan, dtype)
+        nc = jnp.asarray(NOT_COMPUTED, jnp.int32)
+        return cls(nan, nan, nc, nc)
+
+
 class FilterState(eqx.Module):
     """What a filter carries from one step to the next (unbatched shapes):
 
@@ -162,7 +190,8 @@ class FilterResult(eqx.Module):
       projected back (its FS row is described in `fs`);
     - `polytope`: the feasible polytope `U_c(t, x)`: `A: (N, m)`;
     - `fs`: the :class:`FSInfo` (NaN for a filter without an FS row);
-    - `h: (K,)` the barrier values at `(t, x, env)`, `h_mask: (K,)` which are active.
+    - `h: (K,)` the barrier values at `(t, x, env)`, `h_mask: (K,)` which are active;
+    - `mpc`: the :class:`MPCInfo` (NaN for a filter without a horizon).
     """
 
     u: Array
@@ -173,6 +202,7 @@ class FilterResult(eqx.Module):
     fs: FSInfo
     h: Array
     h_mask: Array
+    mpc: MPCInfo
 
     @property
     def num_rows(self) -> Array:
@@ -269,7 +299,15 @@ class AbstractFilter(eqx.Module):
         raise NotImplementedError
 
     def _result(
-        self, t: Array, x: Array, env: Any, u_ref: Array, qp: QPResult, P: Polytope, fs: FSInfo
+        self,
+        t: Array,
+        x: Array,
+        env: Any,
+        u_ref: Array,
+        qp: QPResult,
+        P: Polytope,
+        fs: FSInfo,
+        mpc: MPCInfo | None = None,
     ) -> FilterResult:
         t = jnp.asarray(t, dtype=x.dtype)
         return FilterResult(
@@ -281,6 +319,7 @@ class AbstractFilter(eqx.Module):
             fs=fs,
             h=self.barrier_values(t, x, env),
             h_mask=self.barrier_mask(env),
+            mpc=MPCInfo.none(P.A.dtype) if mpc is None else mpc,
         )
 
     def check(self, t: float | Array, x: Array, env: Any = None) -> None:

@@ -15,10 +15,17 @@ from jax import Array
 
 from .barriers import AbstractBarrier, Barrier
 from .dynamics import AbstractDynamics
-from .geometry import ChebyshevBall, GeometryStatus, VolumeResult, estimator, volume_result
+from .geometry import (
+    ChebyshevBall,
+    GeometryStatus,
+    VolumeResult,
+    chebyshev_ball,
+    estimator,
+    volume_result,
+)
 from .polytope import Polytope
 
-__all__ = ["AbstractVolumeSource", "At", "EstimatedVolume", "GivenVolume"]
+__all__ = ["AbstractVolumeSource", "At", "ChebyshevMargin", "EstimatedVolume", "GivenVolume"]
 
 
 class At(NamedTuple):
@@ -138,3 +145,29 @@ class GivenVolume(AbstractVolumeSource):
         Vc = vals[0]
         status = jnp.where(jnp.isfinite(Vc), GeometryStatus.OK, GeometryStatus.BAD_INPUT)
         return VolumeResult(Vc, status.astype(jnp.int32))
+
+
+class ChebyshevMargin(AbstractVolumeSource):
+    r"""The signed Chebyshev radius of $U_c$ (:func:`fscbf.chebyshev_ball`) in place of a
+    volume: the largest ball's radius where $U_c$ is nonempty and, where it is empty,
+    minus how far its rows conflict (in units of `u`), so a row on it acts at any sign
+    (the FS-CBF-MPC's `method="margin"`). Its status is `OK` where the LP found a finite
+    radius of either sign (its own `OK` or `EMPTY`), else the LP's status (`UNBOUNDED`,
+    `NOT_CONVERGED`, `BAD_INPUT`)."""
+
+    name: ClassVar[str] = "margin"
+    differentiable: ClassVar[bool] = True
+    takes_ball: ClassVar[bool] = False
+    signed: ClassVar[bool] = True
+
+    def check(self, dynamics: AbstractDynamics) -> None:
+        pass
+
+    def __call__(self, P: Polytope, at: At, ball: ChebyshevBall | None = None) -> VolumeResult:
+        b = chebyshev_ball(P)
+        signed = (b.status == GeometryStatus.OK) | (b.status == GeometryStatus.EMPTY)
+        ok = signed & jnp.isfinite(b.radius)
+        status = jnp.where(
+            ok, GeometryStatus.OK, jnp.where(signed, GeometryStatus.BAD_INPUT, b.status)
+        )
+        return VolumeResult(b.radius, status.astype(jnp.int32))

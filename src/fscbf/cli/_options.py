@@ -21,16 +21,26 @@ def _out(value: Path) -> Path:
         raise typer.BadParameter(str(err)) from None
 
 
+#: what `--controller both` selects: the paper's two filters
+BOTH = ("cbf-qp", "fs-cbf-qp")
+
+
 def kinds(controller: str) -> tuple[str, ...]:
-    """The registry names `--controller` selects (`both`: every registered filter)."""
-    return tuple(CONTROLLERS) if controller == "both" else (controller,)
+    """The registry names `--controller` selects (`both`: the CBF-QP and the FS-CBF-QP;
+    `all`: every registered filter, the MPC filters too)."""
+    if controller == "both":
+        return BOTH
+    return tuple(CONTROLLERS) if controller == "all" else (controller,)
 
 
 Out = Annotated[Path, typer.Option(callback=_out, help="Output folder (created).")]
 
 Controllers = Annotated[
-    Literal[(*CONTROLLERS, "both")],  # type: ignore[valid-type]
-    typer.Option(help="Which filter: the CBF-QP, the FS-CBF-QP or both."),
+    Literal[(*CONTROLLERS, "both", "all")],  # type: ignore[valid-type]
+    typer.Option(
+        help="Which filter: one of the registry's, `both` (the CBF-QP and the FS-CBF-QP) or"
+        " `all` (also the CBF-MPC and the FS-CBF-MPC)."
+    ),
 ]
 FSMethod = Literal[FSParams.METHODS]  # type: ignore[valid-type]
 Method = Annotated[

@@ -52,6 +52,16 @@ FILTER_OPTIONS = (
     "env_rate",
     "compute_radius",
     "warm_start",
+    # the MPC filters' (fscbf.CBFMPC, fscbf.FSCBFMPC)
+    "horizon",
+    "dt_mpc",
+    "cbf_rows",
+    "gamma",
+    "iterations",
+    "slack_weight",
+    "slack_penalty",
+    "env_step",
+    "nominal",
 )
 
 
@@ -60,7 +70,8 @@ def safety_filter(
 ) -> AbstractFilter:
     """The filter registered as `name` in :data:`fscbf.CONTROLLERS` over `dynamics` and
     `cbfs`, given those of `options` (:data:`FILTER_OPTIONS`) its constructor takes: the
-    CBF-QP takes `warm_start` only, the FS-CBF-QP all of them.
+    CBF-QP takes `warm_start` only, the FS-CBF-QP the volume's, the MPC filters also
+    their horizon's.
 
     Raises `ValueError` listing the registered names for an unknown `name`, and
     `TypeError` for an option not in :data:`FILTER_OPTIONS`.

@@ -47,7 +47,7 @@ import numpy as np
 from jax import Array
 
 from .._leaves import leaf
-from ..controllers import NOT_COMPUTED, FSInfo, StepStatus
+from ..controllers import NOT_COMPUTED, FSInfo, MPCInfo, StepStatus
 from ..polytope import Polytope, input_polytope
 from ..qp import QPStatus, solve_qp
 
@@ -232,6 +232,8 @@ class Trajectory(eqx.Module):
       NaN after a stop);
     - `fs`: the :class:`~fscbf.FSInfo` per step (every field `(T,)`; NaN / `False` /
       `NOT_COMPUTED` for a filter without an FS row and after a stop);
+    - `mpc`: the :class:`~fscbf.MPCInfo` per step (every field `(T,)`; NaN /
+      `NOT_COMPUTED` for a filter without a horizon and after a stop);
     - `A: (T, N, m)`, `b: (T, N)`, `mask: (T, N)` the polytopes, when recorded, else `None`;
     - `env`: the scene at every step (leaves stacked `(T+1, ...)`) when recorded, else `None`;
     - `dt: ()` the step.
@@ -250,6 +252,7 @@ class Trajectory(eqx.Module):
     num_active: Array
     min_slack: Array
     fs: FSInfo
+    mpc: MPCInfo
     dt: Array
     A: Array | None = None
     b: Array | None = None
@@ -508,6 +511,7 @@ def _rollout(
             "num_active": jnp.where(running, res.num_active, 0),
             "min_slack": jnp.where(running, res.min_slack, jnp.nan),
             "fs": _blank_unless(running, res.fs),
+            "mpc": _blank_unless(running, res.mpc),
             "x_next": x_next,
         }
         if record_polytope:
@@ -560,6 +564,7 @@ def _rollout(
         num_active=rec["num_active"],
         min_slack=rec["min_slack"],
         fs=rec["fs"],
+        mpc=rec["mpc"],
         dt=dt,
         A=rec.get("A"),
         b=rec.get("b"),

@@ -13,6 +13,7 @@ from ._scenario import CrowdScenario as CrowdScenario
 from ._scenario import DubinsScenario as DubinsScenario
 from ._scenario import FSParams as FSParams
 from ._scenario import HospitalScenario as HospitalScenario
+from ._scenario import MPCParams as MPCParams
 from ._scenario import Scenario as Scenario
 from ._scenario import ScenarioError as ScenarioError
 from ._scenario import ThreeCirclesScenario as ThreeCirclesScenario
@@ -41,6 +42,7 @@ __all__ = [
     "HospitalRun",
     "HospitalScenario",
     "KvSweep",
+    "MPCParams",
     "Result",
     "RowChoices",
     "Scenario",

@@ -12,7 +12,7 @@ from ..barriers import HOCBF
 from ..controllers import AbstractFilter
 from ..dynamics import AbstractDynamics
 from ..navigation import SafetyFilterSpec, safety_filter
-from ._scenario import FSParams, HospitalScenario
+from ._scenario import FSParams, HospitalScenario, MPCParams
 
 
 def make_filter(
@@ -26,12 +26,18 @@ def make_filter(
     alpha_v: float | None = None,
     compute_radius: bool = True,
     warm_start: bool = True,
+    mpc: MPCParams | None = None,
+    env_step: Callable[..., Any] | None = None,
+    nominal: Callable[..., Any] | None = None,
 ) -> AbstractFilter:
-    """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`;
-    :func:`fscbf.navigation.safety_filter`); the FS-CBF-QP with the `fs` settings
-    (`method`, `alpha_v` override them) and the scene's `env_rate`. The gains are stored
-    as arrays so that one compiled rollout serves every value; `warm_start` as for the
-    filters."""
+    """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`, `"cbf-mpc"`,
+    `"fs-cbf-mpc"`; :func:`fscbf.navigation.safety_filter`); the FS filters with the `fs`
+    settings (`method`, `alpha_v` override them) and the scene's `env_rate`; the MPC
+    filters with the `mpc` settings (default :class:`MPCParams`'), the scene's `env_step`
+    (dropped where `mpc.humans` is `"constant-velocity"`) and the `nominal` controller for
+    the knots' references. The gains are stored as arrays so that one compiled rollout
+    serves every value; `warm_start` as for the filters."""
+    mpc = MPCParams() if mpc is None else mpc
     return safety_filter(
         name,
         dynamics,
@@ -44,6 +50,15 @@ def make_filter(
         env_rate=env_rate,
         compute_radius=compute_radius,
         warm_start=warm_start,
+        horizon=mpc.horizon,
+        dt_mpc=jnp.asarray(mpc.dt_mpc, dtype=float),
+        cbf_rows=mpc.cbf_rows,
+        gamma=jnp.asarray(mpc.gamma, dtype=float),
+        iterations=mpc.iterations,
+        slack_weight=jnp.asarray(mpc.slack_weight, dtype=float),
+        slack_penalty=jnp.asarray(mpc.slack_penalty, dtype=float),
+        env_step=env_step if mpc.humans == "scene" else None,
+        nominal=nominal,
     )
 
 

@@ -36,6 +36,7 @@ __all__ = [
     "HospitalScenario",
     "Humans",
     "KvSweepParams",
+    "MPCParams",
     "MapSpec",
     "NominalGains",
     "Obstacles",
@@ -217,6 +218,39 @@ class FSParams(Section):
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class MPCParams(Section):
+    """The MPC filters (:class:`fscbf.CBFMPC`, :class:`fscbf.FSCBFMPC`; the FS-CBF-MPC
+    also takes the `[fs]` section's `method`, `alpha_v`, `epsilon`, `penalty`): knots
+    `horizon`, their spacing `dt_mpc` (s), the barrier rows at the knots `cbf_rows`
+    (`"hocbf"` or `"dcbf"` with decay `gamma` in (0, 1]), linearised QPs per step
+    `iterations`, the knots' slack weights `slack_weight` (linear) and `slack_penalty`
+    (quadratic), and how the humans are predicted, `humans`: `"scene"` (the scene's own
+    social-force step, reacting to the planned robot) or `"constant-velocity"`."""
+
+    CBF_ROWS: ClassVar[tuple[str, ...]] = ("hocbf", "dcbf")
+    HUMANS: ClassVar[tuple[str, ...]] = ("scene", "constant-velocity")
+
+    horizon: int = 8
+    dt_mpc: float = 0.1
+    cbf_rows: str = "hocbf"
+    gamma: float = 0.1
+    iterations: int = 1
+    slack_weight: float = 1000.0
+    slack_penalty: float = 1000.0
+    humans: str = "scene"
+
+    def validate(self) -> Iterator[Problem]:
+        yield from positive(self, "horizon", "dt_mpc", "gamma", "slack_weight", "slack_penalty")
+        yield from positive(self, "iterations")
+        yield from one_of(self, "cbf_rows", self.CBF_ROWS)
+        yield from one_of(self, "humans", self.HUMANS)
+        if self.gamma > 1:
+            yield problem("gamma", "a decay rate in (0, 1]", self.gamma)
+        if not 1 <= self.iterations <= 10:
+            yield problem("iterations", "an int from 1 to 10", self.iterations)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class PaperTimes(Section):
     """The paper's Table 1 mean run times (s): `T1` under the CBF-QP, `T2` under the
     FS-CBF-QP, one per `table1.alpha_v`."""
@@ -319,6 +353,7 @@ class CrowdScenario(Scenario):
     fs: FSParams
     table1: Table1
     kv_sweep: KvSweepParams
+    mpc: MPCParams = dataclasses.field(default_factory=MPCParams)
 
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "dt", "horizon")

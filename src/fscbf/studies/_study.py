@@ -31,6 +31,7 @@ from .. import schema
 from .._interrupt import checkpoint
 from ..controllers import CONTROLLERS, FSCBFQP, AbstractFilter
 from ..geometry import volume
+from ..mpc import FSCBFMPC
 from ..polytope import Polytope
 from ..sim import Trajectory
 from ._results import result_set, write_text
@@ -204,8 +205,8 @@ def scalars(d: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def fs_settings(ctrl: AbstractFilter) -> dict[str, Any]:
-    """The FS-CBF-QP's `method` and `alpha_v` for a result (nothing for other filters)."""
-    if isinstance(ctrl, FSCBFQP):
+    """The FS filters' `method` and `alpha_v` for a result (nothing for other filters)."""
+    if isinstance(ctrl, FSCBFQP | FSCBFMPC):
         return {"method": ctrl.method, "alpha_v": float(ctrl.alpha_v)}
     return {}
 
@@ -221,7 +222,7 @@ def draw_volumes(
     the FS barrier's level `fs.epsilon` when one of `controllers` is an FS-CBF-QP."""
     from .. import viz
 
-    has_fs = any(CONTROLLERS[n] is FSCBFQP for n in controllers)
+    has_fs = any(CONTROLLERS[n] in (FSCBFQP, FSCBFMPC) for n in controllers)
     epsilon = float(fs.epsilon) if has_fs else None
     viz.plot_volume_series(str(path), series, epsilon=epsilon, failures=failures)
 

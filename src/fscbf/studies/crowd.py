@@ -24,12 +24,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import CBFQP, FSCBFQP, HOCBF, Box, StepStatus, rollout
+from .. import FSCBFQP, HOCBF, Box, StepStatus, rollout
 from .._interrupt import checkpoint
 from ..barriers import Circle, GroupCircle
 from ..controllers import CONTROLLERS, AbstractFilter, controller_class
 from ..dynamics import DynamicUnicycle
 from ..humans import Crowd, SocialForce
+from ..mpc import AbstractMPC
 from ..nominal import UnicycleToGoal
 from ..scene import Env
 from ..sim import ParameterTable, Trajectory, sweep
@@ -51,6 +52,7 @@ from ._study import (
 )
 
 __all__ = [
+    "GOAL_TOLERANCE",
     "SAFETY",
     "Batch",
     "ControllerRun",
@@ -120,9 +122,12 @@ def controller(
     compute_radius: bool = True,
     rows: str = "exact",
     warm_start: bool = True,
-) -> CBFQP | FSCBFQP:
-    """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`) over the scene; the
-    FS-CBF-QP with the scenario's `[fs]` settings (`alpha_v`, `method` override them).
+) -> AbstractFilter:
+    """The filter registered as `name` (`"cbf-qp"`, `"fs-cbf-qp"`, `"cbf-mpc"`,
+    `"fs-cbf-mpc"`) over the scene; the FS filters with the scenario's `[fs]` settings
+    (`alpha_v`, `method` override them), the MPC filters with its `[mpc]` settings, the
+    crowd's social-force step as their prediction and the nominal controller as their
+    knots' reference.
     `alpha_v` is stored as an array so that one compiled rollout serves every value.
     `rows`: `"exact"` (the library's rows), or the authors' prototype's approximations
     (`"prototype"`, a switch's name, `"prototype-<switch>"`; see
@@ -138,7 +143,18 @@ def controller(
         alpha_v=alpha_v,
         compute_radius=compute_radius,
         warm_start=warm_start,
+        mpc=setup.sc.mpc,
+        env_step=setup.crowd.step,
+        nominal=setup.nominal,
     )
+
+
+def _with_nominal(ctrl: AbstractFilter, nominal: UnicycleToGoal) -> AbstractFilter:
+    """`ctrl` whose knots' references (an MPC filter's `nominal`) follow `nominal`, the
+    run's own gains; any other filter unchanged."""
+    if isinstance(ctrl, AbstractMPC) and ctrl.nominal is not None:
+        return eqx.tree_at(lambda c: c.nominal, ctrl, nominal)
+    return ctrl
 
 
 def steps(sc: CrowdScenario) -> int:
@@ -205,7 +221,7 @@ def simulate(
     m = batch(setup, ctrl, rows)
     env0, env_step = _scene_loop(m, x0, m.humans_first)
     return rollout(
-        ctrl,
+        _with_nominal(ctrl, nominal),
         nominal,
         x0,
         dt=m.dt,
@@ -242,6 +258,9 @@ def _scene_loop(m: Any, x0: jax.Array, humans_first: bool) -> tuple[Env, Any]:
     loop = _HumansFirst(m.crowd, m.ctrl.dynamics)
     return loop.first(m.env, x0, m.dt), loop
 
+
+#: (m) the goal counts as reached this close (the time to goal)
+GOAL_TOLERANCE = 0.3
 
 #: the per-run safety metrics of :func:`measure`, in `samples.csv` order
 SAFETY = (
@@ -306,7 +325,14 @@ def one_run(m: Batch, p: dict[str, jax.Array]) -> Trajectory:
             nom = eqx.tree_at(lambda n, g=g: getattr(n, g), nom, p[g])
     env0, env_step = _scene_loop(m, x0, m.humans_first)
     return rollout(
-        m.ctrl, nom, x0, dt=m.dt, steps=m.steps, env=env0, env_step=env_step, record_env=True
+        _with_nominal(m.ctrl, nom),
+        nom,
+        x0,
+        dt=m.dt,
+        steps=m.steps,
+        env=env0,
+        env_step=env_step,
+        record_env=True,
     )
 
 
@@ -326,15 +352,21 @@ class ControllerRun:
     """One filter's rollout in a :class:`CrowdRun`: the run time `run_time_s` (s, clipped
     to the horizon), how it `end` ed (`"horizon"` or the failed step's status), the final
     distance to the goal (m), the smallest barrier value, the smallest FS volume estimate
-    (FS-CBF-QP only), the wall time with compilation (s), the safety of :func:`measure`
-    and the FS-CBF-QP's `method` and `alpha_v`."""
+    (FS filters only), the time to the goal (s, within :data:`GOAL_TOLERANCE`; None if
+    not reached), the wall time with compilation (s) and per control step of a compiled
+    run (ms), the largest knot relaxation of an MPC filter
+    (:attr:`fscbf.MPCInfo.relaxation`), the safety of :func:`measure` and the FS filters'
+    `method` and `alpha_v`."""
 
     run_time_s: float
     end: str
     final_distance_to_goal: float
     min_barrier_value: float
     min_volume: float | None = optional()
+    time_to_goal: float | None = optional()
+    relaxation_max: float | None = optional()
     wall_s_incl_compile: float
+    ms_per_step: float | None = optional()
     min_distance_humans: float | None
     min_distance_zones: float | None
     intrusion: float | None
@@ -392,6 +424,12 @@ def _describe(tr: Trajectory, goal: np.ndarray, horizon: float) -> dict[str, Any
     vol = np.asarray(tr.fs.volume)[:k]
     if k and np.any(np.isfinite(vol)):  # a filter with an FS row
         out["min_volume"] = float(np.nanmin(vol))
+    d = np.linalg.norm(np.asarray(tr.x)[: k + 1, :2] - goal, axis=1)
+    at = np.flatnonzero(d <= GOAL_TOLERANCE)
+    out["time_to_goal"] = float(at[0] * float(tr.dt)) if at.size else None
+    relax = np.asarray(tr.mpc.relaxation)[:k]
+    if k and np.any(np.isfinite(relax)):  # a filter with a horizon
+        out["relaxation_max"] = float(np.nanmax(relax))
     return out
 
 
@@ -440,6 +478,9 @@ def run(
         tr.x.block_until_ready()
         d = _describe(tr, goal, sc.horizon)
         d["wall_s_incl_compile"] = time.perf_counter() - t0
+        t0 = time.perf_counter()  # again, compiled: what a control step costs
+        simulate(setup, ctrl, x0=x0, k_x=kx, k_v=kv, rows=rows).x.block_until_ready()
+        d["ms_per_step"] = 1e3 * (time.perf_counter() - t0) / steps(sc)
         safety = measure(batch(setup, ctrl, rows), tr)
         d.update({q: json_value(safety[q]) for q in SAFETY})
         runs[name] = ControllerRun(**d, **fs_settings(ctrl))

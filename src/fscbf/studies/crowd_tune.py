@@ -63,6 +63,7 @@ from . import crowd
 from ._results import check_out
 from ._scenario import CrowdScenario, Table1Scene
 from ._study import Result, count
+from .crowd import GOAL_TOLERANCE
 
 __all__ = [
     "GOAL_TOLERANCE",
@@ -83,8 +84,6 @@ __all__ = [
 
 #: the tuning methods, in table order
 METHODS = ("grad", "cmaes", "random")
-#: (m) the goal counts as reached this close (the held-out time to goal)
-GOAL_TOLERANCE = 0.3
 #: candidates per batched evaluation (a CMA-ES generation, a random-search batch, padded)
 BATCH = 8
 
