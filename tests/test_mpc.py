@@ -184,26 +184,34 @@ def test_the_converged_plan_is_an_optimum_of_the_nonlinear_mpc(rows):
 @pytest.mark.slow  # the FS-CBF-MPC's rows compiled twice, ~30 s
 @pytest.mark.parametrize("method", ["ellipsoid", "margin"])
 def test_the_fs_rows_are_linearised_by_their_derivative(method):
-    s, t, x, env, u_ref = _crowd_state(40)
+    s, t, x, env, u_ref = _crowd_state(0)
     H = 4
     ctrl = FSCBFMPC(s.dynamics, s.cbfs, horizon=H, dt_mpc=0.1, env_step=s.crowd.step, method=method)
-    plan = jnp.tile(u_ref, (H, 1)) * 0.5
     rows = eqx.filter_jit(lambda c, U: c._fs_rows(t, x, env, U))
-    _, dphi, ok, V, _ = rows(ctrl, plan.reshape(-1))
+    # a plan that keeps U_c open along the horizon (braking, turning a little)
+    plan = jnp.tile(jnp.array([-1.0, 0.2]), (H, 1)).reshape(-1)
+    _, dphi, ok, V, _ = rows(ctrl, plan)
     assert np.all(np.asarray(ok)) and np.all(np.isfinite(np.asarray(V)))
     eps = 1e-6
     fd = np.stack(
         [
-            (
-                np.asarray(rows(ctrl, plan.reshape(-1) + eps * e)[0])
-                - np.asarray(rows(ctrl, plan.reshape(-1) - eps * e)[0])
-            )
+            (np.asarray(rows(ctrl, plan + eps * e)[0]) - np.asarray(rows(ctrl, plan - eps * e)[0]))
             / (2 * eps)
             for e in np.eye(2 * H)
         ],
         axis=1,
     )
     np.testing.assert_allclose(np.asarray(dphi), fd, rtol=1e-5, atol=1e-7)
+    # full acceleration at the humans empties U_c from the fourth knot on: the volume's
+    # rows drop there (V = 0, EMPTY), the margin's stay, negative
+    _, _, ok, V, status = rows(ctrl, jnp.tile(jnp.clip(u_ref, -2.0, 2.0), (H, 1)).reshape(-1))
+    ok, V, status = np.asarray(ok), np.asarray(V), np.asarray(status)
+    if method == "ellipsoid":
+        np.testing.assert_array_equal(status, [0, 0, 0, 1, 1])  # GeometryStatus.EMPTY
+        np.testing.assert_array_equal(ok, [True, True, False, False])
+        assert np.all(V[3:] == 0.0)
+    else:
+        assert np.all(ok) and np.all(V[3:] < 0.0)
 
 
 @pytest.mark.slow  # crowd rollouts of both MPC filters, ~60 s
@@ -218,13 +226,17 @@ def test_mpc_filters_in_the_crowd_follow_the_policies():
         assert np.all(np.asarray(brake.applied)[~ok] == Applied.BRAKE)
         assert np.all(np.asarray(brake.min_slack)[ok] >= -1e-9)
         cold = rollout(
-            eqx.tree_at(lambda c: c.warm_start, ctrl, False),
+            crowd.controller(s, name, warm_start=False),
             s.nominal,
             s.x0,
             on_infeasible="brake",
             **kw,
         )
-        np.testing.assert_allclose(cold.u, brake.u, atol=1e-7)
+        # the same QPs from another start: equal up to the solvers' tolerances (CBF-MPC
+        # 4e-14, FS-CBF-MPC 5e-8 by step 90, its volume's 1e-9 gap in the rows), which the
+        # carried plan and the closed loop amplify (to 6e-6 by step 150)
+        np.testing.assert_allclose(cold.u[:90], brake.u[:90], atol=1e-6)
+        np.testing.assert_allclose(cold.u, brake.u, atol=1e-4)
         if name == "fs-cbf-mpc":
             assert np.all(np.asarray(brake.fs.fs_row)[ok])
             assert np.all(np.isfinite(np.asarray(brake.mpc.fs_slack)))

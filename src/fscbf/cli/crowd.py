@@ -167,17 +167,30 @@ def crowd_table1(
     backend: Backend = "local",
     address: Address = None,
     resume: Resume = False,
+    controllers: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated filters of the registry, e.g."
+            " cbf-qp,fs-cbf-qp,cbf-mpc,fs-cbf-mpc (the MPC filters with the scenario's"
+            " \\[mpc] settings).",
+        ),
+    ] = "cbf-qp,fs-cbf-qp",
 ) -> None:
-    """Table 1: run times of the CBF-QP and the FS-CBF-QP over sampled starts and gains,
-    with intrusion rates and smallest distances, for the scenario's \\[table1] alpha_V set
-    (built-in: 0.8, 1 and 2, the paper's) and scenes (1-3); writes table1.json, table1.md
-    and samples.csv to --out (default results/table1). Finished batches wait in
-    OUT/.chunks/ until then (--resume continues an interrupted run)."""
+    """Table 1: run times of the CBF-QP and the FS-CBF-QP (or --controllers) over sampled
+    starts and gains, with intrusion rates and smallest distances, for the scenario's
+    \\[table1] alpha_V set (built-in: 0.8, 1 and 2, the paper's) and scenes (1-3); writes
+    table1.json, table1.md and samples.csv to --out (default results/table1). Finished
+    batches wait in OUT/.chunks/ until then (--resume continues an interrupted run)."""
     from rich.progress import Progress
 
     from ..sim import check_backend
 
     check_backend(backend, address)
+    names = tuple(c.strip() for c in controllers.split(",") if c.strip())
+    try:
+        table1.check_controllers(names)
+    except ValueError as err:
+        raise fail("--controllers", str(err)) from None
     sc = scenario(CrowdScenario, scenario_file, OPTIONS, dt=dt, fs={"method": method})
     x64(True)
     with Progress(console=console) as bar:
@@ -197,6 +210,7 @@ def crowd_table1(
             backend=backend,
             address=address,
             resume=resume,
+            controllers=names,
         )
         bar.update(task, completed=len(sc.table1.scenes))
     console.print(res.to_markdown())

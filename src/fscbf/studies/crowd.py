@@ -293,6 +293,8 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, jax.Array]:
     - `intrusion`: 1.0 if the robot entered a safe disc (closer than the human's or the
       zone's `safe_distance`), else 0.0; `intrusion_time` the first such time (s), NaN if
       none.
+    - `relaxation`: an MPC filter's largest knot relaxation over those steps
+      (:attr:`fscbf.MPCInfo.relaxation`; NaN for the QP filters).
 
     The barrier rows never enter: this is the geometry the rows are meant to protect."""
     p = tr.x[:, :2]
@@ -306,6 +308,9 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, jax.Array]:
         "min_distance_zones": jnp.min(jnp.where(reached[:, None], d_z, jnp.inf)),
         "intrusion": jnp.any(inside).astype(p.dtype),
         "intrusion_time": jnp.where(jnp.any(inside), first * m.dt, jnp.nan),
+        "relaxation": jnp.nanmax(
+            jnp.where(jnp.arange(tr.status.shape[-1]) < tr.steps_run, tr.mpc.relaxation, jnp.nan)
+        ),
     }
 
 

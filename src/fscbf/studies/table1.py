@@ -21,21 +21,25 @@ from typing import Any
 
 import numpy as np
 
-from ..controllers import AbstractFilter
+from ..controllers import CONTROLLERS, AbstractFilter, controller_class
 from ..sim import ParameterTable, SweepResult, check_backend, sweep
 from ._prototype import SWITCHES, RowChoices
 from ._results import check_out
 from ._scenario import CrowdScenario, PaperTimes, Table1Scene
 from ._study import CHUNKS, Result, count, json_value, not_in_json
 from .crowd import SAFETY, Setup, batch, build, controller, measure, one_run, table1_draws
+from .crowd import steps as crowd_steps
 
 __all__ = [
+    "FS_CONTROLLERS",
     "PARAMS",
     "TABLE1_CHUNK",
+    "TABLE1_CONTROLLERS",
     "AblationResult",
     "Table1Result",
     "ablation",
     "ablation_variants",
+    "check_controllers",
     "table1",
 ]
 
@@ -46,6 +50,11 @@ PARAMS = Table1Scene.PARAMS
 #: dt = 0.01 on two CPU cores, so a Ctrl-C stops soon. XLA may round another batch shape
 #: differently (see :mod:`fscbf.sim`), so `table1.json` records it.
 TABLE1_CHUNK = 32
+
+#: Table 1's filters by default: the paper's
+TABLE1_CONTROLLERS = ("cbf-qp", "fs-cbf-qp")
+#: the filters with an FS row: one column of Table 1 per `alpha_V`
+FS_CONTROLLERS = ("fs-cbf-qp", "fs-cbf-mpc")
 
 #: the columns of `samples.csv`
 CSV_COLUMNS = ("scene", "sample", *PARAMS, "controller", "alpha_v", "T", "end", "min_h", *SAFETY)
@@ -108,6 +117,18 @@ def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> st
         f"dt = {res['dt']} s, horizon {res['horizon']} s, volume `{res['volume_method']}`, "
         f"scenario `{res['scenario']}`, rows `{res['rows']}`",
         "",
+    ]
+    names = [k for k in res["scenes"][0] if k in CONTROLLERS] if res["scenes"] else []
+    if "cbf-qp" in names and "fs-cbf-qp" in names:
+        lines += _paper_table(res, papers)
+    if set(names) - {"cbf-qp", "fs-cbf-qp"}:
+        lines += _every_controller_table(res, names)
+    lines += ["", f"Wall time of the batch runs: {res['wall_s']:.1f} s (incl. compilation)."]
+    return "\n".join(lines) + "\n"
+
+
+def _paper_table(res: dict[str, Any], papers: list[PaperTimes | None]) -> list[str]:
+    lines = [
         "Mean (std) run time in s; the paper's value in brackets. Intrusions: the share of"
         " runs in which the robot entered a human's or a zone's safe disc (CBF-QP / FS-CBF-QP),"
         " by true geometry.",
@@ -130,8 +151,39 @@ def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> st
             cells = rng if i == 0 else " | ".join([""] * len(PARAMS))
             intr = f"{_rate_cell(c)} / {_rate_cell(f)}"
             lines.append(f"| {head} | {t1} | {t2} | {f['alpha_v']} | {intr} | {cells} |")
-    lines += ["", f"Wall time of the batch runs: {res['wall_s']:.1f} s (incl. compilation)."]
-    return "\n".join(lines) + "\n"
+    return lines
+
+
+def _every_controller_table(res: dict[str, Any], names: list[str]) -> list[str]:
+    """Every controller's row per scene: T, intrusions, smallest distances, the MPC
+    filters' relaxation, milliseconds per robot-step of the batched sweep."""
+    lines = [
+        "",
+        "Every controller: mean (std) run time T (s, to the first step whose U_c(x) is empty),"
+        " the share of runs with an intrusion, the smallest distance to a human (mean over"
+        " runs, m), the MPC filters' largest knot relaxation (mean / max over runs; 0: every"
+        " predicted knot's rows held), and the batched sweep's milliseconds per robot-step"
+        " (scene 1 includes compilation).",
+        "",
+        "| scene | controller | alpha_V | T (s) | intrusions | min d_human (m) | relaxation"
+        " | ms/step |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for s in res["scenes"]:
+        for name in names:
+            entries = s[name] if isinstance(s[name], list) else [s[name]]
+            for e in entries:
+                rel = e.get("relaxation")
+                rel_cell = "-" if rel is None else f"{rel['mean']:.3g} / {rel['max']:.3g}"
+                dh = e.get("min_distance_humans")
+                dh_cell = "-" if dh is None or dh["mean"] is None else f"{dh['mean']:.2f}"
+                ms = e.get("ms_per_step")
+                lines.append(
+                    f"| {s['scene']} | {CONTROLLERS[name].label} | {e.get('alpha_v', '-')} "
+                    f"| {_time_cell(e)} | {_rate_cell(e)} | {dh_cell} | {rel_cell} "
+                    f"| {'-' if ms is None else f'{ms:.3f}'} |"
+                )
+    return lines
 
 
 def _time_cell(e: dict[str, Any]) -> str:
@@ -144,10 +196,15 @@ def _rate_cell(e: dict[str, Any]) -> str:
     return "-" if e["intrusion_rate"] is None else f"{e['intrusion_rate']:.0%}"
 
 
-def _table1_stats(r: SweepResult) -> dict[str, Any]:
+def _table1_stats(
+    r: SweepResult, wall_s: float | None = None, steps: int | None = None
+) -> dict[str, Any]:
     """`T`'s mean, std and n, with the safety beside it: the fraction of runs with an
     intrusion and the smallest distances to humans and zones (mean and min over runs);
-    over the runs with a result (`failed`: how many chunk failures left none, if any)."""
+    over the runs with a result (`failed`: how many chunk failures left none, if any);
+    for a filter with a horizon the knots' largest relaxation (mean and max over runs, up
+    to `T`); with `wall_s` the sweep's milliseconds per robot-step (of `steps`, batched,
+    compilation included where the sweep compiled)."""
     out: dict[str, Any] = dict(r.stats())
     ok = ~r.failed
     out["intrusion_rate"] = json_value(np.mean(r.metrics["intrusion"][ok])) if ok.any() else None
@@ -156,7 +213,15 @@ def _table1_stats(r: SweepResult) -> dict[str, Any]:
         out[q] = (
             {"mean": json_value(np.mean(v)), "min": json_value(np.min(v))} if ok.any() else None
         )
+    relax = np.asarray(r.metrics["relaxation"])[ok]
+    if ok.any() and np.any(np.isfinite(relax)):  # a filter with a horizon
+        out["relaxation"] = {
+            "mean": json_value(np.nanmean(relax)),
+            "max": json_value(np.nanmax(relax)),
+        }
     out["mean"] = json_value(out["mean"])
+    if wall_s is not None and steps:
+        out["ms_per_step"] = 1e3 * wall_s / steps
     return out
 
 
@@ -165,14 +230,24 @@ def _csv_value(v: Any) -> str:
 
 
 def _controllers(
-    setup: Setup, sc: CrowdScenario, method: str, rows: str
+    setup: Setup,
+    sc: CrowdScenario,
+    method: str,
+    rows: str,
+    controllers: Sequence[str] = TABLE1_CONTROLLERS,
 ) -> dict[str, AbstractFilter]:
-    """Table 1's filters by key: `"cbf-qp"` and `"fs-cbf-qp/<alpha_V>"` for each alpha_V."""
-    runs: dict[str, AbstractFilter] = {"cbf-qp": controller(setup, "cbf-qp", rows=rows)}
-    for a in sc.table1.alpha_v:
-        runs[f"fs-cbf-qp/{a}"] = controller(
-            setup, "fs-cbf-qp", alpha_v=a, method=method, compute_radius=False, rows=rows
-        )
+    """Table 1's filters by key, in `controllers`' order: `"<name>"` for a filter without an
+    FS row, `"<name>/<alpha_V>"` for each alpha_V of one with (`"fs-cbf-qp"`,
+    `"fs-cbf-mpc"`)."""
+    runs: dict[str, AbstractFilter] = {}
+    for name in controllers:
+        if name not in FS_CONTROLLERS:
+            runs[name] = controller(setup, name, rows=rows)
+            continue
+        for a in sc.table1.alpha_v:
+            runs[f"{name}/{a}"] = controller(
+                setup, name, alpha_v=a, method=method, compute_radius=False, rows=rows
+            )
     return runs
 
 
@@ -187,12 +262,15 @@ def _sweeps(
     backend: str = "local",
     address: str | None = None,
     resume: bool = False,
-) -> dict[str, SweepResult]:
-    """Every filter of `runs` over the same draws, with the safety metrics; with
-    `chunks_dir`, each sweep's chunks are checkpointed in its own subfolder (the key, `/`
-    as `-`)."""
-    return {
-        key: sweep(
+) -> tuple[dict[str, SweepResult], dict[str, float]]:
+    """Every filter of `runs` over the same draws, with the safety metrics, and each
+    sweep's wall time (s); with `chunks_dir`, each sweep's chunks are checkpointed in its
+    own subfolder (the key, `/` as `-`)."""
+    results: dict[str, SweepResult] = {}
+    walls: dict[str, float] = {}
+    for key, ctrl in runs.items():
+        t0 = time.perf_counter()
+        results[key] = sweep(
             one_run,
             batch(setup, ctrl, rows),
             draws,
@@ -204,8 +282,20 @@ def _sweeps(
             checkpoint_dir=None if chunks_dir is None else chunks_dir / key.replace("/", "-"),
             resume=resume,
         )
-        for key, ctrl in runs.items()
-    }
+        walls[key] = time.perf_counter() - t0
+    return results, walls
+
+
+def check_controllers(controllers: Sequence[str]) -> tuple[str, ...]:
+    """`controllers` as registry names, each once (a `ValueError` naming a bad one)."""
+    names = tuple(controllers)
+    if not names:
+        raise ValueError("`controllers` must name at least one filter.")
+    for name in names:
+        controller_class(name)
+    if len(set(names)) != len(names):
+        raise ValueError(f"`controllers` names a filter twice: {list(names)}.")
+    return names
 
 
 def table1(
@@ -220,9 +310,12 @@ def table1(
     backend: str = "local",
     address: str | None = None,
     resume: bool = False,
+    controllers: Sequence[str] = TABLE1_CONTROLLERS,
 ) -> Table1Result:
-    """Table 1 of scenario `sc`: for each scene, the same `samples` draws under the CBF-QP
-    and the FS-CBF-QP (the scenario's `fs.method`) for each `table1.alpha_v`, each a
+    """Table 1 of scenario `sc`: for each scene, the same `samples` draws under each of
+    `controllers` (default the CBF-QP and the FS-CBF-QP; the MPC filters with the
+    scenario's `[mpc]`), those with an FS row (the scenario's `fs.method`) for each
+    `table1.alpha_v`, each a
     :func:`fscbf.sim.sweep` in batches of `chunk` samples (a Ctrl-C under the CLI stops
     between batches), with the safety of every run (intrusions, smallest distances);
     `rows` as for :func:`~fscbf.studies.crowd.controller` (`"prototype"` reproduces the
@@ -237,10 +330,11 @@ def table1(
     count("chunk", chunk, 1)
     RowChoices.named(rows)
     check_backend(backend, address)
+    controllers = check_controllers(controllers)
     check_out(out)
     setup = build(sc)
     method = sc.fs.method
-    runs = _controllers(setup, sc, method, rows)
+    runs = _controllers(setup, sc, method, rows, controllers)
     scenes = []
     lines = []
     # every draw first: a bad `samples` or `seed` fails before any computing
@@ -248,7 +342,7 @@ def table1(
     start = time.perf_counter()
     chunks = Path(out) / CHUNKS
     for spec, draws in zip(sc.table1.scenes, tables, strict=True):
-        results = _sweeps(
+        results, walls = _sweeps(
             setup,
             runs,
             draws,
@@ -259,18 +353,24 @@ def table1(
             address=address,
             resume=resume,
         )
-        scenes.append(
-            {
-                "scene": spec.scene,
-                "stream": [seed, *draws.stream],
-                "ranges": {q: list(spec.ranges[q]) for q in PARAMS},
-                "cbf-qp": _table1_stats(results["cbf-qp"]),
-                "fs-cbf-qp": [
-                    {"alpha_v": a, **_table1_stats(results[f"fs-cbf-qp/{a}"])}
+        entry: dict[str, Any] = {
+            "scene": spec.scene,
+            "stream": [seed, *draws.stream],
+            "ranges": {q: list(spec.ranges[q]) for q in PARAMS},
+        }
+        steps = samples * crowd_steps(sc)
+        for name in controllers:
+            if name not in FS_CONTROLLERS:
+                entry[name] = _table1_stats(results[name], walls[name], steps)
+            else:
+                entry[name] = [
+                    {
+                        "alpha_v": a,
+                        **_table1_stats(results[f"{name}/{a}"], walls[f"{name}/{a}"], steps),
+                    }
                     for a in sc.table1.alpha_v
-                ],
-            }
-        )
+                ]
+        scenes.append(entry)
         for key, r in results.items():
             name, _, a = key.partition("/")
             ends = r.end_names()
@@ -379,7 +479,7 @@ def ablation(
         }
         scenes = []
         for spec, draws in zip(sc.table1.scenes, tables, strict=True):
-            r = _sweeps(setup, runs, draws, chunk, v)
+            r, _ = _sweeps(setup, runs, draws, chunk, v)
             scenes.append({"scene": spec.scene, **{k: _table1_stats(x) for k, x in r.items()}})
         entries[v] = {"choices": dataclasses.asdict(RowChoices.named(v)), "scenes": scenes}
         if progress is not None:
