@@ -57,11 +57,15 @@ def solve(
     for c in np.asarray(zones):
         d = xs_[:2] - ca.DM(c)
         members.append(ca.dot(d, d) - zone_radius**2)
-    for p, v, a in zip(np.asarray(humans), np.asarray(human_vel), np.asarray(human_active)):
+    for p, v, a in zip(
+        np.asarray(humans), np.asarray(human_vel), np.asarray(human_active), strict=True
+    ):
         if a:
             d = xs_[:2] - (ca.DM(p) + ca.DM(v) * (t - env_time))
             members.append(ca.dot(d, d) - human_radius**2)
-    row_fns = [ca.Function("r", [t, xs_, us_], [_hocbf_row(h, t, xs_, us_, alphas)]) for h in members]
+    row_fns = [
+        ca.Function("r", [t, xs_, us_], [_hocbf_row(h, t, xs_, us_, alphas)]) for h in members
+    ]
     h_fns = [ca.Function("h", [t, xs_], [h]) for h in members]
     x = ca.DM(np.asarray(x0, float))
     traj = [x]
@@ -90,8 +94,14 @@ def solve(
     opti.solver(
         "ipopt",
         {"print_time": False},
-        {"print_level": 0, "tol": 1e-12, "acceptable_tol": 1e-12, "max_iter": 3000,
-         "sb": "yes", "mu_strategy": "adaptive"},
+        {
+            "print_level": 0,
+            "tol": 1e-12,
+            "acceptable_tol": 1e-12,
+            "max_iter": 3000,
+            "sb": "yes",
+            "mu_strategy": "adaptive",
+        },
     )
     sol = opti.solve()
     return np.asarray(sol.value(U)).reshape(H, 2), np.asarray(sol.value(S)).reshape(H)
