@@ -140,10 +140,11 @@ def test_one_iterations_qp_is_clarabels(rows):
 @pytest.mark.parametrize("rows", ["hocbf", "dcbf"])
 def test_the_converged_plan_is_an_optimum_of_the_nonlinear_mpc(rows):
     """Real-time iterations on a fixed state converge to a KKT point of the nonlinear MPC:
-    IPOPT started there stays there (to 1e-6), and where IPOPT from the same cold start
-    (`u_ref` at every knot) finds the same local optimum, they agree to 1e-4. The problem
-    is not convex: at 2 of these 6 crowd states (`"hocbf"`, steps 0 and 60) the two cold
-    starts end in different local optima, each a fixed point of the other method."""
+    IPOPT started there stays there (to 1e-6), and IPOPT from the MPC's own cold start (the
+    CBF-QP's command held) finds the same optimum (to 1e-4; measured 2e-8 to 1e-7), with
+    the same relaxation. The problem is not convex: from `u_ref` at every knot instead
+    (the nominal's 6.7 m/s^2, outside the box) IPOPT and the iterations end in different
+    local optima at 2 of these 6 states."""
     import mpc_reference as ref
 
     H = 5
@@ -173,11 +174,10 @@ def test_the_converged_plan_is_an_optimum_of_the_nonlinear_mpc(rows):
         plan = np.asarray(state.plan)
         U_warm, _ = ref.solve(np.asarray(x), float(t), np.asarray(u_ref), start=plan, **kw)
         np.testing.assert_allclose(plan, U_warm, atol=1e-6)
-        U_cold, sigma = ref.solve(np.asarray(x), float(t), np.asarray(u_ref), **kw)
-        if rows == "hocbf" and k in (0, 60):
-            assert np.max(np.abs(plan - U_cold)) > 0.1  # another local optimum
-            continue
-        np.testing.assert_allclose(plan, U_cold, atol=1e-4)
+        # the same cold start as the MPC's: the CBF-QP's command at x held over the horizon
+        held = np.tile(np.asarray(cbf_qp(ctrl.constraints(t, x, env), u_ref).u), (H, 1))
+        U_cold, sigma = ref.solve(np.asarray(x), float(t), np.asarray(u_ref), start=held, **kw)
+        np.testing.assert_allclose(plan, U_cold, atol=1e-4)  # measured: 2e-8 .. 1e-7
         assert float(res.mpc.relaxation) == pytest.approx(max(float(sigma.max()), 0.0), abs=1e-6)
 
 

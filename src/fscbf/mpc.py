@@ -299,9 +299,9 @@ class AbstractMPC(AbstractFilter):
         z_ref = jnp.concatenate([R.reshape(-1), jnp.full(H, s_ref, dtype), jnp.zeros(nf, dtype)])
         return Q, z_ref, sw, fs
 
-    def _shifted(self, state: MPCState, t: Array, u_ref: Array) -> Array:
+    def _shifted(self, state: MPCState, t: Array, u_ref: Array, cold: Array) -> Array:
         """The previous plan moved to start at `t` (linear interpolation between its
-        knots, the last one held), or `u_ref` at every knot where there is none."""
+        knots, the last one held), or `cold: (m,)` at every knot where there is none."""
         H = self.horizon
         plan = state.plan.astype(u_ref.dtype)
         shift = (t - state.plan_t) / jnp.asarray(self.dt_mpc, u_ref.dtype)
@@ -312,7 +312,7 @@ class AbstractMPC(AbstractFilter):
         moved = (1.0 - w) * plan[i0] + w * plan[i1]
         valid = (state.steps > 0) & jnp.all(jnp.isfinite(moved)) & jnp.isfinite(shift)
         valid = valid & (shift >= 0)
-        return jnp.where(valid, moved, jnp.broadcast_to(u_ref, (H, u_ref.shape[0])))
+        return jnp.where(valid, moved, jnp.broadcast_to(cold, (H, cold.shape[0])))
 
     def step(  # type: ignore[override]
         self, state: MPCState, t: Array, x: Array, env: Any, u_ref: Array
@@ -323,7 +323,12 @@ class AbstractMPC(AbstractFilter):
         t = jnp.asarray(t, dtype)
         u_ref = jnp.asarray(u_ref, dtype)
         H, m = self.horizon, self.dynamics.m
-        Ubar0 = self._shifted(state, t, u_ref)
+        P = self.constraints(t, x, env)
+        # a cold start's plan: the CBF-QP's command at x held (inside U_c and the box, not
+        # the nominal's, which may lie far outside both), or u_ref where U_c is empty
+        first = cbf_qp(P, u_ref, warm=state.active if self.warm_start else None)
+        cold = jnp.where(first.status == QPStatus.SOLVED, first.u, u_ref)
+        Ubar0 = self._shifted(state, t, u_ref, cold)
         warm0 = state.plan_active & (state.steps > 0) if self.warm_start else None
 
         def iterate(_: Any, carry: tuple) -> tuple:
@@ -365,8 +370,7 @@ class AbstractMPC(AbstractFilter):
         )
         planned = mstatus == QPStatus.SOLVED
         u0 = jnp.where(planned & jnp.all(jnp.isfinite(U[0])), U[0], u_ref)
-        P = self.constraints(t, x, env)
-        qp0 = cbf_qp(P, u0, warm=state.active if self.warm_start else None)
+        qp0 = cbf_qp(P, u0, warm=first.active if self.warm_start else None)
         fs = self._fs_info(t, x, env, U, Ubar0, delta, fs_act, fs_mult, planned)
         info = MPCInfo(
             relaxation=jnp.where(planned, jnp.max(jnp.maximum(sig, 0.0)), nan),
@@ -404,7 +408,7 @@ class AbstractMPC(AbstractFilter):
         return FSInfo.none(x.dtype)
 
     def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:
-        """A stateless step (a cold start: the plan starts at `u_ref`)."""
+        """A stateless step (a cold start: the plan holds the CBF-QP's command at `x`)."""
         return self.step(self.init(t, x, env), t, x, env, u_ref)[0]
 
 

@@ -294,7 +294,8 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, jax.Array]:
       zone's `safe_distance`), else 0.0; `intrusion_time` the first such time (s), NaN if
       none.
     - `relaxation`: an MPC filter's largest knot relaxation over those steps
-      (:attr:`fscbf.MPCInfo.relaxation`; NaN for the QP filters).
+      (:attr:`fscbf.MPCInfo.relaxation`; NaN for the QP filters), `relaxed_steps` how many
+      of them had one (> 1e-9; the first step's cold plan often does).
 
     The barrier rows never enter: this is the geometry the rows are meant to protect."""
     p = tr.x[:, :2]
@@ -303,14 +304,14 @@ def measure(m: Batch, tr: Trajectory) -> dict[str, jax.Array]:
     inside = (jnp.min(d_h, axis=1) < m.human_radius) | (jnp.min(d_z, axis=1) < m.zone_radius)
     inside = inside & reached
     first = jnp.argmax(inside)
+    relax = jnp.where(jnp.arange(tr.status.shape[-1]) < tr.steps_run, tr.mpc.relaxation, jnp.nan)
     return {
         "min_distance_humans": jnp.min(jnp.where(reached[:, None], d_h, jnp.inf)),
         "min_distance_zones": jnp.min(jnp.where(reached[:, None], d_z, jnp.inf)),
         "intrusion": jnp.any(inside).astype(p.dtype),
         "intrusion_time": jnp.where(jnp.any(inside), first * m.dt, jnp.nan),
-        "relaxation": jnp.nanmax(
-            jnp.where(jnp.arange(tr.status.shape[-1]) < tr.steps_run, tr.mpc.relaxation, jnp.nan)
-        ),
+        "relaxation": jnp.nanmax(relax),
+        "relaxed_steps": jnp.sum(relax > 1e-9).astype(p.dtype),
     }
 
 

@@ -166,8 +166,8 @@ def _every_controller_table(res: dict[str, Any], names: list[str]) -> list[str]:
         " (scene 1 includes compilation).",
         "",
         "| scene | controller | alpha_V | T (s) | intrusions | min d_human (m) | relaxation"
-        " | ms/step |",
-        "|---|---|---|---|---|---|---|---|",
+        " | relaxed steps | ms/step |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for s in res["scenes"]:
         for name in names:
@@ -175,12 +175,13 @@ def _every_controller_table(res: dict[str, Any], names: list[str]) -> list[str]:
             for e in entries:
                 rel = e.get("relaxation")
                 rel_cell = "-" if rel is None else f"{rel['mean']:.3g} / {rel['max']:.3g}"
+                steps_cell = "-" if rel is None else f"{rel['steps']:.1f}"
                 dh = e.get("min_distance_humans")
                 dh_cell = "-" if dh is None or dh["mean"] is None else f"{dh['mean']:.2f}"
                 ms = e.get("ms_per_step")
                 lines.append(
                     f"| {s['scene']} | {CONTROLLERS[name].label} | {e.get('alpha_v', '-')} "
-                    f"| {_time_cell(e)} | {_rate_cell(e)} | {dh_cell} | {rel_cell} "
+                    f"| {_time_cell(e)} | {_rate_cell(e)} | {dh_cell} | {rel_cell} | {steps_cell} "
                     f"| {'-' if ms is None else f'{ms:.3f}'} |"
                 )
     return lines
@@ -218,6 +219,7 @@ def _table1_stats(
         out["relaxation"] = {
             "mean": json_value(np.nanmean(relax)),
             "max": json_value(np.nanmax(relax)),
+            "steps": json_value(np.mean(np.asarray(r.metrics["relaxed_steps"])[ok])),
         }
     out["mean"] = json_value(out["mean"])
     if wall_s is not None and steps:
