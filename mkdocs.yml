@@ -27,6 +27,7 @@ nav:
       - fscbf.barriers: api/barriers.md
       - fscbf.dynamics: api/dynamics.md
       - fscbf.nominal: api/nominal.md
+      - fscbf.mpc: api/mpc.md
       - fscbf.sim: api/sim.md
       - fscbf.tune: api/tune.md
       - fscbf.humans: api/humans.md

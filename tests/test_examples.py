@@ -26,6 +26,7 @@ def test_every_example_is_tested():
         "cbf_vs_fs",
         "parameter_sweep",
         "gradients_through_a_rollout",
+        "fs_mpc_in_a_crowd",
     }
     assert names == tested
 
@@ -62,6 +63,16 @@ def test_cbf_vs_fs_the_fs_filter_outlasts_the_cbf_qp():
     assert out["CBF-QP"]["T"] < 2.0 and out["CBF-QP"]["min_area"] == 0.0
     assert out["FS-CBF-QP"]["T"] == pytest.approx(2.5)  # the whole horizon
     assert out["FS-CBF-QP"]["min_area"] > 0
+
+
+@pytest.mark.slow  # three crowd rollouts, each compiled, ~40 s
+def test_the_mpc_filters_outlast_the_cbf_qp_in_the_crowd():
+    out = load("fs_mpc_in_a_crowd").main(steps=150)
+    assert out["CBF-QP"]["T"] == pytest.approx(0.88)  # the crowd run's (README)
+    for name in ("CBF-MPC", "FS-CBF-MPC"):
+        assert out[name]["T"] == pytest.approx(1.5)  # the whole horizon
+        assert out[name]["min_slack"] >= -1e-9  # every command in U_c
+        assert out[name]["min_distance_humans"] >= 0.5 - 1e-3  # outside every safe disc
 
 
 @pytest.mark.slow

@@ -54,6 +54,7 @@ __all__ = [
     "CONTROLLERS",
     "FSCBFQP",
     "NOT_COMPUTED",
+    "PAPER_FILTERS",
     "AbstractFilter",
     "AbstractVolumeSource",
     "EstimatedVolume",
@@ -64,6 +65,7 @@ __all__ = [
     "MPCInfo",
     "StepStatus",
     "controller_class",
+    "controller_names",
 ]
 
 #: `FSInfo.volume_status` of a step that computed no volume (the CBF-QP)
@@ -637,6 +639,25 @@ class FSCBFQP(AbstractFilter):
 
 #: the filters by registry name; the one spelling used by studies, CLI and figures
 CONTROLLERS: dict[str, type[AbstractFilter]] = {c.name: c for c in (CBFQP, FSCBFQP)}
+
+
+#: the paper's two filters, the studies' default pair (`--controller both`)
+PAPER_FILTERS = ("cbf-qp", "fs-cbf-qp")
+
+
+def controller_names(names: str | Sequence[str]) -> tuple[str, ...]:
+    """Registry names from a sequence or a comma-separated string (`"cbf-qp,cbf-mpc"`),
+    each once: a `ValueError` names an unknown or repeated one, or an empty list."""
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    out = tuple(names)
+    if not out:
+        raise ValueError(f"name at least one filter of {sorted(CONTROLLERS)}.")
+    for name in out:
+        controller_class(name)
+    if len(set(out)) != len(out):
+        raise ValueError(f"a filter is named twice: {list(out)}.")
+    return out
 
 
 def controller_class(name: str) -> type[AbstractFilter]:

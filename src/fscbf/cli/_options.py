@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 
 import typer
 
-from ..controllers import CONTROLLERS
+from ..controllers import CONTROLLERS, PAPER_FILTERS, controller_names
 from ..studies import FSParams, check_out
 from ._common import fail
 
@@ -21,15 +21,11 @@ def _out(value: Path) -> Path:
         raise typer.BadParameter(str(err)) from None
 
 
-#: what `--controller both` selects: the paper's two filters
-BOTH = ("cbf-qp", "fs-cbf-qp")
-
-
 def kinds(controller: str) -> tuple[str, ...]:
     """The registry names `--controller` selects (`both`: the CBF-QP and the FS-CBF-QP;
     `all`: every registered filter, the MPC filters too)."""
     if controller == "both":
-        return BOTH
+        return PAPER_FILTERS
     return tuple(CONTROLLERS) if controller == "all" else (controller,)
 
 
@@ -40,6 +36,25 @@ Controllers = Annotated[
     typer.Option(
         help="Which filter: one of the registry's, `both` (the CBF-QP and the FS-CBF-QP) or"
         " `all` (also the CBF-MPC and the FS-CBF-MPC)."
+    ),
+]
+
+
+def _controller_list(value: str) -> str:
+    """`--controllers`: registry names, comma-separated, checked before any computing."""
+    try:
+        controller_names(value)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+    return value
+
+
+ControllerList = Annotated[
+    str,
+    typer.Option(
+        callback=_controller_list,
+        help="Comma-separated filters of the registry, e.g. cbf-qp,fs-cbf-qp,cbf-mpc,fs-cbf-mpc"
+        " (the MPC filters with the scenario's \\[mpc] settings).",
     ),
 ]
 FSMethod = Literal[FSParams.METHODS]  # type: ignore[valid-type]

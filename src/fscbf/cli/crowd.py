@@ -8,10 +8,20 @@ from typing import Annotated, Literal
 import typer
 from rich.table import Table
 
-from ..controllers import CONTROLLERS
+from ..controllers import CONTROLLERS, PAPER_FILTERS, controller_names
 from ..studies import CrowdRun, CrowdScenario, RowChoices, crowd, table1
 from ._common import USAGE, console, error, fail, guarded, scenario, x64
-from ._options import Address, Backend, Chunk, Controllers, Method, Out, Resume, kinds
+from ._options import (
+    Address,
+    Backend,
+    Chunk,
+    ControllerList,
+    Controllers,
+    Method,
+    Out,
+    Resume,
+    kinds,
+)
 
 app = typer.Typer(
     help="Paper case study 2: dynamic unicycle among social-force humans.", no_args_is_help=True
@@ -167,14 +177,7 @@ def crowd_table1(
     backend: Backend = "local",
     address: Address = None,
     resume: Resume = False,
-    controllers: Annotated[
-        str,
-        typer.Option(
-            help="Comma-separated filters of the registry, e.g."
-            " cbf-qp,fs-cbf-qp,cbf-mpc,fs-cbf-mpc (the MPC filters with the scenario's"
-            " \\[mpc] settings).",
-        ),
-    ] = "cbf-qp,fs-cbf-qp",
+    controllers: ControllerList = "cbf-qp,fs-cbf-qp",
 ) -> None:
     """Table 1: run times of the CBF-QP and the FS-CBF-QP (or --controllers) over sampled
     starts and gains, with intrusion rates and smallest distances, for the scenario's
@@ -186,11 +189,6 @@ def crowd_table1(
     from ..sim import check_backend
 
     check_backend(backend, address)
-    names = tuple(c.strip() for c in controllers.split(",") if c.strip())
-    try:
-        table1.check_controllers(names)
-    except ValueError as err:
-        raise fail("--controllers", str(err)) from None
     sc = scenario(CrowdScenario, scenario_file, OPTIONS, dt=dt, fs={"method": method})
     x64(True)
     with Progress(console=console) as bar:
@@ -210,7 +208,7 @@ def crowd_table1(
             backend=backend,
             address=address,
             resume=resume,
-            controllers=names,
+            controllers=controller_names(controllers),
         )
         bar.update(task, completed=len(sc.table1.scenes))
     console.print(res.to_markdown())
@@ -305,7 +303,7 @@ def crowd_kv_sweep(
 def crowd_tune(
     out: Out = Path("results/tune"),
     controller: Annotated[
-        Literal[tuple(CONTROLLERS)],  # type: ignore[valid-type]
+        Literal[PAPER_FILTERS],  # type: ignore[valid-type]
         typer.Option(help="The filter whose gains are tuned."),
     ] = "fs-cbf-qp",
     method: Annotated[

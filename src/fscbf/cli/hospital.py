@@ -9,12 +9,12 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from ..controllers import CONTROLLERS
+from ..controllers import CONTROLLERS, controller_names
 from ..navigation import MapError, PlanningError
 from ..studies import HospitalScenario, hospital
 from ..studies.hospital_compare import compare, speeds
 from ._common import console, fail, guarded, scenario, x64
-from ._options import Address, Backend, Controllers, Method, Out, Resume, kinds
+from ._options import Address, Backend, ControllerList, Controllers, Method, Out, Resume, kinds
 
 app = typer.Typer(
     help="Paper case study 3: a turtlebot-size robot across a hospital floor among humans.",
@@ -256,8 +256,10 @@ def hospital_compare(
     backend: Backend = "local",
     address: Address = None,
     resume: Resume = False,
+    controllers: ControllerList = "cbf-qp,fs-cbf-qp",
 ) -> None:
-    """Both controllers over R seeds (the sweep module), at each --human-speed: the metrics
+    """Both controllers (or --controllers) over R seeds (the sweep module), at each
+    --human-speed: the metrics
     tables (mean, spread, counts; human contacts active and passive) as compare.json and
     compare.md. Finished batches wait in OUT/.chunks/ until then (--resume continues an
     interrupted run)."""
@@ -284,6 +286,7 @@ def hospital_compare(
         res = _call(
             compare, sc, out, runs=runs, seed=seed, chunk=chunk, progress=tick,
             backend=backend, address=address, resume=resume, human_speeds=v_h,
+            controllers=controller_names(controllers),
         )  # fmt: skip
     console.print(res.to_markdown())
     console.print(f"wrote {out / res.JSON}, {out / res.MARKDOWN}")

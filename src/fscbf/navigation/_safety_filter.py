@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax.numpy as jnp
@@ -179,6 +179,7 @@ class SafetyFilterSpec:
         compute_radius: bool = True,
         warm_start: bool = True,
         traced_gains: bool = False,
+        mpc: Mapping[str, Any] | None = None,
     ) -> AbstractFilter:
         """The filter `controller` (:func:`safety_filter`).
 
@@ -194,6 +195,9 @@ class SafetyFilterSpec:
           filter stores as weakly typed 0-d arrays. Either way they are pytree leaves (one
           compiled rollout serves every value); :func:`fscbf.compile_step` compiles them
           in as constants (the node).
+        - `mpc`: the MPC filters' options (:class:`fscbf.CBFMPC`'s `horizon`, `dt_mpc`,
+          `cbf_rows`, `gamma`, `iterations`, `slack_weight`, `slack_penalty`, `env_step`,
+          `nominal`); unused by the QP filters.
         """
         gain = (lambda v: jnp.asarray(v, dtype=float)) if traced_gains else (lambda v: v)
         return safety_filter(
@@ -208,6 +212,7 @@ class SafetyFilterSpec:
             env_rate=env_rate,
             compute_radius=compute_radius,
             warm_start=warm_start,
+            **dict(mpc or {}),
         )
 
     def row_labels(self, env: Any) -> tuple[RowLabel, ...]:

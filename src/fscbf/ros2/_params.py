@@ -24,9 +24,13 @@ from typing import Any, ClassVar, Self
 import yaml
 
 from .. import schema
-from ..controllers import CONTROLLERS
+from ..controllers import PAPER_FILTERS
 from ..geometry import METHODS, estimator
 from ..schema import Problem, finite, in_range, one_of, positive, problem
+
+#: the filters the node runs: the QP filters (an MPC filter's state, its plan, is not in the
+#: node's state messages; the MPC filters run in the simulations, `fscbf hospital run`)
+NODE_CONTROLLERS = PAPER_FILTERS
 
 __all__ = ["FilterParams", "ParameterError", "SimParams"]
 
@@ -268,7 +272,7 @@ class FilterParams(_Params):
     )
 
     def validate(self) -> Iterator[Problem]:
-        yield from one_of(self, "controller", tuple(CONTROLLERS))
+        yield from one_of(self, "controller", NODE_CONTROLLERS)
         if self.controller == "fs-cbf-qp":
             if self.method in METHODS and not estimator(self.method).differentiable:
                 yield problem(

@@ -599,9 +599,15 @@ class HospitalScenario(Scenario):
     fs: FSParams
     horizon: float | None = None
     time_factor: float = 2.0
+    mpc: MPCParams = dataclasses.field(
+        default_factory=lambda: MPCParams(humans="constant-velocity")
+    )
 
     def validate(self) -> Iterator[Problem]:
         yield from positive(self, "dt", "goal_tolerance", "time_factor")
+        if self.mpc.humans != "constant-velocity":
+            # the scene's step ray-casts the map, which has no derivative for the plan
+            yield problem("mpc.humans", "'constant-velocity' in the hospital", self.mpc.humans)
         if self.horizon is not None:
             yield from positive(self, "horizon")
             if self.dt > self.horizon:

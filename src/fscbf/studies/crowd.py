@@ -27,7 +27,7 @@ import numpy as np
 from .. import FSCBFQP, HOCBF, Box, StepStatus, rollout
 from .._interrupt import checkpoint
 from ..barriers import Circle, GroupCircle
-from ..controllers import CONTROLLERS, AbstractFilter, controller_class
+from ..controllers import CONTROLLERS, PAPER_FILTERS, AbstractFilter, controller_class
 from ..dynamics import DynamicUnicycle
 from ..humans import Crowd, SocialForce
 from ..mpc import AbstractMPC
@@ -603,7 +603,7 @@ def kv_sweep(sc: CrowdScenario, out: str | Path) -> KvSweep:
     goal = np.asarray(sc.goal, float)
     runs: list[KvSweepRun] = []
     paths: dict[str, dict[str, Any]] = {}
-    for name in CONTROLLERS:
+    for name in PAPER_FILTERS:
         ctrl = controller(setup, name, compute_radius=False)
         r = sweep(one_run, batch(setup, ctrl), grid, horizon=sc.horizon, metrics={"x": _path})
         paths[name] = {}

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._interrupt import checkpoint
-from ..controllers import CONTROLLERS
+from ..controllers import CONTROLLERS, PAPER_FILTERS
 from ..sim import ParameterTable, Trajectory, rollout, sweep
 from ..tune import (
     Param,
@@ -331,8 +331,10 @@ def problem(
 ) -> Problem:
     """The tuning problem of `controller` on Table 1 scene `scene` of `sc` (see the module
     doc); errors name the bad value before any computing."""
-    if controller not in CONTROLLERS:
-        raise ValueError(f"`controller` must be one of {sorted(CONTROLLERS)}; got {controller!r}.")
+    if controller not in PAPER_FILTERS:  # the MPC filters' gains are not tuned here
+        raise ValueError(
+            f"`controller` must be one of {sorted(PAPER_FILTERS)}; got {controller!r}."
+        )
     count("seed", seed, 0)
     count("train", train, 1)
     count("heldout", heldout, 2)

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .. import CBFQP, FSCBFQP, HOCBF, StepStatus, rollout
+from .. import FSCBFQP, HOCBF, StepStatus, rollout
 from .._interrupt import checkpoint
 from ..controllers import CONTROLLERS, AbstractFilter, controller_class
 from ..dynamics import DynamicUnicycle
@@ -277,17 +277,31 @@ def with_human_speed(setup: Setup, speed: float) -> Setup:
 
 def controller(
     setup: Setup, name: str, *, method: str | None = None, alpha_v: float | None = None
-) -> CBFQP | FSCBFQP:
-    """The filter registered as `name` over the scene; the FS-CBF-QP with the scenario's
+) -> AbstractFilter:
+    """The filter registered as `name` over the scene; the FS filters with the scenario's
     `[fs]` settings (`method`, `alpha_v` override them) and the humans' motion as its
-    `env_rate` (:meth:`fscbf.navigation.SafetyFilterSpec.filter`, the ROS node's spec)."""
+    `env_rate` (:meth:`fscbf.navigation.SafetyFilterSpec.filter`, the ROS node's spec);
+    the MPC filters with its `[mpc]` settings, the waypoint follower as their knots'
+    reference, and the scene held over the horizon but for the humans' constant-velocity
+    extrapolation (the scene's step ray-casts the map: no derivative for the plan)."""
     spec = hospital_spec(setup.sc, name, method=method, alpha_v=alpha_v)
+    p = setup.sc.mpc
     return spec.filter(
         setup.dynamics,
         setup.cbfs,
         env_rate=setup.scene.rate,
         compute_radius=False,
         traced_gains=True,
+        mpc={
+            "horizon": p.horizon,
+            "dt_mpc": jnp.asarray(p.dt_mpc, dtype=float),
+            "cbf_rows": p.cbf_rows,
+            "gamma": jnp.asarray(p.gamma, dtype=float),
+            "iterations": p.iterations,
+            "slack_weight": jnp.asarray(p.slack_weight, dtype=float),
+            "slack_penalty": jnp.asarray(p.slack_penalty, dtype=float),
+            "nominal": setup.nominal,
+        },
     )
 
 

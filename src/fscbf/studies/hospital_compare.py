@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._interrupt import checkpoint
-from ..controllers import CONTROLLERS, controller_class
+from ..controllers import CONTROLLERS, PAPER_FILTERS, controller_class
 from ..navigation import Walkers
 from ..scene import Env
 from ..sim import ParameterTable, SweepResult, check_backend, sweep
@@ -306,7 +306,7 @@ def compare(
     *,
     runs: int = 20,
     seed: int = 0,
-    controllers: Sequence[str] = ("cbf-qp", "fs-cbf-qp"),
+    controllers: Sequence[str] = PAPER_FILTERS,
     chunk: int = 4,
     progress: Callable[[str, int, int], None] | None = None,
     backend: str = "local",

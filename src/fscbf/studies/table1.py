@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..controllers import CONTROLLERS, AbstractFilter, controller_class
+from ..controllers import CONTROLLERS, PAPER_FILTERS, AbstractFilter, controller_names
 from ..sim import ParameterTable, SweepResult, check_backend, sweep
 from ._prototype import SWITCHES, RowChoices
 from ._results import check_out
@@ -34,12 +34,10 @@ __all__ = [
     "FS_CONTROLLERS",
     "PARAMS",
     "TABLE1_CHUNK",
-    "TABLE1_CONTROLLERS",
     "AblationResult",
     "Table1Result",
     "ablation",
     "ablation_variants",
-    "check_controllers",
     "table1",
 ]
 
@@ -51,8 +49,6 @@ PARAMS = Table1Scene.PARAMS
 #: differently (see :mod:`fscbf.sim`), so `table1.json` records it.
 TABLE1_CHUNK = 32
 
-#: Table 1's filters by default: the paper's
-TABLE1_CONTROLLERS = ("cbf-qp", "fs-cbf-qp")
 #: the filters with an FS row: one column of Table 1 per `alpha_V`
 FS_CONTROLLERS = ("fs-cbf-qp", "fs-cbf-mpc")
 
@@ -236,7 +232,7 @@ def _controllers(
     sc: CrowdScenario,
     method: str,
     rows: str,
-    controllers: Sequence[str] = TABLE1_CONTROLLERS,
+    controllers: Sequence[str] = PAPER_FILTERS,
 ) -> dict[str, AbstractFilter]:
     """Table 1's filters by key, in `controllers`' order: `"<name>"` for a filter without an
     FS row, `"<name>/<alpha_V>"` for each alpha_V of one with (`"fs-cbf-qp"`,
@@ -288,18 +284,6 @@ def _sweeps(
     return results, walls
 
 
-def check_controllers(controllers: Sequence[str]) -> tuple[str, ...]:
-    """`controllers` as registry names, each once (a `ValueError` naming a bad one)."""
-    names = tuple(controllers)
-    if not names:
-        raise ValueError("`controllers` must name at least one filter.")
-    for name in names:
-        controller_class(name)
-    if len(set(names)) != len(names):
-        raise ValueError(f"`controllers` names a filter twice: {list(names)}.")
-    return names
-
-
 def table1(
     sc: CrowdScenario,
     out: str | Path,
@@ -312,7 +296,7 @@ def table1(
     backend: str = "local",
     address: str | None = None,
     resume: bool = False,
-    controllers: Sequence[str] = TABLE1_CONTROLLERS,
+    controllers: Sequence[str] = PAPER_FILTERS,
 ) -> Table1Result:
     """Table 1 of scenario `sc`: for each scene, the same `samples` draws under each of
     `controllers` (default the CBF-QP and the FS-CBF-QP; the MPC filters with the
@@ -332,7 +316,7 @@ def table1(
     count("chunk", chunk, 1)
     RowChoices.named(rows)
     check_backend(backend, address)
-    controllers = check_controllers(controllers)
+    controllers = controller_names(controllers)
     check_out(out)
     setup = build(sc)
     method = sc.fs.method
