@@ -11,6 +11,9 @@ the same run (or, for Table 1, the authors' published per-step time):
 - `grad_rollout_cbf_qp`, `grad_rollout_fs_cbf_qp`: value and gradient of a 200-step
   crowd rollout in the gains against the forward rollout alone; `grad_qp`: the QP's
   gradient against cvxpylayers' on the same problem;
+- `mpc_qp`: the MPC filters' linearised QP at MPC size against daqp; `cbf_mpc_step`,
+  `fs_cbf_mpc_step` (and `_batched`): the MPC filters' steps against the QP filters' of
+  the same scene, measured in the same run (what the horizon costs);
 - `table1`: Table 1 end to end per robot-step (3 scenes x samples x 4 controllers,
   compilation included) against the authors' ~49 ms per step (:data:`AUTHORS_STEP_S`).
 
@@ -735,6 +738,151 @@ def bench_grad(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[
     return out
 
 
+# --- mpc ------------------------------------------------------------------------------
+
+
+def bench_mpc(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
+    """The MPC filters of the crowd scene (horizon 8, 0.1 s): `mpc_qp`, one linearised MPC
+    QP (the real-time iteration's, 25 variables, ~120 rows) by :func:`fscbf.cbf_qp`
+    (compiled) against daqp on the same QP (its rows given), with the iterations; and
+    `cbf_mpc_step` / `fs_cbf_mpc_step` (single call, warm state; `_batched` per robot)
+    against the QP filter's step of the same scene measured in the same run (what the
+    horizon costs: ratio < 1)."""
+    (daqp,) = _need("daqp")
+    import equinox as eqx
+
+    import fscbf
+    from fscbf.studies import crowd
+
+    scene = crowd.build()
+    dt = 0.01
+    cast = lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a  # noqa: E731
+    t0 = jnp.asarray(0.0, dtype)
+    x0, env0 = cast(jnp.asarray(scene.x0)), jax.tree_util.tree_map(cast, scene.env)
+    nominal = eqx.filter_jit(scene.nominal)
+    move = eqx.filter_jit(lambda x, u: x + dt * scene.dynamics(x, u))
+    env_step = eqx.filter_jit(scene.crowd.step)
+    keep = set(np.linspace(20, 150, 5 if quick else 10).astype(int).tolist())
+
+    def entries(name: str, qp_name: str) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        ctrl = crowd.controller(scene, name)
+        step = fscbf.compile_step(ctrl, t0, x0, env0, nominal(t0, x0, env0))
+        # the states of a rollout, walked with the compiled step, each with its warm state
+        sts, warm, state, t, x, env = [], [], step.init, t0, x0, env0
+        for k in range(max(keep) + 1):
+            u_ref = nominal(t, x, env)
+            if k in keep:
+                sts.append((t, x, env, u_ref))
+                warm.append(state)
+            res, state = step(state, t, x, env, u_ref)
+            u = jnp.where(res.status == 0, res.u, scene.dynamics.brake(x, dt).astype(dtype))
+            x, env, t = move(x, u), env_step(t, env, x, u, dt), t + dt
+        reps = 50 if quick else 300
+        t_ours = float(
+            np.median(
+                [
+                    median_time(lambda a=(s, *a): jax.block_until_ready(step(*a)[0].u), reps)
+                    for a, s in zip(sts, warm, strict=True)
+                ]
+            )
+        )
+        qp_ctrl = crowd.controller(scene, qp_name, compute_radius=False)
+        qp_step = fscbf.compile_step(qp_ctrl, t0, x0, env0, nominal(t0, x0, env0))
+        t_qp = float(
+            np.median(
+                [
+                    median_time(
+                        lambda a=a: jax.block_until_ready(qp_step(qp_step.init, *a)[0].u), reps
+                    )
+                    for a in sts
+                ]
+            )
+        )
+        its = [int(step(s, *a)[0].mpc.iterations) for a, s in zip(sts, warm, strict=True)]
+        batch = 32 if quick else 256
+        idx = np.arange(batch) % len(sts)
+        T = jnp.stack([sts[i][0] for i in idx])
+        X = jnp.stack([sts[i][1] for i in idx])
+        E = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[sts[i][2] for i in idx])
+        Ub = jnp.stack([sts[i][3] for i in idx])
+        S = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[warm[i] for i in idx])
+        batched = eqx.filter_jit(jax.vmap(ctrl.step))
+        t_batch = median_time(
+            lambda: jax.block_until_ready(batched(S, T, X, E, Ub)[0].u), 3 if quick else 10
+        )
+        note = (
+            f"crowd scene, horizon {ctrl.horizon} x {float(ctrl.dt_mpc)} s, {ctrl.iterations}"
+            f" QP per step, humans by the social force; reference: the {qp_ctrl.label} step"
+        )
+        label = name.replace("-", "_")
+        extra = {"qp_iterations": {"mean": float(np.mean(its)), "max": int(np.max(its))}}
+        out.append(_entry(f"{label}_step", t_ours, qp_name, t_qp, precision, note=note, **extra))
+        out.append(
+            _entry(
+                f"{label}_step_batched",
+                t_batch / batch,
+                qp_name,
+                t_qp,
+                precision,
+                batch=batch,
+                note=note + ", per robot",
+                **extra,
+            )
+        )
+        if name != "cbf-mpc":
+            return out
+        # the QP alone at MPC size, against daqp on the same problems
+        qp_of = eqx.filter_jit(lambda c, s, a: c.linearised_qp(*a, s.plan))
+        solve = jax.jit(lambda Q, z: fscbf.cbf_qp(Q, z))
+        probs = [qp_of(ctrl, s, a) for a, s in zip(sts, warm, strict=True)]
+        err, its_qp = 0.0, []
+        live = [np.asarray(Q.mask) for Q, _ in probs]
+        dense = [
+            (np.asarray(Q.A, float)[m], np.asarray(Q.b, float)[m], -np.asarray(z, float))
+            for (Q, z), m in zip(probs, live, strict=True)
+        ]
+        eye = np.eye(probs[0][0].A.shape[1])
+        for (Q, z), (A, b, f) in zip(probs, dense, strict=True):
+            r = solve(Q, z)
+            xd, _, flag, _ = daqp.solve(eye, f, A, b)
+            if flag != 1 or int(r.status) != 0:
+                raise RuntimeError(f"mpc_qp: a verdict differs (daqp {flag}, ours {int(r.status)})")
+            err = max(err, float(np.abs(np.asarray(r.u, float) - xd).max()))
+            its_qp.append(int(r.iterations))
+        tol = 1e-6 if precision == "float64" else 1e-2
+        if err > tol:
+            raise RuntimeError(f"mpc_qp: |dz| = {err:.1e} > {tol:.0e} against daqp: no ratio")
+        t_q = float(
+            np.median(
+                [median_time(lambda p=p: jax.block_until_ready(solve(*p).u), reps) for p in probs]
+            )
+        )
+        t_d = float(
+            np.median(
+                [median_time(lambda d=d: daqp.solve(eye, d[2], d[0], d[1]), reps) for d in dense]
+            )
+        )
+        Z, R = probs[0][0].A.shape[1], probs[0][0].A.shape[0]
+        out.append(
+            _entry(
+                "mpc_qp",
+                t_q,
+                "daqp",
+                t_d,
+                precision,
+                agreement={"problems": len(probs), "max_abs_dz": err, "tolerance": tol},
+                variables=int(Z),
+                rows=int(R),
+                qp_iterations={"mean": float(np.mean(its_qp)), "max": int(np.max(its_qp))},
+                note="the CBF-MPC's linearised QP (cold start) at crowd states; daqp: rows given",
+            )
+        )
+        return out
+
+    return entries("cbf-mpc", "cbf-qp") + entries("fs-cbf-mpc", "fs-cbf-qp")
+
+
 _BENCHES = {
     "cbf_qp_step": bench_cbf_qp,
     "fs_cbf_qp_step": bench_fs,
@@ -742,6 +890,7 @@ _BENCHES = {
     "table1": bench_table1,
     "hj_refine": bench_hj_refine,
     "grad": bench_grad,
+    "mpc": bench_mpc,
 }
 #: the suite's entries, in the order they run (`--only` takes these names)
 ENTRIES = tuple(_BENCHES)
