@@ -70,6 +70,7 @@ def test_sizes_parse_and_the_cap_defaults_to_one_gib(monkeypatch):
     assert _cache.max_size() == 3 << 20
 
 
+@pytest.mark.slow  # a CLI process that compiles and writes the cache, ~10 s
 def test_info_counts_what_jax_wrote_and_clear_removes_only_entries(tmp_path):
     """A process of the CLI's setting compiles 4 programs: the cap is on JAX's config, each
     entry has its read time (LRU), `fscbf cache info` counts them and their bytes, and

@@ -32,11 +32,11 @@ NMAX = NBATCH
         (2, "plain"),
         (2, "redundant"),
         (2, "parallel"),
-        (3, "plain"),
+        pytest.param(3, "plain", marks=pytest.mark.slow),
         pytest.param(3, "redundant", marks=pytest.mark.slow),
         pytest.param(3, "parallel", marks=pytest.mark.slow),
     ],
-)  # m = 3's redundant and parallel rows (~3 s each) in `make test-all`
+)  # m = 3 (~11 s cold for the first) in `make test-all`
 def test_against_scipy(m, kind):
     """3 kinds x 2 dims x 400 = 2400 random bounded polytopes, N = 2m+1 .. 40."""
     rng = np.random.default_rng(100 * m + len(kind))

@@ -531,6 +531,7 @@ def test_bad_speeds_are_named_before_computing(tmp_path, args, option) -> None:
     assert not out.exists()
 
 
+@pytest.mark.slow  # a scene of its own compiled, ~14 s (the walkers' yielding: default tier)
 def test_yielding_humans_are_a_named_variant() -> None:
     """`humans.yield_to_robot` (`--humans-yield`) gives the walkers the robot's dynamics,
     kept by the stacked scenes of a comparison and said in every result's header; the

@@ -49,6 +49,7 @@ def test_the_registry_names_the_mpc_filters():
     assert [CBFMPC.label, FSCBFMPC.label] == ["CBF-MPC", "FS-CBF-MPC"]
 
 
+@pytest.mark.slow  # an MPC rollout compiled, ~7 s
 def test_a_horizon_of_one_knot_is_the_cbf_qp():
     dyn, cbfs, nominal = _integrator()
     qp = rollout(CBFQP(dyn, cbfs), nominal, jnp.zeros(2), dt=0.05, steps=60)
@@ -61,6 +62,7 @@ def test_a_horizon_of_one_knot_is_the_cbf_qp():
     assert float(jnp.max(mpc.mpc.relaxation)) < 1e-12  # the knot's rows always held
 
 
+@pytest.mark.slow  # ~7 s
 def test_mpc_trajectories_stack_with_the_qp_filters_and_keep_their_rows():
     dyn, cbfs, nominal = _integrator()
     qp = rollout(CBFQP(dyn, cbfs), nominal, jnp.zeros(2), dt=0.05, steps=60)
@@ -79,11 +81,17 @@ def test_mpc_trajectories_stack_with_the_qp_filters_and_keep_their_rows():
     assert float(jnp.max(jnp.abs(mpc.x[:15, 1] - qp.x[:15, 1]))) > 1e-3
 
 
-def test_bad_input_is_a_status_and_bad_arguments_name_themselves():
+@pytest.mark.slow  # one MPC step, eager, ~7 s
+def test_bad_input_is_a_status():
     dyn, cbfs, _ = _integrator()
     ctrl = CBFMPC(dyn, cbfs, horizon=4)
     res = ctrl(0.0, jnp.zeros(2), None, jnp.array([jnp.nan, 0.0]))
     assert int(res.status) == StepStatus.BAD_INPUT
+    assert int(res.mpc.status) == StepStatus.BAD_INPUT
+
+
+def test_bad_arguments_name_themselves():
+    dyn, cbfs, _ = _integrator()
     for kwargs, name in (
         ({"horizon": 0}, "horizon"),
         ({"dt_mpc": -0.1}, "dt_mpc"),
@@ -102,6 +110,7 @@ def test_bad_input_is_a_status_and_bad_arguments_name_themselves():
         FSCBFMPC(dyn, cbfs, method="monte_carlo")
 
 
+@pytest.mark.slow  # the crowd's MPC rows compiled per variant, ~12 s
 @pytest.mark.parametrize("rows", ["hocbf", "dcbf"])
 def test_one_iterations_qp_is_clarabels(rows):
     s, t, x, env, u_ref = _crowd_state(40)
@@ -242,6 +251,7 @@ def test_mpc_filters_in_the_crowd_follow_the_policies():
             assert np.all(np.isfinite(np.asarray(brake.mpc.fs_slack)))
 
 
+@pytest.mark.slow  # ~8 s
 def test_the_first_knot_disposes_what_the_plan_proposes():
     """A relaxed plan never moves the robot outside U_c: where U_c is empty the step is
     INFEASIBLE (and the policy brakes), whatever the plan."""

@@ -521,6 +521,7 @@ def test_cli_reach_dubins_case1_closed_loop(tmp_path, monkeypatch):
     assert len(figures) == 2 and sum(_labelled(f) for f in figures) == 3
 
 
+@pytest.mark.slow  # three cases' refinements on a small grid, ~19 s
 def test_reach_all_cases_figure(tmp_path, monkeypatch):
     """All three cases on a tiny grid (no closed loop): the six-panel Fig. 4 and one
     figure per case, every panel labelled; the aggressive gains leave part of the
