@@ -262,6 +262,29 @@ class _FSReference:
         return self.u.value, float(V)
 
 
+def _crowd_states(
+    scene: Any, step: Any, nominal: Callable, t: Any, x: Any, env: Any, dt: float, quick: bool
+) -> tuple[list[tuple[Any, ...]], list[Any]]:
+    """States `(t, x, env, u_ref)` of a crowd rollout (braking where a step fails), walked
+    with the compiled `step` itself (no rollout to compile), each with the filter state the
+    step before it left (the warm start)."""
+    import equinox as eqx
+
+    move = eqx.filter_jit(lambda x, u: x + dt * scene.dynamics(x, u))
+    env_step = eqx.filter_jit(scene.crowd.step)
+    keep = set(np.linspace(20, 150, 5 if quick else 10).astype(int).tolist())
+    sts, warm, state = [], [], step.init
+    for k in range(max(keep) + 1):
+        u_ref = nominal(t, x, env)
+        if k in keep:
+            sts.append((t, x, env, u_ref))
+            warm.append(state)
+        res, state = step(state, t, x, env, u_ref)
+        u = jnp.where(res.status == 0, res.u, scene.dynamics.brake(x, dt).astype(x.dtype))
+        x, env, t = move(x, u), env_step(t, env, x, u, dt), t + dt
+    return sts, warm
+
+
 def bench_fs(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[str, Any]]:
     """One FS-CBF-QP step of the crowd scene, single call (compiled, the state of the
     previous step) and per robot in a batch, against the cvxpylayers reference."""
@@ -278,20 +301,7 @@ def bench_fs(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[st
     t = jnp.asarray(0.0, dtype)
     nominal = eqx.filter_jit(scene.nominal)
     step = fscbf.compile_step(ctrl, t, x, env, nominal(t, x, env))
-    # the states of a rollout, walked with the compiled step itself (no rollout to
-    # compile); each kept with the state the step before it left (the warm start)
-    move = eqx.filter_jit(lambda x, u: x + dt * scene.dynamics(x, u))
-    env_step = eqx.filter_jit(scene.crowd.step)
-    keep = set(np.linspace(20, 150, 5 if quick else 10).astype(int).tolist())
-    sts, warm, state = [], [], step.init
-    for k in range(max(keep) + 1):
-        u_ref = nominal(t, x, env)
-        if k in keep:
-            sts.append((t, x, env, u_ref))
-            warm.append(state)
-        res, state = step(state, t, x, env, u_ref)
-        u = jnp.where(res.status == 0, res.u, scene.dynamics.brake(x, dt).astype(dtype))
-        x, env, t = move(x, u), env_step(t, env, x, u, dt), t + dt
+    sts, warm = _crowd_states(scene, step, nominal, t, x, env, dt, quick)
     ref = _FSReference(scene, ctrl)
     du, dv = 0.0, 0.0
     for (t, x, env, u), s in zip(sts, warm, strict=True):
@@ -760,24 +770,12 @@ def bench_mpc(quick: bool, dtype: Any, precision: str, seed: int) -> list[dict[s
     t0 = jnp.asarray(0.0, dtype)
     x0, env0 = cast(jnp.asarray(scene.x0)), jax.tree_util.tree_map(cast, scene.env)
     nominal = eqx.filter_jit(scene.nominal)
-    move = eqx.filter_jit(lambda x, u: x + dt * scene.dynamics(x, u))
-    env_step = eqx.filter_jit(scene.crowd.step)
-    keep = set(np.linspace(20, 150, 5 if quick else 10).astype(int).tolist())
 
     def entries(name: str, qp_name: str) -> list[dict[str, Any]]:
         out: list[dict[str, Any]] = []
         ctrl = crowd.controller(scene, name)
         step = fscbf.compile_step(ctrl, t0, x0, env0, nominal(t0, x0, env0))
-        # the states of a rollout, walked with the compiled step, each with its warm state
-        sts, warm, state, t, x, env = [], [], step.init, t0, x0, env0
-        for k in range(max(keep) + 1):
-            u_ref = nominal(t, x, env)
-            if k in keep:
-                sts.append((t, x, env, u_ref))
-                warm.append(state)
-            res, state = step(state, t, x, env, u_ref)
-            u = jnp.where(res.status == 0, res.u, scene.dynamics.brake(x, dt).astype(dtype))
-            x, env, t = move(x, u), env_step(t, env, x, u, dt), t + dt
+        sts, warm = _crowd_states(scene, step, nominal, t0, x0, env0, dt, quick)
         reps = 50 if quick else 300
         t_ours = float(
             np.median(

@@ -430,7 +430,10 @@ def _jacfwd_with_value(fun: Callable[[Array], tuple[Array, Any]], x: Array) -> t
     return jax.jacfwd(value_and_aux, has_aux=True)(x)
 
 
-def _settings(
+def _configure(
+    mpc: AbstractMPC,
+    dynamics: Any,
+    cbfs: Any,
     horizon: Any,
     dt_mpc: Any,
     cbf_rows: str,
@@ -438,11 +441,13 @@ def _settings(
     slack_weight: Any,
     slack_penalty: Any,
     iterations: Any,
+    warm_start: Any,
     env_step: Any,
     nominal: Any,
 ) -> None:
-    """The MPC's arguments checked before anything is traced (`ValueError`/`TypeError`
-    naming the argument)."""
+    """Check the MPC's arguments before anything is traced (`ValueError`/`TypeError`
+    naming the argument) and set them on `mpc` (in its `__init__`)."""
+    mpc.dynamics, mpc.cbfs = _checked(dynamics, cbfs)
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
         raise ValueError(f"`horizon` must be a positive int (knots); got {horizon!r}.")
     if isinstance(iterations, bool) or not isinstance(iterations, int | np.integer):
@@ -458,6 +463,10 @@ def _settings(
     for name, f in (("env_step", env_step), ("nominal", nominal)):
         if f is not None and not callable(f):
             raise TypeError(f"`{name}` must be callable or None; got {type(f).__name__}.")
+    mpc.horizon, mpc.dt_mpc, mpc.cbf_rows, mpc.gamma = int(horizon), dt_mpc, cbf_rows, gamma
+    mpc.env_step, mpc.nominal = env_step, nominal
+    mpc.slack_weight, mpc.slack_penalty = slack_weight, slack_penalty
+    mpc.iterations, mpc.warm_start = int(iterations), bool(warm_start)
 
 
 class CBFMPC(AbstractMPC):
@@ -514,8 +523,10 @@ class CBFMPC(AbstractMPC):
         iterations: int = 1,
         warm_start: bool = True,
     ):
-        self.dynamics, self.cbfs = _checked(dynamics, cbfs)
-        _settings(
+        _configure(
+            self,
+            dynamics,
+            cbfs,
             horizon,
             dt_mpc,
             cbf_rows,
@@ -523,14 +534,10 @@ class CBFMPC(AbstractMPC):
             slack_weight,
             slack_penalty,
             iterations,
+            warm_start,
             env_step,
             nominal,
         )
-        self.horizon, self.dt_mpc, self.gamma = int(horizon), dt_mpc, gamma
-        self.cbf_rows = cbf_rows
-        self.env_step, self.nominal = env_step, nominal
-        self.slack_weight, self.slack_penalty = slack_weight, slack_penalty
-        self.iterations, self.warm_start = int(iterations), bool(warm_start)
 
 
 class FSCBFMPC(AbstractMPC):
@@ -589,8 +596,10 @@ class FSCBFMPC(AbstractMPC):
         penalty: float | Array = 1e3,
         volume_options: dict[str, Any] | None = None,
     ):
-        self.dynamics, self.cbfs = _checked(dynamics, cbfs)
-        _settings(
+        _configure(
+            self,
+            dynamics,
+            cbfs,
             horizon,
             dt_mpc,
             cbf_rows,
@@ -598,6 +607,7 @@ class FSCBFMPC(AbstractMPC):
             slack_weight,
             slack_penalty,
             iterations,
+            warm_start,
             env_step,
             nominal,
         )
@@ -622,11 +632,6 @@ class FSCBFMPC(AbstractMPC):
                 )
         if not isinstance(epsilon, jax.core.Tracer) and not np.all(np.asarray(epsilon) >= 0):
             raise ValueError(f"`epsilon` must be >= 0; got {epsilon!r}.")
-        self.horizon, self.dt_mpc, self.gamma = int(horizon), dt_mpc, gamma
-        self.cbf_rows = cbf_rows
-        self.env_step, self.nominal = env_step, nominal
-        self.slack_weight, self.slack_penalty = slack_weight, slack_penalty
-        self.iterations, self.warm_start = int(iterations), bool(warm_start)
         self.alpha_v, self.epsilon, self.penalty = alpha_v, epsilon, penalty
         self.volume_source = source
 
