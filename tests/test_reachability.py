@@ -521,6 +521,22 @@ def test_cli_reach_dubins_case1_closed_loop(tmp_path, monkeypatch):
     assert len(figures) == 2 and sum(_labelled(f) for f in figures) == 3
 
 
+def test_reach_one_case_on_a_tiny_grid(tmp_path, monkeypatch):
+    """The default tier's run of the Dubins study: case 2 on a tiny grid (no closed
+    loop), its figure labelled; the aggressive gains leave part of the compatible space
+    outside the invariant set (all three cases and Fig. 4: the slow test below)."""
+    from fscbf.studies import DubinsResult, DubinsScenario, dubins
+
+    figures = _keep_figures(monkeypatch)
+    sc = DubinsScenario.load().replace(grid={"shape": [21, 21, 12]})
+    s = dubins.run(sc, tmp_path, case=2, loop=False)
+    assert isinstance(s, DubinsResult) and set(s.cases) == {"2"}
+    assert {p.name for p in tmp_path.iterdir()} == {"case2.png", "case2_tables.npz", "summary.json"}
+    assert [_labelled(f) for f in figures] == [2]
+    assert s.cases["2"].compatible_not_invariant_fraction > 0
+    assert s.cases["2"].closed_loop is None  # loop=False
+
+
 @pytest.mark.slow  # three cases' refinements on a small grid, ~19 s
 def test_reach_all_cases_figure(tmp_path, monkeypatch):
     """All three cases on a tiny grid (no closed loop): the six-panel Fig. 4 and one
