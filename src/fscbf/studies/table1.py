@@ -61,7 +61,10 @@ class Table1Result(Result):
     """`fscbf crowd table1`: per scene (`scenes`, in `table1.json`'s layout: the draws'
     `stream` and `ranges`, `"cbf-qp"` and per `alpha_v` `"fs-cbf-qp"` statistics of the
     run time `T` (mean, std, n, failed batches) and the safety (intrusion rate, smallest
-    distances)), the settings, the wall time `wall_s` (s) and every run as `samples`
+    distances)), the settings, the wall time `wall_s` (s), per scene each sweep's
+    milliseconds per robot-step `ms_per_step` (batched, compilation included where the
+    sweep compiled; keyed as the sweeps: `"cbf-qp"`, `"fs-cbf-qp/<alpha_V>"`, ...) and
+    every run as `samples`
     (`samples.csv`, columns :data:`CSV_COLUMNS`); `papers` the paper's times per scene
     for the Markdown (not in the JSON)."""
 
@@ -79,6 +82,7 @@ class Table1Result(Result):
     chunk: int
     scenes: tuple[dict[str, Any], ...]
     wall_s: float
+    ms_per_step: tuple[dict[str, Any], ...] = ()
     sample_rows: tuple[tuple[str, ...], ...] = not_in_json(tuple)
     papers: tuple[PaperTimes | None, ...] = not_in_json(tuple)
 
@@ -118,7 +122,7 @@ def _table1_markdown(res: dict[str, Any], papers: list[PaperTimes | None]) -> st
     if "cbf-qp" in names and "fs-cbf-qp" in names:
         lines += _paper_table(res, papers)
     if set(names) - {"cbf-qp", "fs-cbf-qp"}:
-        lines += _every_controller_table(res, names)
+        lines += _every_controller_table(res, names, res.get("ms_per_step") or [])
     lines += ["", f"Wall time of the batch runs: {res['wall_s']:.1f} s (incl. compilation)."]
     return "\n".join(lines) + "\n"
 
@@ -150,7 +154,9 @@ def _paper_table(res: dict[str, Any], papers: list[PaperTimes | None]) -> list[s
     return lines
 
 
-def _every_controller_table(res: dict[str, Any], names: list[str]) -> list[str]:
+def _every_controller_table(
+    res: dict[str, Any], names: list[str], timings: list[dict[str, Any]]
+) -> list[str]:
     """Every controller's row per scene: T, intrusions, smallest distances, the MPC
     filters' relaxation, milliseconds per robot-step of the batched sweep."""
     lines = [
@@ -165,16 +171,18 @@ def _every_controller_table(res: dict[str, Any], names: list[str]) -> list[str]:
         " | relaxed steps | ms/step |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    ms_of = {t["scene"]: t for t in timings}
     for s in res["scenes"]:
         for name in names:
             entries = s[name] if isinstance(s[name], list) else [s[name]]
             for e in entries:
+                key = name if "alpha_v" not in e else f"{name}/{e['alpha_v']}"
                 rel = e.get("relaxation")
                 rel_cell = "-" if rel is None else f"{rel['mean']:.3g} / {rel['max']:.3g}"
                 steps_cell = "-" if rel is None else f"{rel['steps']:.1f}"
                 dh = e.get("min_distance_humans")
                 dh_cell = "-" if dh is None or dh["mean"] is None else f"{dh['mean']:.2f}"
-                ms = e.get("ms_per_step")
+                ms = ms_of.get(s["scene"], {}).get(key)
                 lines.append(
                     f"| {s['scene']} | {CONTROLLERS[name].label} | {e.get('alpha_v', '-')} "
                     f"| {_time_cell(e)} | {_rate_cell(e)} | {dh_cell} | {rel_cell} | {steps_cell} "
@@ -193,15 +201,12 @@ def _rate_cell(e: dict[str, Any]) -> str:
     return "-" if e["intrusion_rate"] is None else f"{e['intrusion_rate']:.0%}"
 
 
-def _table1_stats(
-    r: SweepResult, wall_s: float | None = None, steps: int | None = None
-) -> dict[str, Any]:
+def _table1_stats(r: SweepResult) -> dict[str, Any]:
     """`T`'s mean, std and n, with the safety beside it: the fraction of runs with an
     intrusion and the smallest distances to humans and zones (mean and min over runs);
     over the runs with a result (`failed`: how many chunk failures left none, if any);
     for a filter with a horizon the knots' largest relaxation (mean and max over runs, up
-    to `T`); with `wall_s` the sweep's milliseconds per robot-step (of `steps`, batched,
-    compilation included where the sweep compiled)."""
+    to `T`)."""
     out: dict[str, Any] = dict(r.stats())
     ok = ~r.failed
     out["intrusion_rate"] = json_value(np.mean(r.metrics["intrusion"][ok])) if ok.any() else None
@@ -218,8 +223,6 @@ def _table1_stats(
             "steps": json_value(np.mean(np.asarray(r.metrics["relaxed_steps"])[ok])),
         }
     out["mean"] = json_value(out["mean"])
-    if wall_s is not None and steps:
-        out["ms_per_step"] = 1e3 * wall_s / steps
     return out
 
 
@@ -322,6 +325,7 @@ def table1(
     method = sc.fs.method
     runs = _controllers(setup, sc, method, rows, controllers)
     scenes = []
+    timings: list[dict[str, Any]] = []
     lines = []
     # every draw first: a bad `samples` or `seed` fails before any computing
     tables = [table1_draws(spec, samples, seed) for spec in sc.table1.scenes]
@@ -344,19 +348,18 @@ def table1(
             "stream": [seed, *draws.stream],
             "ranges": {q: list(spec.ranges[q]) for q in PARAMS},
         }
-        steps = samples * crowd_steps(sc)
         for name in controllers:
             if name not in FS_CONTROLLERS:
-                entry[name] = _table1_stats(results[name], walls[name], steps)
+                entry[name] = _table1_stats(results[name])
             else:
                 entry[name] = [
-                    {
-                        "alpha_v": a,
-                        **_table1_stats(results[f"{name}/{a}"], walls[f"{name}/{a}"], steps),
-                    }
+                    {"alpha_v": a, **_table1_stats(results[f"{name}/{a}"])}
                     for a in sc.table1.alpha_v
                 ]
         scenes.append(entry)
+        # timings beside the statistics, which a re-run reproduces exactly
+        steps = samples * crowd_steps(sc)
+        timings.append({"scene": spec.scene, **{k: 1e3 * w / steps for k, w in walls.items()}})
         for key, r in results.items():
             name, _, a = key.partition("/")
             ends = r.end_names()
@@ -387,6 +390,7 @@ def table1(
         chunk=chunk,
         scenes=tuple(scenes),
         wall_s=time.perf_counter() - start,
+        ms_per_step=tuple(timings),
         sample_rows=tuple(lines),
         papers=tuple(s.paper for s in sc.table1.scenes),
     )
