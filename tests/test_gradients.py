@@ -278,6 +278,7 @@ def _check_rollout_gradient(name: str, steps: int = 40, forward: bool = True, **
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow  # a 200-step rollout's gradient compiled, ~11 s
 def test_cbf_qp_rollout_gradient() -> None:
     """grad = jacfwd = central differences of a CBF-QP rollout's loss, with respect to
     gains, a radius, a nominal gain, an input bound and the initial state."""

@@ -82,7 +82,9 @@ def _roll(kind: str, i: int) -> None:
     assert np.all(np.asarray(tr.status) == StepStatus.SOLVED)
 
 
-@pytest.mark.parametrize("n", [20, pytest.param(500, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "n", [pytest.param(20, marks=pytest.mark.slow), pytest.param(500, marks=pytest.mark.slow)]
+)  # ~14 s cold each: both in `make test-all`
 def test_many_filters_of_different_gains_compile_a_bounded_number_of_programs(n):
     """After one CBF-QP and one FS-CBF-QP of each kind of gain (Python floats, arrays),
     `n` more of each, every gain new, compile nothing, and the memory maps stay put."""
