@@ -258,6 +258,7 @@ def test_a_thin_wedge_keeps_its_exact_area_in_float32():
 # ------------------------------------------------- far redundant rows (issue 27, item 1)
 
 
+@pytest.mark.slow  # ~7 s cold
 def test_a_far_row_leaves_the_float32_ball_inside():
     """A redundant row whose input gain is round-off (`0.001338 u <= 2.024`, 1513 away)
     beside the rows that bind at 0.5: solved in units of the farthest row, float32's LP

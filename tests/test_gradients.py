@@ -293,6 +293,7 @@ def test_fs_cbf_qp_rollout_gradient(method: str) -> None:
     _check_rollout_gradient(method)
 
 
+@pytest.mark.slow  # the FS-CBF-QP step's gradient compiled, ~14 s
 def test_fs_cbf_qp_step_gradient_against_differences() -> None:
     """The default tier's FS-CBF-QP check: the Jacobian (reverse mode) of one step's `u` in
     `alpha_V` and the state, where the FS row binds (its row holds grad V: the exact

@@ -286,6 +286,7 @@ def test_the_fallback_decisions(policy, timeout, ok, has_held, age, want):
         Fallback("coast")
 
 
+@pytest.mark.slow  # a rollout of its own, ~8 s cold
 def test_the_nodes_brake_is_the_dynamics_brake():
     cf = _node()
     cf.reset()
