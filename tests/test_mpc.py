@@ -265,3 +265,21 @@ def test_the_first_knot_disposes_what_the_plan_proposes():
     assert int(tr.status[0]) == StepStatus.INFEASIBLE
     assert int(tr.applied[0]) == Applied.BRAKE
     assert float(tr.mpc.relaxation[0]) > 0.0  # the plan needed its slack
+
+
+@pytest.mark.slow  # two float32 MPC rollouts compiled, ~10 s
+def test_the_mpc_filters_run_in_float32():
+    f32 = jnp.float32
+    dyn = SingleIntegrator2D()
+    cbfs = [HOCBF(Circle(jnp.array([[1.5, 0.3], [3.0, -0.4]], f32), 0.5), 2.0)]
+    nominal = lambda t, x, e: jnp.array([1.0, 0.0], f32)  # noqa: E731
+    x0 = jnp.zeros(2, f32)
+    qp = rollout(CBFQP(dyn, cbfs), nominal, x0, dt=0.05, steps=60)
+    one = rollout(CBFMPC(dyn, cbfs, horizon=1, dt_mpc=0.05), nominal, x0, dt=0.05, steps=60)
+    assert one.x.dtype == f32
+    np.testing.assert_allclose(one.u, qp.u, atol=1e-5)  # measured 1.2e-7
+    for ctrl in (CBFMPC(dyn, cbfs, horizon=6), FSCBFMPC(dyn, cbfs, horizon=6)):
+        tr = rollout(ctrl, nominal, x0, dt=0.05, steps=60)
+        assert tr.x.dtype == f32 and np.all(np.asarray(tr.solved))
+        assert np.all(np.asarray(tr.mpc.status) == 0) and float(jnp.min(tr.h)) >= 0.0
+        assert float(jnp.min(tr.min_slack)) >= -1e-5

@@ -272,9 +272,10 @@ class AbstractMPC(AbstractFilter):
         box = input_polytope(self.dynamics.input_set)
         Ab, bb = box.A.astype(dtype), box.b.astype(dtype)
         n_u = Ab.shape[0]
-        A_box = jnp.zeros((H * n_u, Z), dtype)
-        for k in range(H):  # static: H blocks of the input box on u_k
-            A_box = A_box.at[k * n_u : (k + 1) * n_u, k * m : (k + 1) * m].set(Ab)
+        # the input box on every u_k: block diagonal (one op, whatever the horizon)
+        A_box = jnp.concatenate(
+            [jnp.kron(jnp.eye(H, dtype=dtype), Ab), jnp.zeros((H * n_u, Z - H * m), dtype)], axis=1
+        )
         A_s = jnp.concatenate(
             [jnp.zeros((H, H * m), dtype), -jnp.eye(H, dtype=dtype), jnp.zeros((H, nf), dtype)],
             axis=1,
