@@ -70,6 +70,7 @@ from .barriers import HOCBF, barrier_mask, barrier_values
 from .constraints import cbf_polytope, feasible_polytope
 from .controllers import (
     CONTROLLERS,
+    NOT_COMPUTED,
     AbstractFilter,
     FilterResult,
     FSInfo,
@@ -333,7 +334,7 @@ class AbstractMPC(AbstractFilter):
         warm0 = state.plan_active & (state.steps > 0) if self.warm_start else None
 
         def iterate(_: Any, carry: tuple) -> tuple:
-            Ubar, warm, its, _, s, d, fs_act, fs_mult = carry
+            Ubar, warm, its, _, s, d, fs_act, fs_mult, v0, st0 = carry
             Q, z_ref, sw, fs = self._problem(t, x, env, u_ref, Ubar)
             qp = cbf_qp(Q, z_ref, warm=warm if self.warm_start else None)
             solved = qp.status == QPStatus.SOLVED
@@ -344,6 +345,8 @@ class AbstractMPC(AbstractFilter):
             R = qp.active.shape[0]
             act0 = qp.active[R - H] if nf else fs_act
             mul0 = qp.multipliers[R - H] if nf else fs_mult
+            # the volume at x (knot 0 does not depend on the plan): the step's record
+            v0, st0 = (fs[3][0], fs[4][0].astype(jnp.int32)) if nf else (v0, st0)
             return (
                 U,
                 jnp.where(solved, qp.active, warm),
@@ -353,6 +356,8 @@ class AbstractMPC(AbstractFilter):
                 jnp.where(solved, d_new, d),
                 act0 & solved,
                 jnp.where(solved, mul0, 0.0),
+                v0,
+                st0,
             )
 
         nan = jnp.asarray(jnp.nan, dtype)
@@ -365,14 +370,16 @@ class AbstractMPC(AbstractFilter):
             nan,
             jnp.asarray(False),
             jnp.asarray(0.0, dtype),
+            nan,
+            jnp.asarray(NOT_COMPUTED, jnp.int32),
         )
-        U, active, its, mstatus, sig, delta, fs_act, fs_mult = jax.lax.fori_loop(
+        U, active, its, mstatus, sig, delta, fs_act, fs_mult, v0, st0 = jax.lax.fori_loop(
             0, self.iterations, iterate, carry0
         )
         planned = mstatus == QPStatus.SOLVED
         u0 = jnp.where(planned & jnp.all(jnp.isfinite(U[0])), U[0], u_ref)
         qp0 = cbf_qp(P, u0, warm=first.active if self.warm_start else None)
-        fs = self._fs_info(t, x, env, U, Ubar0, delta, fs_act, fs_mult, planned)
+        fs = self._fs_info(v0, st0, delta, fs_act, fs_mult, planned)
         info = MPCInfo(
             relaxation=jnp.where(planned, jnp.max(jnp.maximum(sig, 0.0)), nan),
             fs_slack=delta if self._has_fs else nan,
@@ -396,17 +403,15 @@ class AbstractMPC(AbstractFilter):
 
     def _fs_info(
         self,
-        t: Array,
-        x: Array,
-        env: Any,
-        U: Array,
-        Ubar: Array,
+        volume: Array,
+        status: Array,
         delta: Array,
         fs_act: Array,
         fs_mult: Array,
         planned: Array,
     ) -> FSInfo:
-        return FSInfo.none(x.dtype)
+        """The step's :class:`FSInfo` from the volume at `x` (knot 0 of the FS rows)."""
+        return FSInfo.none(delta.dtype)
 
     def __call__(self, t: Array, x: Array, env: Any, u_ref: Array) -> FilterResult:
         """A stateless step (a cold start: the plan holds the CBF-QP's command at `x`)."""
@@ -679,30 +684,25 @@ class FSCBFMPC(AbstractMPC):
 
     def _fs_info(
         self,
-        t: Array,
-        x: Array,
-        env: Any,
-        U: Array,
-        Ubar: Array,
+        volume: Array,
+        status: Array,
         delta: Array,
         fs_act: Array,
         fs_mult: Array,
         planned: Array,
     ) -> FSInfo:
-        dtype = x.dtype
-        P = self.constraints(t, x, env)
-        r = self.volume_source(P, At(self.dynamics, t, x, env), None)
+        dtype = delta.dtype
         nan = jnp.asarray(jnp.nan, dtype)
         eps = jnp.asarray(self.epsilon, dtype)
-        ok = (r.status == GeometryStatus.OK) & jnp.isfinite(r.volume) & planned
+        ok = (status == GeometryStatus.OK) & jnp.isfinite(volume) & planned
         if not self.volume_source.signed:
-            ok = ok & (r.volume > 0)
+            ok = ok & (volume > 0)
         return FSInfo(
-            volume=r.volume,
-            h_v=jnp.where(ok, r.volume - eps, nan),
+            volume=volume,
+            h_v=jnp.where(ok, volume - eps, nan),
             dh_v=nan,
             slack=jnp.where(ok, delta, 0.0),
-            volume_status=r.status.astype(jnp.int32),
+            volume_status=status.astype(jnp.int32),
             fs_row=ok,
             fs_active=fs_act & ok,
             fs_multiplier=jnp.where(ok, fs_mult, 0.0),
